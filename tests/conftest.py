@@ -7,7 +7,8 @@ import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[1]
-REFERENCE = REPO.parent / "shared" / "reference" / "official_monopcc"
+REFERENCE = Path(__file__).resolve().parent / "reference" / "official_monopcc"
+EFFICIENTNET_REFERENCE = REFERENCE.parent / "efficientnet_lite0"
 
 torch.set_num_threads(2)
 
@@ -21,7 +22,7 @@ if sys.prefix not in _prefixes:
 
 @pytest.fixture(scope="session")
 def reference_dir() -> Path:
-    """The official MonoPCC reference data (shared/reference/official_monopcc beside the checkout)."""
+    """The official MonoPCC reference data (tests/reference/official_monopcc, see its README)."""
     if not REFERENCE.is_dir():
         pytest.fail(f"reference data not found at {REFERENCE}")
     return REFERENCE

@@ -1,6 +1,6 @@
 """Rebuild the deterministic weights of the official MonoPCC reference networks from a key TSV.
 
-The rule is the one written in shared/reference/official_monopcc/README.md: row i is drawn from a
+The rule is the one written in tests/reference/official_monopcc/README.md: row i is drawn from a
 generator seeded with i according to its role, weights scaled by gain/sqrt(fan_in), and a row that
 aliases an earlier one is the very same tensor object.
 """

@@ -42,6 +42,18 @@ class SyntheticConfig:
     speed: float = 0.02
     noise_std: float = 0.008
     exposure_variation: float = 0.4
+    # Appearance and shape (defaults: the sample bag's scene); `random_config` draws them per sequence.
+    bend: float = 1.0             # × the tube's bend amplitude
+    fold_spacing: float = 1.0     # × the haustral fold period
+    fold_height: float = 1.0      # × the fold depth
+    texture_colour: tuple = (0.80, 0.42, 0.34)  # mucosa base albedo (linear RGB)
+    vessel_strength: float = 1.0  # × the opacity of the vessel networks
+    texture_contrast: float = 1.0  # × the amplitude of the albedo's noise
+    light_power: float = 1.6      # × radius² · exposure gain: the point light at the camera
+    falloff: float = 2.0          # light ∝ 1 / distance^falloff (2: inverse square)
+    specular: float = 0.25
+    shininess: float = 40.0
+    vignetting: float = 0.45
     start_stamp_ns: int = 1_700_000_000_000_000_000
 
     def __post_init__(self):
@@ -158,19 +170,22 @@ class TubeField:
 
 
 def make_tube(rng: np.random.Generator, radius: float, z0: float, z1: float, dz: float = 1e-4,
-              n_theta: int = 1024) -> Tube:
-    """A random colon-like tube of mean `radius` metres; its bumps are defined for z in [z0, z1]."""
+              n_theta: int = 1024, bend: float = 1.0, fold_spacing: float = 1.0, fold_height: float = 1.0) -> Tube:
+    """A random colon-like tube of mean `radius` metres; its bumps are defined for z in [z0, z1].
+
+    `bend`, `fold_spacing` and `fold_height` scale the drawn bend amplitude, fold period and fold depth.
+    """
     wavelengths = rng.uniform(0.08, 0.25, size=(2, 3))
     k = 2 * np.pi / wavelengths
-    amplitude = rng.uniform(0.4, 1.0, size=(2, 3)) * 0.1 / k  # slope ≤ ~0.3 per axis
+    amplitude = bend * rng.uniform(0.4, 1.0, size=(2, 3)) * 0.1 / k  # slope ≤ ~0.3·bend per axis
     bend = np.stack([amplitude, k, rng.uniform(0, 2 * np.pi, size=(2, 3))], axis=-1)
     swell = np.stack([rng.uniform(0.05, 0.15, 2), 2 * np.pi / rng.uniform(0.05, 0.15, 2),
                       rng.uniform(0, 2 * np.pi, 2)], axis=-1)
     n_z = int(np.ceil((z1 - z0) / dz)) + 2
     mm = 1e-3 / dz
     bump_map = 0.04e-3 * radius / 0.018 * band_noise(rng, (n_theta, n_z), 2.5 * mm, 10 * mm, slope=2.0)
-    return Tube(bend=bend, radius=radius, swell=swell, fold_period=rng.uniform(1.2, 1.8) * radius,
-                fold_width=rng.uniform(0.08, 0.12) * radius, fold_depth=rng.uniform(0.3, 0.42),
+    return Tube(bend=bend, radius=radius, swell=swell, fold_period=fold_spacing * rng.uniform(1.2, 1.8) * radius,
+                fold_width=rng.uniform(0.08, 0.12) * radius, fold_depth=fold_height * rng.uniform(0.3, 0.42),
                 fold_phase=np.array([rng.uniform(0.05, 0.15), 2 * np.pi / rng.uniform(0.1, 0.2),
                                      rng.uniform(0, 2 * np.pi)]),
                 bump_map=bump_map.astype(np.float32), bump_z0=float(z0), bump_dz=float(dz))
@@ -327,17 +342,19 @@ def vessel_network(noise: np.ndarray, width: float) -> np.ndarray:
 
 
 def make_mucosa(rng: np.random.Generator, z0: float, length: float, radius: float, texel: float = 1.2e-4,
-                levels: int = 6) -> Mucosa:
-    """A mucosa albedo in tube coordinates: pink base with several scales of noise, vessels and blotches."""
+                levels: int = 6, colour: tuple = (0.80, 0.42, 0.34), vessel_strength: float = 1.0,
+                contrast: float = 1.0) -> Mucosa:
+    """A mucosa albedo in tube coordinates: a base `colour` with several scales of noise (× `contrast`),
+    vessels (opacity × `vessel_strength`) and blotches."""
     n_z = int(np.ceil(length / texel / 64) * 64)
     n_theta = int(np.ceil(2 * np.pi * radius / texel / 64) * 64)
     shape = (n_theta, n_z)
     mm = 1e-3 / texel  # texels per millimetre
-    base = np.array([0.80, 0.42, 0.34], np.float32)
+    base = np.array(colour, np.float32)
     texture = np.broadcast_to(base, shape + (3,)).copy()
-    texture *= (1 + 0.12 * band_noise(rng, shape, 1 * mm, 40 * mm, slope=2.0))[..., None].astype(np.float32)
-    texture += (0.05 * band_noise(rng, shape, 2 * mm, 20 * mm))[..., None].astype(np.float32) * [0, 0.6, 0.4]
-    texture *= (1 + 0.04 * band_noise(rng, shape, 0.25 * mm, 1.0 * mm))[..., None].astype(np.float32)
+    texture *= (1 + 0.12 * contrast * band_noise(rng, shape, 1 * mm, 40 * mm, slope=2.0))[..., None].astype(np.float32)
+    texture += (0.05 * contrast * band_noise(rng, shape, 2 * mm, 20 * mm))[..., None].astype(np.float32) * [0, 0.6, 0.4]
+    texture *= (1 + 0.04 * contrast * band_noise(rng, shape, 0.25 * mm, 1.0 * mm))[..., None].astype(np.float32)
     blotch = np.clip(band_noise(rng, shape, 2 * mm, 10 * mm) - 1.3, 0, None)[..., None].astype(np.float32)
     texture += blotch * np.array([0.12, 0.12, 0.03], np.float32)
     vessel_colour = np.array([0.50, 0.10, 0.14], np.float32)
@@ -346,7 +363,7 @@ def make_mucosa(rng: np.random.Generator, z0: float, length: float, radius: floa
         lines = vessel_network(band_noise(rng, shape, *wavelengths), width)
         # keep only some stretches of each contour so that vessels branch and end instead of closing into cells
         patchy = np.clip(band_noise(rng, shape, 3 * mm, 12 * mm) - 0.2, 0, 1)
-        alpha = (strength * lines * patchy)[..., None].astype(np.float32)
+        alpha = np.clip(vessel_strength * strength * lines * patchy, 0, 1)[..., None].astype(np.float32)
         texture = texture * (1 - alpha) + vessel_colour * alpha
     texture = np.clip(texture, 0.02, 1.0).astype(np.float32)
     mips = [texture]
@@ -411,15 +428,16 @@ def _euler(yaw: float, pitch: float, roll: float) -> np.ndarray:
 
 # -------------------------------------------------------------------------------------------- shading
 def shade(albedo: np.ndarray, normals: np.ndarray, to_camera: np.ndarray, distance: np.ndarray,
-          light_power: float, specular: float = 0.25, shininess: float = 40.0) -> np.ndarray:
+          light_power: float, specular: float = 0.25, shininess: float = 40.0, falloff: float = 2.0) -> np.ndarray:
     """Linear radiance (N, 3) under a point light at the camera.
 
     Lambert (albedo·cos) plus Blinn–Phong (with the light at the eye the half vector is the view vector),
-    both × light_power / distance² (inverse-square falloff).
+    both × light_power / distance^falloff (2: inverse square, at the sample scene's 1.8 cm radius).
     """
     cos = np.clip(np.sum(normals * to_camera, axis=1), 0.0, 1.0)
-    falloff = (light_power / distance ** 2)[:, None]
-    return falloff * (albedo * cos[:, None] + specular * cos[:, None] ** shininess)
+    # other exponents than 2 keep the radiance at 1.8 cm where the inverse square puts it
+    irradiance = (light_power / distance ** 2 * (0.018 / distance) ** (falloff - 2.0))[:, None]
+    return irradiance * (albedo * cos[:, None] + specular * cos[:, None] ** shininess)
 
 
 def vignetting(height: int, width: int, strength: float = 0.45) -> np.ndarray:
@@ -498,15 +516,18 @@ def make_scene(config: SyntheticConfig) -> Scene:
     z_start = -0.02
     travel = 1.6 * config.speed * config.frames / config.fps  # the most the camera can advance
     z_end = z_start + SCENE_QUANTUM * np.ceil((0.04 + travel + 2.0 * config.max_depth) / SCENE_QUANTUM)
-    tube = make_tube(stream(0), config.radius, z_start, z_end)
+    tube = make_tube(stream(0), config.radius, z_start, z_end, bend=config.bend,
+                     fold_spacing=config.fold_spacing, fold_height=config.fold_height)
     world_T_cam = camera_trajectory(stream(1), tube, config.frames, config.fps, config.speed)
     gains = exposure_gains(stream(2), config.frames, config.fps, config.exposure_variation)
-    mucosa = make_mucosa(stream(3), z_start, z_end - z_start, config.radius)
+    mucosa = make_mucosa(stream(3), z_start, z_end - z_start, config.radius, colour=config.texture_colour,
+                         vessel_strength=config.vessel_strength, contrast=config.texture_contrast)
     field = TubeField.tabulate(tube)
     v, u = np.mgrid[0:config.height, 0:config.width]
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
     rays = pixels @ np.linalg.inv(config.K).T
-    return Scene(config, field, mucosa, world_T_cam, gains, rays, vignetting(config.height, config.width))
+    return Scene(config, field, mucosa, world_T_cam, gains, rays, vignetting(config.height, config.width,
+                                                                                config.vignetting))
 
 
 def render_frame(scene: Scene, index: int) -> Frame:
@@ -530,8 +551,9 @@ def render_frame(scene: Scene, index: int) -> Frame:
     radiance = np.zeros((config.height * config.width, 3), np.float32)
     # the lumen fades to black before t_far, so the end of the ray cast leaves no edge in the image
     fade = np.clip((t_far - t[hit]) / (0.3 * config.max_depth), 0.0, 1.0)[:, None]
-    light_power = 1.6 * config.radius ** 2 * scene.gains[index]
-    radiance[hit] = fade * shade(albedo, normals, to_camera, distance, light_power)
+    light_power = config.light_power * config.radius ** 2 * scene.gains[index]
+    radiance[hit] = fade * shade(albedo, normals, to_camera, distance, light_power, config.specular,
+                                 config.shininess, config.falloff)
     radiance = radiance.reshape(config.height, config.width, 3) * scene.vignette[..., None]
     image = perturb_brightness(sensor_response(radiance, rng, config.noise_std), config.perturbation, rng)
     depth = t.reshape(config.height, config.width).astype(np.float32)
@@ -585,3 +607,40 @@ def write_synthetic_bag(path: str | Path, config: SyntheticConfig, storage: str 
             if progress is not None:
                 progress(index + 1)
     return Path(path)
+
+
+# ------------------------------------------------------------------------------ varied training scenes
+# per setting: the range `random_config` draws from (uniform; log-uniform for the multiplicative ones)
+SCENE_RANGES = {
+    "radius": (0.012, 0.026), "bend": (0.3, 2.0), "fold_spacing": (0.7, 1.6), "fold_height": (0.4, 1.4),
+    "vessel_strength": (0.2, 1.5), "texture_contrast": (0.5, 2.0), "light_power": (0.8, 3.2),
+    "falloff": (1.6, 2.4), "specular": (0.0, 0.6), "shininess": (10.0, 80.0), "vignetting": (0.1, 0.6),
+    "noise_std": (0.002, 0.02), "exposure_variation": (0.1, 0.6), "speed": (0.008, 0.035),
+}
+TEXTURE_FAMILIES = {  # mucosa base albedos: pink colon, pale, red inflamed, yellowish, dark
+    "pink": (0.80, 0.42, 0.34), "pale": (0.85, 0.62, 0.55), "red": (0.75, 0.25, 0.22),
+    "yellow": (0.82, 0.58, 0.36), "dark": (0.55, 0.28, 0.25)}
+IMAGE_SIZES = ((320, 256), (256, 208), (288, 224), (240, 192))  # (width, height)
+FOCAL_RANGE = (0.6, 1.05)  # fx / W; fy follows from square pixels and the image's aspect
+
+
+def random_config(seed: int, frames: int = 150, perturbation: str = "none", fps: float = 30.0,
+                  max_depth: float = 0.15) -> SyntheticConfig:
+    """A scene whose shape, texture, lighting, noise, motion, field of view and image size are drawn
+    for `seed` from `SCENE_RANGES`, `TEXTURE_FAMILIES`, `IMAGE_SIZES` and `FOCAL_RANGE`."""
+    rng = np.random.default_rng([seed, 7])
+    values = {}
+    for name, (low, high) in SCENE_RANGES.items():
+        multiplicative = name in ("bend", "fold_spacing", "fold_height", "vessel_strength", "texture_contrast",
+                                  "light_power", "noise_std")
+        values[name] = float(np.exp(rng.uniform(np.log(low), np.log(high))) if multiplicative
+                             else rng.uniform(low, high))
+    family = list(TEXTURE_FAMILIES)[rng.integers(len(TEXTURE_FAMILIES))]
+    tint = rng.uniform(0.92, 1.08, size=3)
+    colour = tuple(float(c) for c in np.clip(np.array(TEXTURE_FAMILIES[family]) * tint, 0.05, 0.95))
+    width, height = IMAGE_SIZES[rng.integers(len(IMAGE_SIZES))]
+    fx = rng.uniform(*FOCAL_RANGE)
+    fy = fx * width / height
+    K = ((fx, 0.0, rng.uniform(0.47, 0.53)), (0.0, fy, rng.uniform(0.47, 0.53)), (0.0, 0.0, 1.0))
+    return SyntheticConfig(width=width, height=height, frames=frames, fps=fps, seed=seed, K_normalised=K,
+                           perturbation=perturbation, max_depth=max_depth, texture_colour=colour, **values)

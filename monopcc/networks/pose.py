@@ -42,13 +42,19 @@ class PoseNet(nn.Module):
     """Relative camera motion from two stacked RGB frames.
 
     forward(pair (B,6,H,W) in [0,1], earlier frame in channels 0:3) -> (axisangle, translation),
-    each (B,2,1,3); index 0 is the motion used (`pose_target_to_source`). `width` scales the encoder
-    and the decoder (64: the official layout).
+    each (B,2,1,3); index 0 is the motion used (`pose_target_to_source`). `encoder` is "resnet18" (the
+    official layout at `width` 64; `width` scales the encoder and the decoder) or "efficientnet_lite0".
     """
 
-    def __init__(self, width: int = WIDTH):
+    def __init__(self, width: int = WIDTH, encoder: str = "resnet18"):
         super().__init__()
-        self.encoder = ResnetEncoder(num_input_images=2, width=width)
+        if encoder == "resnet18":
+            self.encoder = ResnetEncoder(num_input_images=2, width=width)
+        elif encoder == "efficientnet_lite0":
+            from monopcc.networks.efficientnet import EfficientNetEncoder
+            self.encoder = EfficientNetEncoder(num_input_images=2)
+        else:
+            raise ValueError(f"unknown pose encoder {encoder!r}; choose resnet18 or efficientnet_lite0")
         self.decoder = PoseDecoder(self.encoder.num_ch_enc[-1], channels=256 * width // WIDTH)
 
     def forward(self, pair: torch.Tensor):
