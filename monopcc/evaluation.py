@@ -7,7 +7,9 @@ import torch
 from torch import nn
 
 from monopcc.geometry import disp_to_depth
-from monopcc.metrics import DEPTH_ERROR_NAMES, evaluate_depth_image
+from monopcc.metrics import DEPTH_ERROR_NAMES, collapse_diagnostics, evaluate_depth_image
+
+DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
 from monopcc.networks import pose_target_to_source
 
 
@@ -42,8 +44,10 @@ def predict_local_poses(pose_net: nn.Module, frames: torch.Tensor) -> np.ndarray
 
 
 def summarise(rows: list[dict]) -> dict:
-    """Mean of each depth error over frames, plus the frame count and the median median-scaling ratio."""
-    out = {name: float(np.mean([r[name] for r in rows])) for name in DEPTH_ERROR_NAMES}
+    """Mean of each depth error (and collapse diagnostic) over frames, plus the frame count and the median
+    median-scaling ratio."""
+    out = {name: float(np.mean([r[name] for r in rows])) for name in DEPTH_ERROR_NAMES + DIAGNOSTIC_NAMES
+           if all(name in r for r in rows)}
     out["frames"] = len(rows)
     out["median_ratio"] = float(np.median([r["ratio"] for r in rows]))
     return out
@@ -62,6 +66,7 @@ def evaluate_depth(depth_net: nn.Module, dataset, min_depth: float, max_depth: f
         items = [dataset[int(i)] for i in indices[start:start + batch_size]]
         images = torch.stack([item["frames"][0] for item in items]).to(device)
         for item, disp in zip(items, predict_disparity(depth_net, images, min_depth, max_depth)):
-            errors, ratio = evaluate_depth_image(item["depth_gt"][0].numpy(), disp, gt_min_depth, gt_max_depth)
-            rows.append({**errors, "ratio": ratio})
+            gt = item["depth_gt"][0].numpy()
+            errors, ratio = evaluate_depth_image(gt, disp, gt_min_depth, gt_max_depth)
+            rows.append({**errors, **collapse_diagnostics(gt, disp, gt_min_depth, gt_max_depth), "ratio": ratio})
     return summarise(rows)

@@ -58,6 +58,26 @@ def evaluate_depth_image(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
     return compute_depth_errors(gt, pred), ratio
 
 
+def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth: float = 1e-3,
+                         max_depth: float = 150.0) -> dict:
+    """What tells a learnt depth from a collapse to a constant, for one frame.
+
+    floor_abs_rel: Abs Rel of the best constant depth after median scaling (the frame's median
+    ground truth everywhere); correlation: Pearson's r between predicted and true depth over the
+    valid pixels (0 for a constant prediction). Inputs as `evaluate_depth_image`.
+    """
+    gt_depth = np.asarray(gt_depth, dtype=np.float32)
+    height, width = gt_depth.shape
+    pred = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
+    with np.errstate(invalid="ignore"):
+        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
+    gt, pred = gt_depth[mask].astype(np.float64), pred[mask].astype(np.float64)
+    floor = float(np.mean(np.abs(gt - np.median(gt)) / gt))
+    spread = gt.std() * pred.std()
+    correlation = float(np.mean((gt - gt.mean()) * (pred - pred.mean())) / spread) if spread > 0 else 0.0
+    return {"floor_abs_rel": floor, "correlation": correlation}
+
+
 def accumulate_local_poses(local_poses: np.ndarray) -> tuple:
     """Chain local 4×4 motions (N,4,4) from the identity: positions (N+1,3), rotations (N+1,3,3)."""
     pose = np.eye(4)

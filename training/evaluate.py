@@ -31,8 +31,8 @@ if __package__ in (None, ""):
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg,
                               header_stamp_ns, image_from_msg, pose_from_odometry)
-from monopcc.evaluation import predict_disparity, predict_local_poses
-from monopcc.metrics import DEPTH_ERROR_NAMES, evaluate_depth_image, evaluate_pose_snippets
+from monopcc.evaluation import DIAGNOSTIC_NAMES, predict_disparity, predict_local_poses
+from monopcc.metrics import DEPTH_ERROR_NAMES, collapse_diagnostics, evaluate_depth_image, evaluate_pose_snippets
 from monopcc.model_file import LoadedModel, resolve_model
 from monopcc.visualize import colorize_depth, colorize_error
 
@@ -68,7 +68,7 @@ class Evaluation:
 
     def summary(self) -> dict:
         out = {"model": self.model, "frames": len(self.rows)}
-        for name in DEPTH_ERROR_NAMES:
+        for name in DEPTH_ERROR_NAMES + DIAGNOSTIC_NAMES:
             out[name] = float(np.mean([r[name] for r in self.rows])) if self.rows else None
         if self.rows:
             out["median_ratio"] = float(np.median([r["ratio"] for r in self.rows]))
@@ -152,7 +152,9 @@ def evaluate_model(model: LoadedModel, bags: list, settings: EvalSettings, name:
                 errors, ratio = evaluate_depth_image(frame.depth, disp, settings.gt_min_depth, settings.gt_max_depth,
                                                      settings.median_scaling,
                                                      1.0 if settings.median_scaling else to_metres)
-                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio})
+                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio,
+                                    **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
+                                                           settings.gt_max_depth)})
                 if start + offset in picture_at:
                     pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
                     pred = pred * (ratio if settings.median_scaling else to_metres)
@@ -182,7 +184,8 @@ def paired_test(a: Evaluation, b: Evaluation) -> dict:
     if keys_a != [(r["bag"], r["stamp_ns"]) for r in b.rows]:
         raise ValueError("the two evaluations cover different frames")
     out = {}
-    pairs = [(name, [r[name] for r in a.rows], [r[name] for r in b.rows]) for name in DEPTH_ERROR_NAMES]
+    pairs = [(name, [r[name] for r in a.rows], [r[name] for r in b.rows])
+             for name in DEPTH_ERROR_NAMES + ("correlation",)]
     pairs += [(name, a.snippets[name], b.snippets[name]) for name in POSE_METRICS if a.snippets[name]]
     for name, values_a, values_b in pairs:
         if not values_a:
@@ -256,9 +259,10 @@ def _fmt(value) -> str:
 
 
 def summary_markdown(summaries: list[dict], comparison: dict | None, settings: EvalSettings) -> str:
-    columns = list(DEPTH_ERROR_NAMES) + ["ate_mean", "re_mean"]
+    columns = list(DEPTH_ERROR_NAMES) + ["ate_mean", "re_mean"] + list(DIAGNOSTIC_NAMES)
     lines = [f"Median scaling: {'per frame' if settings.median_scaling else 'off (metric)'}; "
-             f"ground truth in ({settings.gt_min_depth}, {settings.gt_max_depth}) m.", "",
+             f"ground truth in ({settings.gt_min_depth}, {settings.gt_max_depth}) m. floor_abs_rel: a constant "
+             f"depth per frame, median-scaled; correlation: Pearson's r of predicted and true depth per frame.", "",
              "| model | frames | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
     for s in summaries:
         lines.append(f"| {s['model']} | {s['frames']} | " + " | ".join(_fmt(s.get(c)) for c in columns) + " |")
