@@ -15,14 +15,17 @@ class CycleWarp(NamedTuple):
     cycle_warped_target: torch.Tensor  # I_t⇄s: back in the target view (Eq. 5)
 
 
-def warp_target_to_source(target, source, depth_source, T_source_to_target, K, inv_K, stm: bool = True):
-    """First half of the cycle: I_t→s = I_t sampled with (D_s, T_s→t), then STM with I_s.
+def warp_target_to_source(target, source, depth_source, T_source_to_target, K, inv_K, stm: bool = True,
+                          amplitude_mix: float = 1.0, all_axes: bool = False, zero_out_of_range: bool = False):
+    """First half of the cycle: I_t→s = I_t sampled with (D_s, T_s→t), then STM with I_s (its settings as
+    `monopcc.stm.structure_transplant`).
 
     target, source (B,3,H,W); depth_source (B,1,H,W); T_source_to_target, K, inv_K (B,4,4).
     Returns (target_in_source, transplanted), each (B,3,H,W).
     """
     target_in_source = reproject(target, depth_source, T_source_to_target, K, inv_K)
-    transplanted = structure_transplant(target_in_source, source) if stm else target_in_source
+    transplanted = (structure_transplant(target_in_source, source, amplitude_mix, all_axes, zero_out_of_range)
+                    if stm else target_in_source)
     return target_in_source, transplanted
 
 

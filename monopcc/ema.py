@@ -26,24 +26,30 @@ class EMA:
         self.every = every
         self.module = copy.deepcopy(model).eval().requires_grad_(False)
 
-    @torch.no_grad()
     def update(self, model: nn.Module, step: int) -> bool:
         """Apply Eq. 9 when `step` is a multiple of `every`; returns whether it did."""
         if step % self.every != 0:
             return False
+        self.apply(model)
+        return True
+
+    @torch.no_grad()
+    def apply(self, model: nn.Module) -> None:
+        """Eq. 9 once: θ_EMA ← α·θ_EMA + (1 − α)·θ."""
         live = model.state_dict()
         for name, averaged in self.module.state_dict().items():
             if averaged.is_floating_point():
                 averaged.mul_(self.alpha).add_(live[name].detach(), alpha=1 - self.alpha)
             else:
                 averaged.copy_(live[name])
-        return True
 
     def state_dict(self) -> dict:
         """Weights and settings, plain types and tensors only (loadable with weights_only=True)."""
         return {"alpha": self.alpha, "every": self.every, "module": self.module.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        self.alpha = float(state["alpha"])
-        self.every = int(state["every"])
+        """The averaged weights of `state_dict()`; its α and period must be this EMA's (ValueError)."""
+        if (float(state["alpha"]), int(state["every"])) != (self.alpha, self.every):
+            raise ValueError(f"EMA state has alpha {state['alpha']} and every {state['every']}, this EMA "
+                             f"{self.alpha} and {self.every}")
         self.module.load_state_dict(state["module"])

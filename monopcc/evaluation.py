@@ -1,15 +1,44 @@
-"""Running a trained DepthNet/PoseNet over frames for evaluation: what the trainer's validation and
-`training/evaluate.py` share. The metrics themselves are `monopcc.metrics`."""
+"""Evaluation of trained networks on recordings with ground truth, in one place: reading a sequence,
+per-frame depth errors (with the constant-depth floor and the correlation that reveal a collapse),
+pose ATE/RE of snippets, trajectory alignment, paired t-tests, summaries, and the brightness and
+contrast corruptions of the robustness benchmark. The trainer's validation, `training/evaluate.py`,
+the demo and the benchmarks call it; the metrics themselves are `monopcc.metrics`.
+
+Depth (per frame, then averaged): the prediction is resized to the ground truth's resolution, the
+mask keeps ground truth in (gt_min_depth, gt_max_depth), the prediction is median-scaled per frame
+(off for metric models) and clipped, as the official evaluation. Pose: ATE of 5-frame snippets with
+one least-squares scale (SfMLearner convention) and RE.
+"""
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
 import numpy as np
 import torch
 from torch import nn
 
+from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC,
+                              ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
+                              image_from_msg, pose_from_odometry)
+from monopcc.data.synthetic import perturb_brightness
 from monopcc.geometry import disp_to_depth
-from monopcc.metrics import DEPTH_ERROR_NAMES, collapse_diagnostics, evaluate_depth_image
+from monopcc.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
+                             evaluate_pose_snippets)
 
 DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
+POSE_METRICS = ("ate", "re")
+# Robustness corruptions of the test images, by severity 1..5 (the paper's perturbations have one level).
+# brightness: the SCARED-C recipe (lofrienger/EndoDepthBenchmark), HSV V + c; contrast: (x − mean)·f + mean;
+# darkening (this project's): HSV V × d, an under-exposed endoscope.
+CORRUPTION_LEVELS = {
+    "brightness": (0.1, 0.2, 0.3, 0.4, 0.5),
+    "contrast": (0.4, 0.3, 0.2, 0.1, 0.05),
+    "darkening": (0.7, 0.55, 0.4, 0.3, 0.2),
+    "global": (None,),
+    "global+local": (None,),
+}
 from monopcc.networks import pose_target_to_source
 
 
@@ -70,3 +99,240 @@ def evaluate_depth(depth_net: nn.Module, dataset, min_depth: float, max_depth: f
             errors, ratio = evaluate_depth_image(gt, disp, gt_min_depth, gt_max_depth)
             rows.append({**errors, **collapse_diagnostics(gt, disp, gt_min_depth, gt_max_depth), "ratio": ratio})
     return summarise(rows)
+
+
+# ------------------------------------------------------------------------------------------ corruptions
+def corrupt(image: np.ndarray, kind: str, severity: int, rng: np.random.Generator) -> np.ndarray:
+    """`image` (H,W,3) uint8 RGB under corruption `kind` at `severity` (1..5; 1 for the paper's
+    "global" and "global+local" perturbations, whose draws come from `rng`)."""
+    if kind not in CORRUPTION_LEVELS:
+        raise ValueError(f"unknown corruption {kind!r}; choose one of {', '.join(CORRUPTION_LEVELS)}")
+    levels = CORRUPTION_LEVELS[kind]
+    if not 1 <= severity <= len(levels):
+        raise ValueError(f"corruption {kind} has severities 1..{len(levels)}, got {severity}")
+    if kind in ("global", "global+local"):
+        return perturb_brightness(image, kind, rng)
+    level = levels[severity - 1]
+    if kind == "contrast":
+        x = image.astype(np.float32)
+        return np.clip((x - x.mean()) * level + x.mean(), 0, 255).round().astype(np.uint8)
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
+    hsv[..., 2] = np.clip(hsv[..., 2] + 255 * level if kind == "brightness" else hsv[..., 2] * level, 0, 255)
+    return cv2.cvtColor(hsv.round().astype(np.uint8), cv2.COLOR_HSV2RGB)
+
+
+def corruption_list(names) -> list[tuple[str, int]]:
+    """(kind, severity) for every severity of each named corruption ("all": every kind)."""
+    kinds = list(CORRUPTION_LEVELS) if "all" in names else list(names)
+    for kind in kinds:
+        if kind not in CORRUPTION_LEVELS:
+            raise ValueError(f"unknown corruption {kind!r}; choose from all, {', '.join(CORRUPTION_LEVELS)}")
+    return [(kind, s) for kind in kinds for s in range(1, len(CORRUPTION_LEVELS[kind]) + 1)]
+
+
+# -------------------------------------------------------------------------------------------- sequences
+@dataclass
+class EvalSettings:
+    median_scaling: bool = True
+    gt_min_depth: float = 1e-3
+    gt_max_depth: float = float("inf")
+    frame_step: int = 1
+    max_frames: int | None = None
+    batch_size: int = 8
+    pictures: int = 6
+    image_topic: str | None = None
+    depth_topic: str | None = None
+    pose_topic: str | None = None
+    device: str = "cpu"
+
+
+@dataclass
+class SequenceFrame:
+    stamp_ns: int
+    image: np.ndarray                # (H,W,3) uint8 RGB
+    depth: np.ndarray | None         # (H,W) metres, NaN invalid
+    odom_T_cam: np.ndarray | None    # (4,4)
+
+
+def _pick_topic(reader: BagReader, given: str | None, candidates: tuple, required: bool) -> str | None:
+    if given is not None:
+        reader.require(given)
+        return given
+    for topic in candidates:
+        if topic in reader.topics:
+            return topic
+    if required:
+        reader.require(candidates[0])  # raises, listing the bag's topics
+    return None
+
+
+def read_sequence(bag: str | Path, settings: EvalSettings) -> list[SequenceFrame]:
+    """Every `frame_step`-th image of a bag (up to `max_frames`) with the ground truth of the same stamp."""
+    with BagReader(bag) as reader:
+        image_topic = _pick_topic(reader, settings.image_topic, (IMAGE_TOPIC, COMPRESSED_IMAGE_TOPIC), True)
+        depth_topic = _pick_topic(reader, settings.depth_topic, (DEPTH_GT_TOPIC, COMPRESSED_DEPTH_GT_TOPIC), False)
+        pose_topic = _pick_topic(reader, settings.pose_topic, (ODOM_GT_TOPIC,), False)
+        images, depths, poses = [], {}, {}
+        for topic, _, raw in reader.raw_messages([t for t in (image_topic, depth_topic, pose_topic) if t]):
+            stamp = header_stamp_ns(raw)
+            if topic == image_topic:
+                images.append((stamp, raw))
+            elif topic == depth_topic:
+                depths[stamp] = raw
+            else:
+                poses[stamp] = pose_from_odometry(deserialize(raw, reader.topics[topic]))
+        images = sorted(images, key=lambda item: item[0])[::settings.frame_step][:settings.max_frames]
+        return [SequenceFrame(stamp, image_from_msg(deserialize(raw, reader.topics[image_topic])),
+                              depth_from_msg(deserialize(depths[stamp], reader.topics[depth_topic]))
+                              if stamp in depths else None, poses.get(stamp))
+                for stamp, raw in images]
+
+
+# ------------------------------------------------------------------------------------------ evaluation
+@dataclass
+class Evaluation:
+    """Per-frame depth rows, per-snippet pose errors and what the pictures need."""
+
+    model: str
+    rows: list = field(default_factory=list)             # one dict per frame: bag, stamp_ns, errors, ratio
+    snippets: dict = field(default_factory=lambda: {"ate": [], "re": []})
+    trajectories: list = field(default_factory=list)     # per bag: (gt odom_T_cam (N,4,4), pred local (N−1,4,4))
+    pictures: list = field(default_factory=list)         # (name, image, pred depth m, gt depth m)
+
+    def summary(self) -> dict:
+        out = {"model": self.model, "frames": len(self.rows)}
+        out |= summarise(self.rows) if self.rows else {name: None for name in DEPTH_ERROR_NAMES + DIAGNOSTIC_NAMES}
+        for name in POSE_METRICS:
+            values = self.snippets[name]
+            out[f"{name}_mean"] = float(np.mean(values)) if values else None
+            out[f"{name}_std"] = float(np.std(values)) if values else None
+        out["snippets"] = len(self.snippets["ate"])
+        return out
+
+
+def metres_per_model_unit(model) -> float:
+    """Metres per depth unit of a `monopcc.model_file.LoadedModel` (its calibrated metric scale)."""
+    return model.metric_scale * (1e-3 if model.depth_unit == "mm" else 1.0)
+
+
+def network_input(images: list, model, device) -> torch.Tensor:
+    """(H,W,3) uint8 RGB images -> (B,3,h,w) float in [0,1] at the model's input size (area resampling)."""
+    size = (model.input_width, model.input_height)
+    batch = np.stack([cv2.resize(image, size, interpolation=cv2.INTER_AREA) for image in images])
+    return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div(255.0).to(device)
+
+
+def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None = None,
+                   corruption: tuple[str, int] | None = None, seed: int = 0) -> Evaluation:
+    """Depth errors per frame and pose errors per snippet over all bags, for a `LoadedModel`; with
+    `corruption` (kind, severity) the images are corrupted first (drawn from `seed` per bag and frame)."""
+    result = Evaluation(name or str(model.path))
+    to_metres = metres_per_model_unit(model)
+    for bag_index, bag in enumerate(bags):
+        frames = read_sequence(bag, settings)
+        if corruption is not None:
+            for i, frame in enumerate(frames):
+                frame.image = corrupt(frame.image, *corruption, np.random.default_rng([seed, bag_index, i]))
+        picture_at = set(np.linspace(0, len(frames) - 1, settings.pictures).round().astype(int).tolist()) \
+            if settings.pictures and frames else set()
+        inputs = []
+        for start in range(0, len(frames), settings.batch_size):
+            chunk = frames[start:start + settings.batch_size]
+            images = network_input([f.image for f in chunk], model, settings.device)
+            inputs.append(images.cpu())
+            disparities = predict_disparity(model.depth_net, images, model.min_depth, model.max_depth)
+            for offset, (frame, disp) in enumerate(zip(chunk, disparities)):
+                if frame.depth is None:
+                    continue
+                errors, ratio = evaluate_depth_image(frame.depth, disp, settings.gt_min_depth, settings.gt_max_depth,
+                                                     settings.median_scaling,
+                                                     1.0 if settings.median_scaling else to_metres)
+                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio,
+                                    **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
+                                                           settings.gt_max_depth)})
+                if start + offset in picture_at:
+                    pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
+                    pred = pred * (ratio if settings.median_scaling else to_metres)
+                    result.pictures.append((f"{Path(bag).name}_{start + offset:05d}", frame.image, pred, frame.depth))
+        if len(frames) >= 2 and all(f.odom_T_cam is not None for f in frames):
+            images = torch.cat(inputs)
+            pred_local = np.concatenate([predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1]
+                                                             .to(settings.device))
+                                         for i in range(0, len(images) - 1, settings.batch_size)])
+            gt = np.stack([f.odom_T_cam for f in frames])
+            ates, res = evaluate_pose_snippets(np.linalg.inv(gt[:-1]) @ gt[1:], pred_local)
+            result.snippets["ate"] += ates.tolist()
+            result.snippets["re"] += res.tolist()
+            result.trajectories.append((str(bag), gt, pred_local))
+    if not result.rows and not result.snippets["ate"]:
+        raise ValueError(f"no ground truth (depth or pose) in {', '.join(map(str, bags))}")
+    return result
+
+
+def paired_test(a: Evaluation, b: Evaluation) -> dict:
+    """Per metric: means of both and the paired t-test p-value over the same frames (or snippets)."""
+    from scipy.stats import ttest_rel
+
+    keys_a = [(r["bag"], r["stamp_ns"]) for r in a.rows]
+    if keys_a != [(r["bag"], r["stamp_ns"]) for r in b.rows]:
+        raise ValueError("the two evaluations cover different frames")
+    out = {}
+    pairs = [(name, [r[name] for r in a.rows], [r[name] for r in b.rows])
+             for name in DEPTH_ERROR_NAMES + ("correlation",)]
+    pairs += [(name, a.snippets[name], b.snippets[name]) for name in POSE_METRICS if a.snippets[name]]
+    for name, values_a, values_b in pairs:
+        if not values_a:
+            continue
+        test = ttest_rel(values_a, values_b)
+        out[name] = {"a": float(np.mean(values_a)), "b": float(np.mean(values_b)),
+                     "p_value": float(test.pvalue) if np.isfinite(test.pvalue) else None, "n": len(values_a)}
+    return out
+
+
+# ------------------------------------------------------------------------------------------ trajectories
+def align_trajectory(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> np.ndarray:
+    """pred (N,3) mapped onto gt (N,3) by the least-squares similarity (Umeyama: scale, rotation, translation)."""
+    mu_gt, mu_pred = gt_xyz.mean(0), pred_xyz.mean(0)
+    g, p = gt_xyz - mu_gt, pred_xyz - mu_pred
+    U, S, Vt = np.linalg.svd(g.T @ p / len(g))
+    D = np.eye(3)
+    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    R = U @ D @ Vt
+    variance = (p ** 2).sum() / len(p)
+    scale = np.trace(np.diag(S) @ D) / variance if variance > 0 else 1.0
+    return (scale * (R @ p.T)).T + mu_gt
+
+
+def aligned_trajectory(odom_T_cam: np.ndarray, pred_local: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ground-truth positions (N,3) from the first frame, predicted positions (N,3) chained from the
+    local motions (N−1,4,4) and Umeyama-aligned to them)."""
+    gt_xyz = (np.linalg.inv(odom_T_cam[0]) @ odom_T_cam)[:, :3, 3]
+    return gt_xyz, align_trajectory(gt_xyz, accumulate_local_poses(pred_local)[0])
+
+
+def evaluate_corruptions(model, bags: list, settings: EvalSettings, corruptions: list, name: str | None = None
+                         ) -> dict:
+    """{(kind, severity): Evaluation} of `model` on `bags` under each corruption of `corruption_list`."""
+    return {key: evaluate_model(model, bags, settings, name, corruption=key) for key in corruptions}
+
+
+def degradation(clean: Evaluation, corrupted: Evaluation, metric: str = "abs_rel") -> np.ndarray:
+    """Per frame, the corrupted minus the clean error (both evaluations cover the same frames)."""
+    if [(r["bag"], r["stamp_ns"]) for r in clean.rows] != [(r["bag"], r["stamp_ns"]) for r in corrupted.rows]:
+        raise ValueError("the clean and corrupted evaluations cover different frames")
+    return np.array([c[metric] - r[metric] for r, c in zip(clean.rows, corrupted.rows)])
+
+
+def degradation_test(clean_a: Evaluation, corrupted_a: Evaluation, clean_b: Evaluation, corrupted_b: Evaluation,
+                     metric: str = "abs_rel") -> dict:
+    """Whether model A degrades less than B from clean to corrupted: ratio of the mean degradations
+    (A / B) and the paired t-test over frames of their per-frame degradations."""
+    from scipy.stats import ttest_rel
+
+    a, b = degradation(clean_a, corrupted_a, metric), degradation(clean_b, corrupted_b, metric)
+    if len(a) != len(b):
+        raise ValueError("the two models were evaluated on different frames")
+    test = ttest_rel(a, b)
+    return {"degradation_a": float(a.mean()), "degradation_b": float(b.mean()),
+            "ratio": float(a.mean() / b.mean()) if b.mean() != 0 else None,
+            "p_value": float(test.pvalue) if np.isfinite(test.pvalue) else None, "n": int(len(a))}

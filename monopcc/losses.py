@@ -1,5 +1,6 @@
-"""Training losses: photometric error (paper Eq. 3), edge-aware smoothness, auto-masking and the
-perceptual loss on encoder features (Eq. 8)."""
+"""Training losses: photometric error (paper Eq. 3), edge-aware smoothness, auto-masking, the
+perceptual loss on encoder features (Eq. 8) and the affine brightness transform of the comparison
+technique ABT (Endo-SfMLearner)."""
 import torch
 import torch.nn.functional as F
 
@@ -53,15 +54,21 @@ def smoothness_loss(disp: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
     return (grad_disp_x * torch.exp(-grad_image_x)).mean() + (grad_disp_y * torch.exp(-grad_image_y)).mean()
 
 
-def min_reprojection(reprojection_errors, identity_errors=None):
+def min_reprojection(reprojection_errors, identity_errors=None, reduction: str = "min"):
     """Per-pixel minimum over sources, with auto-masking by the unwarped (identity) errors.
 
     reprojection_errors: list of (B,1,H,W), one per source; identity_errors: the same for the
-    unwarped sources, or None to disable auto-masking.
+    unwarped sources, or None to disable auto-masking. reduction "mean" averages the sources instead
+    (the released trainer's cycle term; no auto-masking then).
     Returns (per-pixel loss (B,1,H,W), automask (B,1,H,W) bool: True where a warped source wins,
     i.e. where the pixel is not static relative to the camera).
     """
     reprojection = torch.cat(reprojection_errors, dim=1)
+    if reduction == "mean":
+        if identity_errors is not None:
+            raise ValueError("auto-masking needs the per-pixel minimum over sources")
+        loss = reprojection.mean(dim=1, keepdim=True)
+        return loss, torch.ones_like(loss, dtype=torch.bool)
     if identity_errors is None:
         loss, _ = reprojection.min(dim=1, keepdim=True)
         return loss, torch.ones_like(loss, dtype=torch.bool)
@@ -70,16 +77,31 @@ def min_reprojection(reprojection_errors, identity_errors=None):
     return loss, index >= identity.shape[1]
 
 
-def perceptual_loss(features_a, features_b) -> torch.Tensor:
-    """L_pcp: cosine distance 1 − cos(f_a, f_b) between the feature vectors at each position, averaged
-    over positions and then over the levels.
+def perceptual_loss(features_a, features_b, distance: str = "cosine") -> torch.Tensor:
+    """L_pcp between two lists of feature maps (B,C_l,h_l,w_l), averaged over positions, then levels.
 
-    features_a, features_b: lists of (B,C_l,h_l,w_l) -> scalar in [0, 2]. Comparing directions rather
-    than raw activations makes the term independent of each level's activation scale (raw L1 on the
-    deepest levels outweighs L_pht several times) and of a brightness gain that scales activations.
+    "l1" is the paper's Eq. 8, the mean absolute difference |F_a − F_b|. "cosine" is 1 − cos(f_a, f_b)
+    of the feature vectors at each position, in [0, 2]: comparing directions makes the term
+    independent of each level's activation scale (raw L1 on the deepest levels outweighs L_pht
+    several times) and of a brightness gain that scales activations.
     """
     if len(features_a) != len(features_b) or not features_a:
         raise ValueError(f"perceptual_loss needs two equal, non-empty feature lists, "
                          f"got {len(features_a)} and {len(features_b)}")
-    return torch.stack([(1 - F.cosine_similarity(a, b, dim=1, eps=1e-6)).mean()
-                        for a, b in zip(features_a, features_b)]).mean()
+    if distance == "l1":
+        terms = [(a - b).abs().mean() for a, b in zip(features_a, features_b)]
+    elif distance == "cosine":
+        terms = [(1 - F.cosine_similarity(a, b, dim=1, eps=1e-6)).mean() for a, b in zip(features_a, features_b)]
+    else:
+        raise ValueError(f"perceptual distance must be 'cosine' or 'l1', got {distance!r}")
+    return torch.stack(terms).mean()
+
+
+def affine_brightness_transform(warped: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """ABT: `warped` (B,C,H,W) with each image's per-channel mean and standard deviation set to the
+    target's (statistics without gradient, so the transform corrects brightness and learns nothing)."""
+    with torch.no_grad():
+        mean_w, std_w = warped.mean(dim=(2, 3), keepdim=True), warped.std(dim=(2, 3), keepdim=True)
+        mean_t, std_t = target.mean(dim=(2, 3), keepdim=True), target.std(dim=(2, 3), keepdim=True)
+        gain = std_t / std_w.clamp_min(1e-6)
+    return (warped - mean_w) * gain + mean_t

@@ -19,6 +19,9 @@ The cycle term takes the per-pixel minimum over sources without auto-masking: th
 comparison L(I_t, I_s) that auto-masking needs is exactly the brightness-sensitive one the cycle
 avoids.
 
+With `pcp_features = "imagenet"` F are the features of a frozen ImageNet EfficientNet-Lite0 on the
+un-augmented I_t and I_s instead (the authors' later runs used a frozen pretrained network at λ ≈ 1e-3).
+
 Batches are dicts as `monopcc.data.dataset.BagTripletDataset` yields them, collated:
 `frames`, `frames_aug` (B,N,3,H,W) with index 0 the target and then the sources in
 `config.frame_offsets` order, `K`, `inv_K` (B,4,4). Networks see `frames_aug`; losses compare `frames`.
@@ -31,17 +34,30 @@ import torch.nn.functional as F
 
 from monopcc.cycle import warp_features, warp_target_to_source
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
-from monopcc.losses import min_reprojection, perceptual_loss, photometric_error, smoothness_loss
+from monopcc.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
+                            smoothness_loss)
 from monopcc.networks.pose import poses_target_to_sources
+
+
+SOURCE_REDUCTIONS = ("min", "mean")
+PCP_DISTANCES = ("cosine", "l1")
+PCP_FEATURES = ("ema", "imagenet")
 
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Loss settings and the method switches of the paper's ablation.
+    """The loss settings of both phases, the method switches of the paper's ablation and the points
+    where the authors' released trainer differs (`monopcc.recipes` names both sets).
 
     cycle: follow-up compares I_t with the cycle-warped I_t⇄s (else with the forward-warped I_s→t,
-    as in warm-up). stm: transplant the source's phase into I_t→s. ema: the first-warp nets are an
-    EMA copy, run without gradient (else they are the live nets, with gradient). pcp: add L_pcp.
+    as in warm-up). stm: transplant the source's phase into I_t→s, with `stm_amplitude_mix`,
+    `stm_all_axes` and `stm_zero_out_of_range` as `monopcc.stm.structure_transplant`. ema: the
+    first-warp nets are an EMA copy, run without gradient (else the live nets, with gradient).
+    source_reduction: the cycle term's per-pixel minimum over sources ("min") or their mean ("mean").
+    abt: forward warping matches each warped source's per-channel mean and deviation to the target's
+    (Endo-SfMLearner's affine brightness transform). pcp_weight: λ of L_pcp (0: no L_pcp), with
+    `pcp_distance` (cosine, or Eq. 8's mean absolute difference), `pcp_features` (the first-warp
+    EMA encoder, or a frozen ImageNet EfficientNet-Lite0) and `pcp_levels` (feature levels, 0 = stride 2).
     stm, ema and pcp act on the cycle only; with cycle off, follow-up is the warm-up objective.
     """
 
@@ -50,11 +66,48 @@ class LossConfig:
     max_depth: float = 100.0
     smoothness_weight: float = 1e-3
     automask: bool = True
-    pcp_weight: float = 1.0
     cycle: bool = True
     stm: bool = True
     ema: bool = True
-    pcp: bool = True
+    stm_amplitude_mix: float = 1.0
+    stm_all_axes: bool = False
+    stm_zero_out_of_range: bool = False
+    source_reduction: str = "min"
+    abt: bool = False
+    pcp_weight: float = 1.0
+    pcp_distance: str = "cosine"
+    pcp_features: str = "ema"
+    pcp_levels: tuple = (0, 1, 2, 3, 4)
+
+    def __post_init__(self):
+        checks = {
+            "frame_offsets": (bool(self.frame_offsets) and len(set(self.frame_offsets)) == len(self.frame_offsets)
+                              and all(isinstance(o, int) and not isinstance(o, bool) and o != 0
+                                      for o in self.frame_offsets), "distinct non-zero integers"),
+            "min_depth": (_number(self.min_depth) and 0 < self.min_depth < self.max_depth, "positive and below max_depth"),
+            "smoothness_weight": (_number(self.smoothness_weight) and self.smoothness_weight >= 0, "zero or more"),
+            "stm_amplitude_mix": (_number(self.stm_amplitude_mix) and 0 <= self.stm_amplitude_mix <= 1, "in [0, 1]"),
+            "source_reduction": (self.source_reduction in SOURCE_REDUCTIONS, f"one of {SOURCE_REDUCTIONS}"),
+            "pcp_weight": (_number(self.pcp_weight) and self.pcp_weight >= 0, "zero or more"),
+            "pcp_distance": (self.pcp_distance in PCP_DISTANCES, f"one of {PCP_DISTANCES}"),
+            "pcp_features": (self.pcp_features in PCP_FEATURES, f"one of {PCP_FEATURES}"),
+            "pcp_levels": (bool(self.pcp_levels) and all(isinstance(v, int) and 0 <= v <= 4 for v in self.pcp_levels)
+                           and len(set(self.pcp_levels)) == len(self.pcp_levels), "distinct levels in 0..4"),
+        }
+        for name in ("automask", "cycle", "stm", "ema", "stm_all_axes", "stm_zero_out_of_range", "abt"):
+            checks[name] = (isinstance(getattr(self, name), bool), "true or false")
+        for name, (valid, must_be) in checks.items():
+            if not valid:
+                raise ValueError(f"loss setting {name} must be {must_be}, got {getattr(self, name)!r}")
+
+    @property
+    def pcp(self) -> bool:
+        """Whether the follow-up adds L_pcp."""
+        return self.pcp_weight > 0
+
+
+def _number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 @dataclass
@@ -89,10 +142,12 @@ def multiscale_smoothness(disparities: list, target: torch.Tensor) -> torch.Tens
     return torch.stack(terms).mean()
 
 
-def warped_photometric(views: _Views, images: list, depths: list, T_target_to_sources: list, identity_errors=None):
+def warped_photometric(views: _Views, images: list, depths: list, T_target_to_sources: list, identity_errors=None,
+                       reduction: str = "min", match_brightness: bool = False):
     """Per scale: each image (in its source's view) brought into the target view with (D_t, T_t→s),
-    L_pht against I_t, per-pixel minimum over sources (auto-masked when identity errors are given);
-    then the mean over scales. All sources go through each operation as one batch.
+    L_pht against I_t, per-pixel minimum (or mean, `reduction`) over sources, auto-masked when
+    identity errors are given; then the mean over scales. All sources go through each operation as
+    one batch. `match_brightness` applies ABT to each brought image before L_pht.
 
     images: one (B,3,H,W) per source; depths: D_t (B,1,H,W) per scale. Returns (loss, fraction of
     pixels the auto-mask keeps at the finest scale, the finest scale's sampling grids per source).
@@ -104,21 +159,30 @@ def warped_photometric(views: _Views, images: list, depths: list, T_target_to_so
     losses, kept, finest = [], None, None
     for depth in depths:
         grid = project(backproject(depth, inv_K).repeat(count, 1, 1), K, T, height, width)
-        errors = photometric_error(sample(stacked, grid), targets).chunk(count)
-        loss_map, mask = min_reprojection(list(errors), identity_errors)
+        warped = sample(stacked, grid)
+        if match_brightness:
+            warped = affine_brightness_transform(warped, targets)
+        errors = photometric_error(warped, targets).chunk(count)
+        loss_map, mask = min_reprojection(list(errors), identity_errors, reduction)
         losses.append(loss_map.mean())
         if finest is None:
             kept, finest = mask.float().mean(), list(grid.chunk(count))
     return torch.stack(losses).mean(), kept, finest
 
 
-def forward_photometric(views: _Views, depths: list, T_target_to_sources: list, automask: bool):
-    """Monodepth2's term min_s L_pht(I_t, I_s→t), auto-masked. Returns (loss, auto-mask kept fraction)."""
+def forward_photometric(views: _Views, depths: list, T_target_to_sources: list, config: LossConfig):
+    """Monodepth2's term min_s L_pht(I_t, I_s→t), auto-masked (`config.automask`), with ABT when
+    `config.abt`. Returns (loss, auto-mask kept fraction)."""
     count = len(views.sources)
     identity = None
-    if automask:
-        identity = list(photometric_error(torch.cat(views.sources), views.target.repeat(count, 1, 1, 1)).chunk(count))
-    loss, kept, _ = warped_photometric(views, views.sources, depths, T_target_to_sources, identity)
+    if config.automask:
+        sources = torch.cat(views.sources)
+        targets = views.target.repeat(count, 1, 1, 1)
+        if config.abt:
+            sources = affine_brightness_transform(sources, targets)
+        identity = list(photometric_error(sources, targets).chunk(count))
+    loss, kept, _ = warped_photometric(views, views.sources, depths, T_target_to_sources, identity,
+                                       match_brightness=config.abt)
     return loss, kept
 
 
@@ -134,7 +198,7 @@ def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     disparities = depth_net(views.target_aug)
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     photometric, kept = forward_photometric(views, full_resolution_depths(disparities, height, width, config),
-                                            T_target_to_sources, config.automask)
+                                            T_target_to_sources, config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     return _step_result(photometric + smoothness, photometric=photometric, smoothness=smoothness, automask=kept)
 
@@ -166,11 +230,13 @@ def first_warp_predictions(depth_net, pose_net, views: _Views, config: LossConfi
     return _FirstWarp(list(depths), [invert_pose(T) for T in T_target_to_sources], per_source, target_features)
 
 
-def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch: dict, config: LossConfig) -> dict:
+def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch: dict, config: LossConfig,
+                    perceptual_net=None) -> dict:
     """One follow-up step's losses: {"loss": scalar tensor, plus float logs}.
 
     `first_depth_net`/`first_pose_net` drive the first warp: the EMA copy when `config.ema` (run
-    under no_grad), or the live nets themselves.
+    under no_grad), or the live nets themselves. `perceptual_net` (an encoder: images (B,3,H,W) ->
+    5 features) is the frozen network of `pcp_features = "imagenet"`.
     """
     views = _views(batch, config)
     height, width = views.target.shape[-2:]
@@ -180,22 +246,46 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     if not config.cycle:
-        photometric, _ = forward_photometric(views, depths, T_target_to_sources, config.automask)
+        photometric, _ = forward_photometric(views, depths, T_target_to_sources, config)
         return _step_result(photometric + smoothness, photometric=photometric, smoothness=smoothness)
 
+    ema_features = config.pcp and config.pcp_features == "ema"
     no_grad = torch.no_grad() if config.ema else contextlib.nullcontext()
     with no_grad:
         first = first_warp_predictions(first_depth_net, first_pose_net, views, config,
-                                       with_target_features=config.pcp and config.ema)
-        transplanted = [warp_target_to_source(views.target, source, depth, T, views.K, views.inv_K, config.stm)[1]
+                                       with_target_features=ema_features and config.ema)
+        transplanted = [warp_target_to_source(views.target, source, depth, T, views.K, views.inv_K, config.stm,
+                                              config.stm_amplitude_mix, config.stm_all_axes,
+                                              config.stm_zero_out_of_range)[1]
                         for source, depth, T in zip(views.sources, first.depth_sources, first.T_source_to_targets)]
-    photometric, _, grids = warped_photometric(views, transplanted, depths, T_target_to_sources)
+    photometric, _, grids = warped_photometric(views, transplanted, depths, T_target_to_sources,
+                                               reduction=config.source_reduction)
     loss = photometric + smoothness
     terms = {"photometric": photometric, "smoothness": smoothness}
     if config.pcp:
-        features_target = first.target_features if config.ema else [f.detach() for f in target_features]
+        features_target, features_sources = _perceptual_features(views, first, target_features, config,
+                                                                 perceptual_net)
+        levels = config.pcp_levels
         terms["pcp"] = torch.stack([
-            perceptual_loss(features_target, warp_features([f.detach() for f in features_source], grid))
-            for features_source, grid in zip(first.source_features, grids)]).mean()
+            perceptual_loss([features_target[i] for i in levels],
+                            warp_features([features_source[i] for i in levels], grid), config.pcp_distance)
+            for features_source, grid in zip(features_sources, grids)]).mean()
         loss = loss + config.pcp_weight * terms["pcp"]
     return _step_result(loss, **terms)
+
+
+def _perceptual_features(views: _Views, first: _FirstWarp, target_features: list, config: LossConfig,
+                         perceptual_net) -> tuple[list, list]:
+    """(F_t, [F_s per source]) for L_pcp, all without gradient: the first-warp encoder's (the EMA copy's,
+    computed with the first warp; the live encoder's detached without EMA), or a frozen network's."""
+    if config.pcp_features == "imagenet":
+        if perceptual_net is None:
+            raise ValueError("pcp_features 'imagenet' needs the frozen perceptual network")
+        with torch.no_grad():
+            features = perceptual_net(torch.cat([views.target] + views.sources))
+        batch = views.target.shape[0]
+        split = [feature.split(batch) for feature in features]
+        return ([chunks[0] for chunks in split],
+                [[chunks[1 + i] for chunks in split] for i in range(len(views.sources))])
+    target = first.target_features if config.ema else [f.detach() for f in target_features]
+    return target, [[f.detach() for f in source] for source in first.source_features]

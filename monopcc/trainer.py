@@ -29,28 +29,40 @@ from tqdm import tqdm
 from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
                                 load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.ema import EMA
+from monopcc.init_weights import init_efficientnet
 from monopcc.evaluation import evaluate_depth
 from monopcc.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
+from monopcc.networks.efficientnet import EfficientNetEncoder
 from monopcc.steps import LossConfig, followup_losses, warmup_losses
 
 WARMUP, FOLLOWUP = "warmup", "followup"
 
 
+EMA_REFRESHES = ("every", "validation")
+VALIDATION_IMPROVES = ("abs_rel", "sq_rel", "rmse", "rmse_log")
+
+
 @dataclass
 class TrainConfig:
-    """Every setting of a run; the defaults are the paper's (SCARED, 256×320, batch 12)."""
+    """Every setting of a run, each declared once: the network input, the losses (`loss`, a
+    `LossConfig`), the schedule and the run's bookkeeping. The defaults are the paper's (SCARED,
+    256×320, batch 12); `monopcc.recipes` names the paper's and the released trainer's settings.
+
+    ema_refresh: apply Eq. 9 every `ema_every` steps (the paper), or only after a validation (every
+    `validate_every` steps) that improves Abs Rel, Sq Rel, RMSE or RMSE log (the released trainer;
+    needs validation data with ground truth).
+    """
 
     height: int = 256
     width: int = 320
-    frame_offsets: tuple = (-1, 1)
     batch_size: int = 12
     num_workers: int = 0
     depth_net: str = "lite"
     depth_net_kwargs: dict = field(default_factory=dict)
     pose_net_kwargs: dict = field(default_factory=dict)
-    min_depth: float = 0.1
-    max_depth: float = 100.0
+    recipe: str = "paper"
+    loss: LossConfig = field(default_factory=LossConfig)
     # Schedule: epochs of `epoch_steps` steps (default: one pass over the training set per rank).
     warmup_epochs: float = 20
     followup_epochs: float = 10
@@ -63,15 +75,9 @@ class TrainConfig:
     lr_followup: float = 5e-5
     lr_decay: float = 0.9
     weight_decay: float = 1e-2
-    # Method switches (the paper's ablation) and their settings.
-    cycle: bool = True
-    stm: bool = True
-    ema: bool = True
-    pcp: bool = True
     ema_alpha: float = 0.75
     ema_every: int = 200
-    smoothness_weight: float = 1e-3
-    pcp_weight: float = 1.0
+    ema_refresh: str = "every"
     # Bookkeeping.
     seed: int = 0
     checkpoint_every: int = 500
@@ -87,6 +93,8 @@ class TrainConfig:
     progress: bool = True
 
     def __post_init__(self):
+        if isinstance(self.loss, dict):
+            self.loss = loss_config_from_json(self.loss)
         for name, (allowed, must_be) in _SETTING_LIMITS.items():
             value = getattr(self, name)
             if value is None and name in _OPTIONAL_SETTINGS:
@@ -97,37 +105,61 @@ class TrainConfig:
                 valid = False
             if not valid:
                 raise ValueError(f"training setting {name} must be {must_be}, got {value!r}")
-        if self.min_depth >= self.max_depth:
-            raise ValueError(f"training setting min_depth ({self.min_depth}) must be below max_depth ({self.max_depth})")
-        if not (self.frame_offsets and all(isinstance(o, int) and not isinstance(o, bool) and o != 0
-                                           for o in self.frame_offsets)
-                and len(set(self.frame_offsets)) == len(self.frame_offsets)):
-            raise ValueError(f"training setting frame_offsets must be distinct non-zero integers, got {self.frame_offsets!r}")
-
-    def loss_config(self) -> LossConfig:
-        return LossConfig(frame_offsets=tuple(self.frame_offsets), min_depth=self.min_depth,
-                          max_depth=self.max_depth, smoothness_weight=self.smoothness_weight,
-                          pcp_weight=self.pcp_weight, cycle=self.cycle, stm=self.stm, ema=self.ema,
-                          pcp=self.pcp)
+        if self.ema_refresh not in EMA_REFRESHES:
+            raise ValueError(f"training setting ema_refresh must be one of {EMA_REFRESHES}, got {self.ema_refresh!r}")
+        if self.ema_refresh == "validation" and not self.validate_every:
+            raise ValueError("ema_refresh 'validation' refreshes the EMA copy after validations: "
+                             "validate_every must be positive")
 
     def to_json(self) -> dict:
         out = dataclasses.asdict(self)
-        out["frame_offsets"] = list(self.frame_offsets)
+        out["loss"] = {k: list(v) if isinstance(v, tuple) else v for k, v in out["loss"].items()}
         out["gt_max_depth"] = None if math.isinf(self.gt_max_depth) else self.gt_max_depth
         return out
 
     @classmethod
     def from_json(cls, data: dict) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - known)
+        """The inverse of `to_json`; also reads the flat layout of earlier runs (loss settings at the top,
+        `pcp: false` for a zero weight)."""
+        data = dict(data)
+        loss_names = {f.name for f in dataclasses.fields(LossConfig)}
+        loss = dict(data.pop("loss", {}))
+        for name in sorted(loss_names & set(data)):
+            loss[name] = data.pop(name)
+        if "pcp" in data:
+            if not data.pop("pcp"):
+                loss["pcp_weight"] = 0.0
+        unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
         if unknown:
             raise ValueError(f"unknown training settings: {', '.join(unknown)}")
-        data = dict(data)
-        if "frame_offsets" in data:
-            data["frame_offsets"] = tuple(data["frame_offsets"])
         if data.get("gt_max_depth", 0) is None:
             data["gt_max_depth"] = math.inf
-        return cls(**data)
+        return cls(**data, loss=loss_config_from_json(loss))
+
+
+def loss_config_from_json(data: dict) -> LossConfig:
+    """A LossConfig from its JSON form (lists for tuples); unknown names are refused."""
+    known = {f.name: f for f in dataclasses.fields(LossConfig)}
+    unknown = sorted(set(data) - set(known))
+    if unknown:
+        raise ValueError(f"unknown loss settings: {', '.join(unknown)}")
+    return LossConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+def config_differences(a: TrainConfig, b: TrainConfig) -> dict:
+    """{setting: (value in a, value in b)} for every setting, nested ones as `loss.name`, that differs."""
+    flat_a, flat_b = _flatten(a.to_json()), _flatten(b.to_json())
+    return {k: (flat_a.get(k), flat_b.get(k)) for k in sorted(set(flat_a) | set(flat_b)) if flat_a.get(k) != flat_b.get(k)}
+
+
+def _flatten(document: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in document.items():
+        if isinstance(value, dict) and key == "loss":
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[prefix + key] = value
+    return out
 
 
 def _positive(value) -> bool:
@@ -147,10 +179,9 @@ _SETTING_LIMITS = {
                     "log_every", "epoch_steps", "max_steps")},
     **{name: (lambda v: isinstance(v, int) and v >= 0, "a non-negative integer")
        for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints")},
-    **{name: (_positive, "positive") for name in ("min_depth", "max_depth", "lr_depth_encoder", "lr_rest",
-                                                   "lr_followup", "gt_max_depth")},
+    **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_followup", "gt_max_depth")},
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",
-                                                          "smoothness_weight", "pcp_weight", "gt_min_depth")},
+                                                          "gt_min_depth")},
     "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "ema_alpha": (lambda v: 0 <= v <= 1, "in [0, 1]"),
 }
@@ -204,12 +235,29 @@ class TrainNets(nn.Module):
         self.depth = depth
         self.pose = pose
         self.loss_config = loss_config
+        # the frozen ImageNet encoder of pcp_features "imagenet": rebuilt from the package, so kept out of
+        # the state dict (checkpoints, DDP) by not registering it as a submodule
+        self.__dict__["perceptual_net"] = (frozen_imagenet_encoder() if loss_config.pcp
+                                           and loss_config.pcp_features == "imagenet" else None)
+
+    def _apply(self, fn, *args, **kwargs):
+        if self.perceptual_net is not None:
+            self.perceptual_net._apply(fn, *args, **kwargs)
+        return super()._apply(fn, *args, **kwargs)
 
     def forward(self, batch: dict, phase: str, ema: "TrainNets | None" = None) -> dict:
         if phase == WARMUP:
             return warmup_losses(self.depth, self.pose, batch, self.loss_config)
         first_warp = ema if ema is not None else self
-        return followup_losses(self.depth, self.pose, first_warp.depth, first_warp.pose, batch, self.loss_config)
+        return followup_losses(self.depth, self.pose, first_warp.depth, first_warp.pose, batch, self.loss_config,
+                               self.perceptual_net)
+
+
+def frozen_imagenet_encoder() -> nn.Module:
+    """EfficientNet-Lite0 with the installed package's ImageNet weights, in eval mode, without gradients."""
+    encoder = EfficientNetEncoder()
+    init_efficientnet(encoder.net)
+    return encoder.eval().requires_grad_(False)
 
 
 def _to_float32(value):
@@ -242,7 +290,7 @@ def autocast_networks(modules: list, device_type: str, dtype=torch.bfloat16) -> 
 
 def build_nets(config: TrainConfig) -> TrainNets:
     return TrainNets(build_depth_net(config.depth_net, **config.depth_net_kwargs), PoseNet(**config.pose_net_kwargs),
-                     config.loss_config())
+                     config.loss)
 
 
 def build_optimizer(nets: TrainNets, config: TrainConfig) -> torch.optim.AdamW:
@@ -366,25 +414,50 @@ class _Log:
             self.file.close()
 
 
-def _training_state(nets: TrainNets, ema: EMA | None, optimizer, step: int, config: TrainConfig) -> dict:
+def new_ema(nets: TrainNets, config: TrainConfig) -> EMA:
+    """The EMA copy of the live networks with the run's α and period."""
+    return EMA(nets, alpha=config.ema_alpha, every=config.ema_every)
+
+
+def _training_state(nets: TrainNets, ema: EMA | None, optimizer, step: int, config: TrainConfig,
+                    best_validation: dict | None) -> dict:
     return {"step": step, "config": config.to_json(), "nets": nets.state_dict(),
             "ema": ema.state_dict() if ema is not None else None, "optimizer": optimizer.state_dict(),
-            "rng": capture_rng_state()}
+            "rng": capture_rng_state(), "best_validation": best_validation}
 
 
-def _resume(path: Path, nets: TrainNets, optimizer, config: TrainConfig) -> tuple[EMA | None, int]:
-    """Load the training state of checkpoint `path` into `nets` and `optimizer`; (EMA or None, step).
-    A checkpoint of another run (keys, shapes) is a CheckpointError naming the file, not a stack trace."""
+def checkpoint_config(path: Path) -> TrainConfig:
+    """The settings a checkpoint was written with (CheckpointError naming the file if unreadable)."""
     checkpoint = load_checkpoint(path)
+    try:
+        return TrainConfig.from_json(checkpoint["config"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: its training settings cannot be read: {e}") from e
+
+
+def _resume(path: Path, nets: TrainNets, optimizer, config: TrainConfig, override: bool):
+    """Load the training state of checkpoint `path` into `nets` and `optimizer`; (EMA or None, step,
+    best validation). Settings that differ from the checkpoint's are refused, naming them, unless
+    `override`. A checkpoint of another run (keys, shapes) is a CheckpointError naming the file."""
+    checkpoint = load_checkpoint(path)
+    try:
+        differences = config_differences(TrainConfig.from_json(checkpoint["config"]), config)
+    except (KeyError, TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: its training settings cannot be read: {e}") from e
+    if differences and not override:
+        listed = ", ".join(f"{k} (checkpoint {a!r}, given {b!r})" for k, (a, b) in differences.items())
+        raise CheckpointError(f"{path}: settings differ from the checkpoint's: {listed}; resume with the "
+                              f"checkpoint's settings, or override them explicitly")
     try:
         nets.load_state_dict(checkpoint["nets"])
         optimizer.load_state_dict(checkpoint["optimizer"])
         ema = None
         if checkpoint["ema"] is not None:
-            ema = EMA(nets, alpha=config.ema_alpha, every=config.ema_every)
-            ema.load_state_dict(checkpoint["ema"])
+            ema = new_ema(nets, config)
+            state = checkpoint["ema"] if not override else {**checkpoint["ema"], "alpha": ema.alpha, "every": ema.every}
+            ema.load_state_dict(state)
         restore_rng_state(checkpoint["rng"])
-        return ema, int(checkpoint["step"])
+        return ema, int(checkpoint["step"]), checkpoint.get("best_validation")
     except KeyError as e:
         raise CheckpointError(f"{path}: not a training checkpoint (missing {e})") from e
     except (RuntimeError, ValueError, TypeError) as e:
@@ -407,23 +480,45 @@ def _calibrate_and_export(run_dir: Path, nets: TrainNets, config: TrainConfig, K
     summary = None
     metric_scale = 1.0
     if val_set is not None:
-        summary = evaluate_depth(nets.depth, val_set, config.min_depth, config.max_depth, config.gt_min_depth,
+        summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth, config.gt_min_depth,
                                  config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
         if summary is not None:
             metric_scale = summary["median_ratio"]
     path = export_model(run_dir / "model.pt", nets.depth, nets.pose, depth_net_name=config.depth_net,
                         depth_net_kwargs=config.depth_net_kwargs, pose_net_kwargs=config.pose_net_kwargs,
                         input_height=config.height,
-                        input_width=config.width, K_normalised=K_normalised, min_depth=config.min_depth,
-                        max_depth=config.max_depth, depth_unit="m", metric_scale=metric_scale,
+                        input_width=config.width, K_normalised=K_normalised, min_depth=config.loss.min_depth,
+                        max_depth=config.loss.max_depth, depth_unit="m", metric_scale=metric_scale,
                         provenance=provenance)
     return path, summary
 
 
+def train_step(model: nn.Module, nets: TrainNets, optimizer, batch: dict, phase: str, ema: EMA | None,
+               learning_rates: tuple) -> dict:
+    """One optimisation step of `phase`: set the groups' rates, the phase's losses on `batch` (already on
+    the device), backward, AdamW step. `model` is `nets` or its DistributedDataParallel wrapper. Returns
+    the losses (the "loss" tensor and float logs)."""
+    for group, lr in zip(optimizer.param_groups, learning_rates):
+        group["lr"] = lr
+    nets.train()
+    losses = model(batch, phase, ema.module if ema is not None else None)
+    optimizer.zero_grad(set_to_none=True)
+    losses["loss"].backward()
+    optimizer.step()
+    return losses
+
+
+def improves(summary: dict, best: dict | None) -> bool:
+    """Whether a validation improves any of Abs Rel, Sq Rel, RMSE or RMSE log on the best so far (the
+    released trainer's condition for refreshing the EMA copy)."""
+    return best is None or any(summary[k] < best[k] for k in VALIDATION_IMPROVES)
+
+
 def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_normalised, val_set=None,
-          resume: bool = False, nets: TrainNets | None = None, provenance: dict | None = None,
-          run_info: dict | None = None) -> TrainResult:
+          resume: bool = False, override: bool = False, nets: TrainNets | None = None,
+          provenance: dict | None = None, run_info: dict | None = None) -> TrainResult:
     """Train (or continue training) in `run_dir`. `nets` carries initial weights; ignored on resume.
+    On resume, settings that differ from the checkpoint's are refused unless `override`.
     `run_info` (plain types, e.g. the data description) is stored beside the settings in config.json.
 
     Returns after the last step (exporting `model.pt`) or after SIGINT/SIGTERM (checkpoint written,
@@ -438,10 +533,11 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
     if config.sync_batchnorm and info.world_size > 1:
         nets = nn.SyncBatchNorm.convert_sync_batchnorm(nets)
     optimizer = build_optimizer(nets, config)
-    ema = None
-    step = 0
+    ema, step, best_validation = None, 0, None
     if resume:
-        ema, step = _resume(latest_checkpoint(run_dir), nets, optimizer, config)
+        ema, step, best_validation = _resume(latest_checkpoint(run_dir), nets, optimizer, config, override)
+    if config.ema_refresh == "validation" and config.loss.ema and val_set is None:
+        raise ValueError("ema_refresh 'validation' needs validation data with ground-truth depth")
     model = DistributedDataParallel(nets) if info.world_size > 1 else nets
 
     items = SeededItems(train_set, config.seed)
@@ -462,8 +558,8 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
     bar = tqdm(total=schedule.total_steps, initial=step, disable=not (config.progress and info.is_main),
                dynamic_ncols=True, unit="step")
     interrupted = None
-    if config.autocast_bf16:
-        autocast_networks([nets.depth.encoder, nets.depth.decoder, nets.pose], device.type)
+    hooks = autocast_networks([nets.depth.encoder, nets.depth.decoder, nets.pose], device.type) \
+        if config.autocast_bf16 else []
     try:
         with _StopSignal() as stop:
             while step < schedule.total_steps and interrupted is None:
@@ -476,17 +572,11 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
                 tick = time.perf_counter()
                 for batch in loader:
                     phase = schedule.phase(step)
-                    if phase == FOLLOWUP and config.ema and ema is None:
-                        ema = EMA(nets, alpha=config.ema_alpha, every=config.ema_every)
+                    if phase == FOLLOWUP and config.loss.ema and ema is None:
+                        ema = new_ema(nets, config)
                     lrs = learning_rates(config, schedule, step)
-                    for group, lr in zip(optimizer.param_groups, lrs):
-                        group["lr"] = lr
-                    nets.train()
-                    losses = model(_to_device(batch, device), phase, ema.module if ema is not None else None)
-                    optimizer.zero_grad(set_to_none=True)
-                    losses["loss"].backward()
-                    optimizer.step()
-                    if ema is not None:
+                    losses = train_step(model, nets, optimizer, _to_device(batch, device), phase, ema, lrs)
+                    if ema is not None and config.ema_refresh == "every":
                         ema.update(nets, step - schedule.warmup_steps + 1)
                     step += 1
                     now = time.perf_counter()
@@ -500,16 +590,25 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
                     bar.update(1)
                     bar.set_postfix(phase=phase, loss=f"{float(losses['loss'].detach()):.4f}", fps=f"{frames_per_s:.1f}")
                     if val_set is not None and config.validate_every and step % config.validate_every == 0:
-                        _validate(nets, val_set, config, step, log, bar, info)
+                        summary = _validate(nets, val_set, config, step, log, bar, info)
+                        if summary is not None and phase == FOLLOWUP and improves(summary, best_validation):
+                            if ema is not None and config.ema_refresh == "validation":
+                                ema.apply(nets)
+                                log.write(step=step, phase="ema_refresh")
+                            best_validation = {k: min(summary[k], (best_validation or summary)[k])
+                                               for k in VALIDATION_IMPROVES}
                     interrupted = _agreed_stop(stop.received, info, device)
                     if info.is_main and (step % config.checkpoint_every == 0 or interrupted
                                          or step == schedule.total_steps):
-                        save_checkpoint(run_dir, step, _training_state(nets, ema, optimizer, step, config),
+                        save_checkpoint(run_dir, step, _training_state(nets, ema, optimizer, step, config,
+                                                                       best_validation),
                                         keep=config.keep_checkpoints)
                     if interrupted or step >= schedule.total_steps:
                         break
     finally:
         bar.close()
+        for hook in hooks:
+            hook.remove()
     model_path = None
     if interrupted is None and info.is_main:
         model_path, summary = _calibrate_and_export(run_dir, nets, config, K_normalised, val_set,
@@ -540,11 +639,15 @@ def _agreed_stop(received: str | None, info: DistInfo, device: torch.device) -> 
     return (received or "signal on another rank") if flag.item() > 0 else None
 
 
-def _validate(nets: TrainNets, val_set, config: TrainConfig, step: int, log: _Log, bar, info: DistInfo) -> None:
+def _validate(nets: TrainNets, val_set, config: TrainConfig, step: int, log: _Log, bar, info: DistInfo) -> dict | None:
+    """Validation errors of the live DepthNet (on rank 0; None elsewhere or without ground truth)."""
     if not info.is_main:
-        return
-    summary = evaluate_depth(nets.depth, val_set, config.min_depth, config.max_depth, config.gt_min_depth,
+        return None
+    summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth, config.gt_min_depth,
                              config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
     if summary is not None:
         log.write(step=step, phase="validation", **{f"val_{k}": v for k, v in summary.items()})
-        bar.write(f"step {step}: validation Abs Rel {summary['abs_rel']:.4f} on {summary['frames']} frames")
+        bar.write(f"step {step}: validation Abs Rel {summary['abs_rel']:.4f} (constant depth "
+                  f"{summary['floor_abs_rel']:.4f}, correlation {summary['correlation']:.3f}) on "
+                  f"{summary['frames']} frames")
+    return summary

@@ -67,9 +67,11 @@ def test_state_dict_round_trip_with_weights_only():
     buffer = io.BytesIO()
     torch.save(ema.state_dict(), buffer)
     buffer.seek(0)
-    restored = EMA(_model(2), alpha=0.75, every=200)
-    restored.load_state_dict(torch.load(buffer, weights_only=True))
-    assert (restored.alpha, restored.every) == (0.6, 10)
+    state = torch.load(buffer, weights_only=True)
+    with pytest.raises(ValueError, match="alpha 0.6 and every 10"):
+        EMA(_model(2), alpha=0.75, every=200).load_state_dict(state)
+    restored = EMA(_model(2), alpha=0.6, every=10)
+    restored.load_state_dict(state)
     for name, value in ema.module.state_dict().items():
         assert torch.equal(restored.module.state_dict()[name], value)
 

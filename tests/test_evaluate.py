@@ -12,8 +12,10 @@ from monopcc.data.synthetic import SCARED_K_NORMALISED, SyntheticConfig, write_s
 from monopcc.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.metrics import DEPTH_ERROR_NAMES
-from training.evaluate import (EvalSettings, Evaluation, align_trajectory, evaluate_model, main, paired_test,
-                               resolve_model)
+from monopcc.evaluation import (CORRUPTION_LEVELS, EvalSettings, Evaluation, align_trajectory, corrupt,
+                                corruption_list, degradation_test, evaluate_model, paired_test)
+from monopcc.model_file import resolve_model
+from training.evaluate import main
 
 FRAMES = 6
 
@@ -100,3 +102,46 @@ def test_trajectory_alignment_recovers_a_similarity_transform():
     R = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
     pred = (0.37 * (R @ gt.T)).T + np.array([1.0, -2.0, 0.5])
     np.testing.assert_allclose(align_trajectory(gt, pred), gt, atol=1e-9)
+
+
+def test_corruptions_follow_their_definitions():
+    rng = np.random.default_rng(0)
+    image = rng.integers(30, 200, size=(16, 20, 3), dtype=np.uint8)
+    value = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)[..., 2].astype(float)
+    for severity, shift in enumerate(CORRUPTION_LEVELS["brightness"], 1):
+        brighter = cv2.cvtColor(corrupt(image, "brightness", severity, rng), cv2.COLOR_RGB2HSV)[..., 2]
+        assert np.abs(brighter - np.minimum(value + 255 * shift, 255)).max() <= 2
+    low = corrupt(image, "contrast", 5, rng).astype(float)
+    assert low.std() == pytest.approx(0.05 * image.astype(float).std(), rel=0.2)
+    assert low.mean() == pytest.approx(image.mean(), abs=1)
+    dark = cv2.cvtColor(corrupt(image, "darkening", 5, rng), cv2.COLOR_RGB2HSV)[..., 2]
+    assert np.abs(dark - 0.2 * value).max() <= 2
+    assert not np.array_equal(corrupt(image, "global+local", 1, rng), image)
+    assert len(corruption_list(["all"])) == 17
+    with pytest.raises(ValueError, match="severities 1..5"):
+        corrupt(image, "contrast", 6, rng)
+    with pytest.raises(ValueError, match="unknown corruption"):
+        corruption_list(["fog"])
+
+
+def test_corruption_report_and_degradation_test(bag, tmp_path):
+    a, b = tmp_path / "a.pt", tmp_path / "b.pt"
+    _export(a, 0)
+    _export(b, 1)
+    report = tmp_path / "robust"
+    assert main([str(bag), "--compare", str(a), str(b), "--report", str(report), "--pictures", "0",
+                 "--corruption", "brightness", "global"]) == 0
+    document = json.loads((report / "corruption.json").read_text())
+    assert [(r["corruption"], r["severity"]) for r in document["corrupted"]] == \
+        [("brightness", s) for s in range(1, 6)] + [("global", 1)]
+    assert cv2.imread(str(report / "corruption.png")) is not None
+    settings = EvalSettings(pictures=0)
+    models = [resolve_model(p) for p in (a, b)]
+    clean = [evaluate_model(m, [bag], settings) for m in models]
+    worst = [evaluate_model(m, [bag], settings, corruption=("brightness", 5)) for m in models]
+    test = degradation_test(clean[0], worst[0], clean[1], worst[1])
+    row = document["corrupted"][4]
+    assert row["a_vs_b"]["ratio"] == pytest.approx(test["ratio"], rel=1e-6)
+    for index in range(2):
+        expected = worst[index].summary()["abs_rel"] / clean[index].summary()["abs_rel"] - 1
+        assert row["models"][index]["relative_degradation"] == pytest.approx(expected, rel=1e-6)

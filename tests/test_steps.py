@@ -98,8 +98,8 @@ def test_followup_full_method_logs_every_term(followup):
     assert out["pcp"] > 0
 
 
-def test_pcp_switch_and_weight(followup):
-    with_pcp, without, doubled = followup(), followup(pcp=False), followup(pcp_weight=2.0)
+def test_pcp_weight_is_the_one_switch(followup):
+    with_pcp, without, doubled = followup(), followup(pcp_weight=0.0), followup(pcp_weight=2.0)
     assert "pcp" not in without
     assert without["photometric"] == pytest.approx(with_pcp["photometric"], rel=1e-6)
     assert doubled["loss"].item() - without["loss"].item() == pytest.approx(2 * with_pcp["pcp"], rel=1e-4)
@@ -127,3 +127,50 @@ def test_bad_batch_is_a_clear_error(nets, batch):
     with pytest.raises(ValueError, match="frame offsets"):
         warmup_losses(nets["depth"], nets["pose"], batch, dataclasses.replace(CONFIG, frame_offsets=(-2, -1, 1)))
     assert batch["frames"].shape[:2] == (BATCH, 3)
+
+
+def test_release_settings_change_the_cycle_term_and_only_it(followup):
+    paper = followup(pcp_weight=0.0)
+    for change in ({"stm_amplitude_mix": 0.5}, {"stm_all_axes": True}, {"stm_zero_out_of_range": True},
+                   {"source_reduction": "mean"}):
+        out = followup(pcp_weight=0.0, **change)
+        assert out["photometric"] != pytest.approx(paper["photometric"], rel=1e-4), change
+        assert out["smoothness"] == pytest.approx(paper["smoothness"], rel=1e-6), change
+    # the mean over sources is never below their per-pixel minimum
+    assert followup(pcp_weight=0.0, source_reduction="mean")["photometric"] >= paper["photometric"]
+
+
+def test_pcp_variants_l1_and_frozen_imagenet_features(nets, batch):
+    from monopcc.trainer import frozen_imagenet_encoder
+    net = frozen_imagenet_encoder()
+    outs = {}
+    for distance in ("cosine", "l1"):
+        for features in ("ema", "imagenet"):
+            config = dataclasses.replace(CONFIG, pcp_distance=distance, pcp_features=features, pcp_levels=(1, 2))
+            outs[distance, features] = followup_losses(nets["depth"], nets["pose"], nets["depth"], nets["pose"],
+                                                       batch, config, net)["pcp"]
+    assert len({round(v, 6) for v in outs.values()}) == 4 and all(v > 0 for v in outs.values())
+    with pytest.raises(ValueError, match="frozen perceptual network"):
+        followup_losses(nets["depth"], nets["pose"], nets["depth"], nets["pose"], batch,
+                        dataclasses.replace(CONFIG, pcp_features="imagenet"))
+
+
+def test_abt_makes_forward_warping_blind_to_a_source_gain(nets, batch):
+    from monopcc.losses import affine_brightness_transform
+    image, target = torch.rand(2, 3, 8, 8), torch.rand(2, 3, 8, 8)
+    torch.testing.assert_close(affine_brightness_transform(0.6 * image + 0.1, target),
+                               affine_brightness_transform(image, target), atol=1e-5, rtol=0)
+    darker = dict(batch, frames=torch.cat([batch["frames"][:, :1], 0.5 * batch["frames"][:, 1:]], 1))
+    plain_config = dataclasses.replace(CONFIG, automask=False)
+    abt_config = dataclasses.replace(plain_config, abt=True)
+    plain = [warmup_losses(nets["depth"], nets["pose"], b, plain_config)["photometric"] for b in (batch, darker)]
+    matched = [warmup_losses(nets["depth"], nets["pose"], b, abt_config)["photometric"] for b in (batch, darker)]
+    assert abs(matched[1] - matched[0]) < abs(plain[1] - plain[0]) / 5
+
+
+@pytest.mark.parametrize("setting, value", [("source_reduction", "max"), ("stm_amplitude_mix", 1.5),
+                                            ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
+                                            ("pcp_weight", -1.0), ("abt", 1)])
+def test_invalid_loss_settings_are_refused_by_name(setting, value):
+    with pytest.raises(ValueError, match=setting):
+        LossConfig(**{setting: value})

@@ -1,4 +1,5 @@
 """STM keeps the warped image's amplitude spectrum and takes the source's phase (paper Eq. 6–7)."""
+import numpy as np
 import pytest
 import torch
 
@@ -54,3 +55,22 @@ def test_differentiable():
 def test_shape_mismatch_is_an_error():
     with pytest.raises(ValueError, match="must match"):
         structure_transplant(torch.rand(1, 3, 4, 4), torch.rand(1, 3, 4, 5))
+
+
+def test_release_variant_matches_the_released_stm_with_its_batch_coupling(reference_dir):
+    ref = {k: torch.from_numpy(v) for k, v in np.load(reference_dir / "ref_stm_release.npz").items()}
+    mix = float(ref["amplitude_mix"])
+    out = structure_transplant(ref["warped"], ref["source"], mix, all_axes=True, zero_out_of_range=True)
+    torch.testing.assert_close(out, ref["output"], atol=1e-5, rtol=0)
+    alone = structure_transplant(ref["warped"][:1], ref["source"][:1], mix, all_axes=True, zero_out_of_range=True)
+    torch.testing.assert_close(alone, ref["output_first_image_alone"], atol=1e-5, rtol=0)
+    assert (alone - out[:1]).abs().max() > 0.1  # the all-axes FFT couples the images of a batch
+    per_image = structure_transplant(ref["warped"], ref["source"], mix, zero_out_of_range=True)
+    torch.testing.assert_close(per_image[:1], structure_transplant(ref["warped"][:1], ref["source"][:1], mix,
+                                                                   zero_out_of_range=True), atol=1e-6, rtol=0)
+
+
+def test_amplitude_mix_of_zero_returns_the_source():
+    source = torch.rand(2, 3, 16, 20)
+    torch.testing.assert_close(structure_transplant(torch.rand(2, 3, 16, 20), source, 0.0), source,
+                               atol=1e-5, rtol=0)

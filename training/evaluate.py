@@ -12,213 +12,41 @@ models on the same frames and runs a paired t-test (scipy.stats.ttest_rel) per m
 
 The report folder holds summary.json / summary.md, per_frame.json, error_maps/ (per-pixel Abs Rel, jet),
 previews/ (input | prediction | ground truth) and trajectory.png (ground truth vs aligned prediction).
+Each frame's constant-depth floor and depth correlation are reported beside the errors.
+
+`--corruption KIND [KIND ...]` (brightness, contrast, darkening, global, global+local, or all) also
+evaluates every model on the test images under each corruption and severity (`monopcc.evaluation.corrupt`)
+and adds corruption.md / corruption.json (Abs Rel and RMSE per severity, the relative degradation against
+the clean score, and with two models the paired t-test of their per-frame degradations) and
+corruption.png (Abs Rel against severity for every model).
+
+    monopcc-evaluate BAG --compare MODEL_A MODEL_B --corruption all --report out/robustness
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
-import torch
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
-                              IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg,
-                              header_stamp_ns, image_from_msg, pose_from_odometry)
-from monopcc.evaluation import DIAGNOSTIC_NAMES, predict_disparity, predict_local_poses
-from monopcc.metrics import DEPTH_ERROR_NAMES, collapse_diagnostics, evaluate_depth_image, evaluate_pose_snippets
-from monopcc.model_file import LoadedModel, resolve_model
+from monopcc.evaluation import (CORRUPTION_LEVELS, DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory,
+                                corruption_list, degradation_test, evaluate_corruptions, evaluate_model, paired_test)
+from monopcc.metrics import DEPTH_ERROR_NAMES
+from monopcc.model_file import resolve_model
 from monopcc.visualize import colorize_depth, colorize_error
 
 # Ground-truth caps (metres) of the public datasets; bags hold metres.
 DATASET_CAPS = {"scared": 0.150, "simcol3d": 0.200, "servct": 0.180, "hamlyn": 0.300}
-POSE_METRICS = ("ate", "re")
-
-
-@dataclass
-class EvalSettings:
-    median_scaling: bool = True
-    gt_min_depth: float = 1e-3
-    gt_max_depth: float = float("inf")
-    frame_step: int = 1
-    max_frames: int | None = None
-    batch_size: int = 8
-    pictures: int = 6
-    image_topic: str | None = None
-    depth_topic: str | None = None
-    pose_topic: str | None = None
-    device: str = "cpu"
-
-
-@dataclass
-class Evaluation:
-    """Per-frame depth rows, per-snippet pose errors and what the pictures need."""
-
-    model: str
-    rows: list = field(default_factory=list)             # one dict per frame: bag, stamp_ns, errors, ratio
-    snippets: dict = field(default_factory=lambda: {"ate": [], "re": []})
-    trajectories: list = field(default_factory=list)     # per bag: (gt odom_T_cam (N,4,4), pred local (N−1,4,4))
-    pictures: list = field(default_factory=list)         # (name, image, pred depth m, gt depth m)
-
-    def summary(self) -> dict:
-        out = {"model": self.model, "frames": len(self.rows)}
-        for name in DEPTH_ERROR_NAMES + DIAGNOSTIC_NAMES:
-            out[name] = float(np.mean([r[name] for r in self.rows])) if self.rows else None
-        if self.rows:
-            out["median_ratio"] = float(np.median([r["ratio"] for r in self.rows]))
-        for name in POSE_METRICS:
-            values = self.snippets[name]
-            out[f"{name}_mean"] = float(np.mean(values)) if values else None
-            out[f"{name}_std"] = float(np.std(values)) if values else None
-        out["snippets"] = len(self.snippets["ate"])
-        return out
-
-
-def metres_per_model_unit(model: LoadedModel) -> float:
-    return model.metric_scale * (1e-3 if model.depth_unit == "mm" else 1.0)
-
-
-def _pick_topic(reader: BagReader, given: str | None, candidates: tuple, required: bool) -> str | None:
-    if given is not None:
-        reader.require(given)
-        return given
-    for topic in candidates:
-        if topic in reader.topics:
-            return topic
-    if required:
-        reader.require(candidates[0])  # raises, listing the bag's topics
-    return None
-
-
-@dataclass
-class SequenceFrame:
-    stamp_ns: int
-    image: np.ndarray                # (H,W,3) uint8 RGB
-    depth: np.ndarray | None         # (H,W) metres, NaN invalid
-    odom_T_cam: np.ndarray | None    # (4,4)
-
-
-def read_sequence(bag: str | Path, settings: EvalSettings) -> list[SequenceFrame]:
-    """Every `frame_step`-th image of a bag (up to `max_frames`) with the ground truth of the same stamp."""
-    with BagReader(bag) as reader:
-        image_topic = _pick_topic(reader, settings.image_topic, (IMAGE_TOPIC, COMPRESSED_IMAGE_TOPIC), True)
-        depth_topic = _pick_topic(reader, settings.depth_topic, (DEPTH_GT_TOPIC, COMPRESSED_DEPTH_GT_TOPIC), False)
-        pose_topic = _pick_topic(reader, settings.pose_topic, (ODOM_GT_TOPIC,), False)
-        images, depths, poses = [], {}, {}
-        for topic, _, raw in reader.raw_messages([t for t in (image_topic, depth_topic, pose_topic) if t]):
-            stamp = header_stamp_ns(raw)
-            if topic == image_topic:
-                images.append((stamp, raw))
-            elif topic == depth_topic:
-                depths[stamp] = raw
-            else:
-                poses[stamp] = pose_from_odometry(deserialize(raw, reader.topics[topic]))
-        images = sorted(images, key=lambda item: item[0])[::settings.frame_step][:settings.max_frames]
-        return [SequenceFrame(stamp, image_from_msg(deserialize(raw, reader.topics[image_topic])),
-                              depth_from_msg(deserialize(depths[stamp], reader.topics[depth_topic]))
-                              if stamp in depths else None, poses.get(stamp))
-                for stamp, raw in images]
-
-
-def _network_input(frames: list[SequenceFrame], model: LoadedModel, device) -> torch.Tensor:
-    size = (model.input_width, model.input_height)
-    batch = np.stack([cv2.resize(f.image, size, interpolation=cv2.INTER_AREA) for f in frames])
-    return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div(255.0).to(device)
-
-
-def evaluate_model(model: LoadedModel, bags: list, settings: EvalSettings, name: str | None = None) -> Evaluation:
-    """Depth errors per frame and pose errors per snippet over all bags."""
-    result = Evaluation(name or str(model.path))
-    to_metres = metres_per_model_unit(model)
-    for bag in bags:
-        frames = read_sequence(bag, settings)
-        picture_at = set(np.linspace(0, len(frames) - 1, settings.pictures).round().astype(int).tolist()) \
-            if settings.pictures and frames else set()
-        inputs = []
-        for start in range(0, len(frames), settings.batch_size):
-            chunk = frames[start:start + settings.batch_size]
-            images = _network_input(chunk, model, settings.device)
-            inputs.append(images.cpu())
-            disparities = predict_disparity(model.depth_net, images, model.min_depth, model.max_depth)
-            for offset, (frame, disp) in enumerate(zip(chunk, disparities)):
-                if frame.depth is None:
-                    continue
-                errors, ratio = evaluate_depth_image(frame.depth, disp, settings.gt_min_depth, settings.gt_max_depth,
-                                                     settings.median_scaling,
-                                                     1.0 if settings.median_scaling else to_metres)
-                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio,
-                                    **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
-                                                           settings.gt_max_depth)})
-                if start + offset in picture_at:
-                    pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
-                    pred = pred * (ratio if settings.median_scaling else to_metres)
-                    result.pictures.append((f"{Path(bag).name}_{start + offset:05d}", frame.image, pred, frame.depth))
-        posed = [f.odom_T_cam is not None for f in frames]
-        if len(frames) >= 2 and all(posed):
-            images = torch.cat(inputs)
-            pred_local = np.concatenate([predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1]
-                                                             .to(settings.device))
-                                         for i in range(0, len(images) - 1, settings.batch_size)])
-            gt = np.stack([f.odom_T_cam for f in frames])
-            gt_local = np.linalg.inv(gt[:-1]) @ gt[1:]
-            ates, res = evaluate_pose_snippets(gt_local, pred_local)
-            result.snippets["ate"] += ates.tolist()
-            result.snippets["re"] += res.tolist()
-            result.trajectories.append((str(bag), gt, pred_local))
-    if not result.rows and not result.snippets["ate"]:
-        raise ValueError(f"no ground truth (depth or pose) in {', '.join(map(str, bags))}")
-    return result
-
-
-def paired_test(a: Evaluation, b: Evaluation) -> dict:
-    """Per metric: means of both and the paired t-test p-value over the same frames (or snippets)."""
-    from scipy.stats import ttest_rel
-
-    keys_a = [(r["bag"], r["stamp_ns"]) for r in a.rows]
-    if keys_a != [(r["bag"], r["stamp_ns"]) for r in b.rows]:
-        raise ValueError("the two evaluations cover different frames")
-    out = {}
-    pairs = [(name, [r[name] for r in a.rows], [r[name] for r in b.rows])
-             for name in DEPTH_ERROR_NAMES + ("correlation",)]
-    pairs += [(name, a.snippets[name], b.snippets[name]) for name in POSE_METRICS if a.snippets[name]]
-    for name, values_a, values_b in pairs:
-        if not values_a:
-            continue
-        test = ttest_rel(values_a, values_b)
-        out[name] = {"a": float(np.mean(values_a)), "b": float(np.mean(values_b)),
-                     "p_value": float(test.pvalue) if np.isfinite(test.pvalue) else None, "n": len(values_a)}
-    return out
 
 
 # ---------------------------------------------------------------------------------------------- report
-def align_trajectory(gt_xyz: np.ndarray, pred_xyz: np.ndarray) -> np.ndarray:
-    """Similarity (Umeyama: scale, rotation, translation) that best maps pred (N,3) onto gt (N,3)."""
-    mu_gt, mu_pred = gt_xyz.mean(0), pred_xyz.mean(0)
-    g, p = gt_xyz - mu_gt, pred_xyz - mu_pred
-    U, S, Vt = np.linalg.svd(g.T @ p / len(g))
-    D = np.eye(3)
-    D[2, 2] = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ D @ Vt
-    variance = (p ** 2).sum() / len(p)
-    scale = np.trace(np.diag(S) @ D) / variance if variance > 0 else 1.0
-    return (scale * (R @ p.T)).T + mu_gt
-
-
-def chain(local_poses: np.ndarray) -> np.ndarray:
-    """Positions (N+1,3) of chained local motions from the origin."""
-    pose, xyz = np.eye(4), [np.zeros(3)]
-    for local in local_poses:
-        pose = pose @ local
-        xyz.append(pose[:3, 3].copy())
-    return np.array(xyz)
-
-
 def plot_trajectories(evaluation: Evaluation, path: Path) -> None:
     import matplotlib
     matplotlib.use("Agg")
@@ -226,8 +54,7 @@ def plot_trajectories(evaluation: Evaluation, path: Path) -> None:
 
     fig, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     for bag, gt, pred_local in evaluation.trajectories:
-        gt_xyz = (np.linalg.inv(gt[0]) @ gt)[:, :3, 3]
-        pred_xyz = align_trajectory(gt_xyz, chain(pred_local))
+        gt_xyz, pred_xyz = aligned_trajectory(gt, pred_local)
         for ax, (i, j), label in zip(axes, ((0, 2), (1, 2)), ("x–z (top)", "y–z (side)")):
             ax.plot(gt_xyz[:, i] * 1e3, gt_xyz[:, j] * 1e3, "k-", label=f"ground truth {Path(bag).name}")
             ax.plot(pred_xyz[:, i] * 1e3, pred_xyz[:, j] * 1e3, "r--", label="prediction (aligned, sim(3))")
@@ -294,6 +121,66 @@ def write_report(report: Path, evaluations: list[Evaluation], settings: EvalSett
     return document
 
 
+def corruption_document(evaluations: list[Evaluation], corrupted: list[dict]) -> dict:
+    """Per model and (kind, severity): Abs Rel, RMSE and the relative Abs Rel degradation against the
+    clean score; with two models, the per-severity degradation test (A against B)."""
+    clean = [e.summary() for e in evaluations]
+    rows = []
+    for (kind, severity) in corrupted[0]:
+        row = {"corruption": kind, "severity": severity, "models": []}
+        for summary, by_key in zip(clean, corrupted):
+            s = by_key[kind, severity].summary()
+            row["models"].append({"model": summary["model"], "abs_rel": s["abs_rel"], "rmse": s["rmse"],
+                                  "relative_degradation": s["abs_rel"] / summary["abs_rel"] - 1})
+        if len(evaluations) == 2:
+            row["a_vs_b"] = degradation_test(evaluations[0], corrupted[0][kind, severity],
+                                             evaluations[1], corrupted[1][kind, severity])
+        rows.append(row)
+    return {"clean": [{"model": s["model"], "abs_rel": s["abs_rel"], "rmse": s["rmse"]} for s in clean],
+            "corrupted": rows}
+
+
+def corruption_markdown(document: dict) -> str:
+    models = [c["model"] for c in document["clean"]]
+    lines = ["Abs Rel / RMSE (m) / relative Abs Rel degradation against clean, per corruption and severity.", "",
+             "| corruption | severity | " + " | ".join(models) + (" | A/B degradation (p) |" if len(models) == 2
+                                                                   else ""),
+             "|---|---|" + "---|" * (len(models) + (len(models) == 2))]
+    lines.append("| clean | – | " + " | ".join(f"{c['abs_rel']:.4f} / {c['rmse']:.4f}" for c in document["clean"])
+                 + (" | – |" if len(models) == 2 else " |"))
+    for row in document["corrupted"]:
+        cells = [f"{m['abs_rel']:.4f} / {m['rmse']:.4f} / {m['relative_degradation']:+.1%}" for m in row["models"]]
+        if "a_vs_b" in row:
+            t = row["a_vs_b"]
+            ratio = "–" if t["ratio"] is None else f"{t['ratio']:.2f}"
+            cells.append(f"{ratio} ({'–' if t['p_value'] is None else format(t['p_value'], '.3g')})")
+        lines.append(f"| {row['corruption']} | {row['severity']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_corruptions(document: dict, path: Path) -> None:
+    """Abs Rel against severity (0 = clean), one panel per corruption kind with severities, a line per model."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    kinds = list(dict.fromkeys(r["corruption"] for r in document["corrupted"]))
+    fig, axes = plt.subplots(1, len(kinds), figsize=(3.6 * len(kinds), 3.4), squeeze=False)
+    for ax, kind in zip(axes[0], kinds):
+        rows = [r for r in document["corrupted"] if r["corruption"] == kind]
+        for index, clean in enumerate(document["clean"]):
+            ax.plot([0] + [r["severity"] for r in rows], [clean["abs_rel"]] + [r["models"][index]["abs_rel"]
+                                                                                for r in rows],
+                    "o-", label=clean["model"])
+        ax.set_title(kind)
+        ax.set_xlabel("severity (0: clean)")
+        ax.set_ylabel("Abs Rel")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="monopcc-evaluate", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -313,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic")
     parser.add_argument("--depth-topic")
     parser.add_argument("--pose-topic")
+    parser.add_argument("--corruption", nargs="+", metavar="KIND",
+                        help="also evaluate under these corruptions of the test images, every severity: "
+                             f"all, {', '.join(CORRUPTION_LEVELS)}")
     parser.add_argument("--device", default="cpu")
     return parser
 
@@ -325,10 +215,24 @@ def main(argv: list[str] | None = None) -> int:
                             pictures=args.pictures, image_topic=args.image_topic, depth_topic=args.depth_topic,
                             pose_topic=args.pose_topic, device=args.device)
     paths = [args.model] if args.model else list(args.compare)
-    evaluations = [evaluate_model(resolve_model(p, args.device), args.bags, settings, name=str(p)) for p in paths]
+    try:
+        corruptions = corruption_list(args.corruption) if args.corruption else []
+    except ValueError as e:
+        build_parser().error(str(e))
+    models = [resolve_model(p, args.device) for p in paths]
+    evaluations = [evaluate_model(m, args.bags, settings, name=str(p)) for m, p in zip(models, paths)]
     comparison = paired_test(*evaluations) if len(evaluations) == 2 else None
     document = write_report(args.report, evaluations, settings, comparison)
     print(summary_markdown(document["models"], comparison, settings), end="")
+    if corruptions:
+        quiet = dataclasses.replace(settings, pictures=0)
+        corrupted = [evaluate_corruptions(m, args.bags, quiet, corruptions, name=str(p))
+                     for m, p in zip(models, paths)]
+        robustness = corruption_document(evaluations, corrupted)
+        (args.report / "corruption.json").write_text(json.dumps(robustness, indent=2) + "\n")
+        (args.report / "corruption.md").write_text(corruption_markdown(robustness))
+        plot_corruptions(robustness, args.report / "corruption.png")
+        print(corruption_markdown(robustness), end="")
     print(f"report: {args.report}")
     return 0
 

@@ -19,6 +19,7 @@ from torch.utils.data import Dataset, default_collate
 
 from ..geometry import scale_intrinsics
 from .augment import ColourJitter, flip_intrinsics, flip_pose
+from .synthetic import PERTURBATIONS, perturb_brightness
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
                   depth_from_msg, deserialize, header_stamp_ns, image_from_msg, intrinsics_from_camera_info,
                   pose_matrix)
@@ -81,6 +82,9 @@ class BagTripletDataset(Dataset):
     splits a bag where consecutive frames are further apart; by default 2.5 × the bag's median interval.
     A `depth_topic` that is missing falls back to its `/compressedDepth`. With `augment`, each item gets one
     colour jitter (on `frames_aug`) and, with probability `flip_probability`, a horizontal flip of everything.
+    `perturbation` ("global", "global+local") changes each frame's brightness independently with MonoPCC's
+    perturbations (`monopcc.data.synthetic.perturb_brightness`), as if recorded that way: on `frames` and
+    `frames_aug` alike, drawn from NumPy's global generator (which `SeededItems` seeds per item).
     Messages that fail to decode are skipped (the next decodable item is returned) and counted in `skipped`,
     with a warning.
     """
@@ -89,13 +93,16 @@ class BagTripletDataset(Dataset):
                  image_topic: str | None = None, camera_info_topic: str = CAMERA_INFO_TOPIC,
                  depth_topic: str | None = None, pose_topic: str | None = None, K=None,
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
-                 flip_probability: float = 0.5, jitter: dict | None = None):
+                 flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none"):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
             raise ValueError(f"frame_offsets must not contain 0 (the target is always included): {frame_offsets}")
         self.height, self.width = int(height), int(width)
         self.K = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
         self.augment, self.flip_probability = augment, flip_probability
+        if perturbation not in PERTURBATIONS:
+            raise ValueError(f"perturbation must be one of {PERTURBATIONS}, got {perturbation!r}")
+        self.perturbation = perturbation
         self.jitter = dict(brightness=0.2, contrast=0.2, saturation=0.2, hue=0.1) | (jitter or {})
         self.max_gap, self.sync_tolerance = max_gap, sync_tolerance
         self.bags = [self._index(path, image_topic, camera_info_topic, depth_topic, pose_topic)
@@ -287,9 +294,12 @@ class BagTripletDataset(Dataset):
             raise _Undecodable(bag, None, None)
         messages = self._messages(bag, wanted)
         images = np.empty((len(frames), 3, self.height, self.width), np.float32)  # (N, 3, H, W) in [0, 1]
+        rng = np.random.default_rng(np.random.randint(2 ** 31)) if self.perturbation != "none" else None
         for k, (key, raw) in enumerate(zip(wanted[:len(frames)], messages)):
-            np.multiply(self._decode(bag, key, raw, self._image).transpose(2, 0, 1), np.float32(1 / 255),
-                        out=images[k])
+            image = self._decode(bag, key, raw, self._image)
+            if rng is not None:
+                image = perturb_brightness(image, self.perturbation, rng)
+            np.multiply(image.transpose(2, 0, 1), np.float32(1 / 255), out=images[k])
         K_normalised = self.K if index.K_normalised is None else index.K_normalised[target]
         K = scale_intrinsics(torch.as_tensor(K_normalised, dtype=torch.float32), self.height, self.width)[0]
         item = {}

@@ -4,6 +4,8 @@ YAML (unknown keys are refused with their name):
 
     topics: {image: ..., camera_info: ..., depth: ..., pose: ...}   # defaults for every bag (optional)
     augment: true                                                    # colour jitter and flips (optional)
+    perturbation: global+local                                       # MonoPCC brightness perturbation of
+                                                                     # the training frames (optional)
     train: [path, {bag: path, topics: {...}}, ...]
     val: [...]                                                       # optional
 
@@ -20,9 +22,10 @@ from torch.utils.data import ConcatDataset, Dataset
 
 from monopcc.data.bag import DEPTH_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
+from monopcc.data.synthetic import PERTURBATIONS
 
 TOPIC_KEYS = ("image", "camera_info", "depth", "pose")
-_TOP_KEYS = ("topics", "augment", "train", "val")
+_TOP_KEYS = ("topics", "augment", "perturbation", "train", "val")
 
 
 @dataclass(frozen=True)
@@ -36,6 +39,7 @@ class DataSpec:
     train: list
     val: list = field(default_factory=list)
     augment: bool = True
+    perturbation: str = "none"
 
     @classmethod
     def from_args(cls, args) -> "DataSpec":
@@ -48,7 +52,7 @@ class DataSpec:
         topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
                                 if getattr(args, f"{key}_topic")}, "command line")
         return cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val],
-                   augment=not args.no_augment)
+                   augment=not args.no_augment, perturbation=args.perturbation)
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "DataSpec":
@@ -82,17 +86,22 @@ class DataSpec:
                 out.append(BagSource(str(bag if bag.is_absolute() else path.parent / bag), topics))
             return out
 
-        spec = cls(sources("train"), sources("val"), augment=data.get("augment", True))
+        perturbation = data.get("perturbation", "none")
+        if perturbation not in PERTURBATIONS:
+            raise ValueError(f"{path}: perturbation must be one of {', '.join(PERTURBATIONS)}")
+        spec = cls(sources("train"), sources("val"), augment=data.get("augment", True), perturbation=perturbation)
         if not spec.train:
             raise ValueError(f"{path}: no training bags listed under 'train'")
         return spec
 
     def to_json(self) -> dict:
-        return {"train": [vars(s) for s in self.train], "val": [vars(s) for s in self.val], "augment": self.augment}
+        return {"train": [vars(s) for s in self.train], "val": [vars(s) for s in self.val], "augment": self.augment,
+                "perturbation": self.perturbation}
 
     @classmethod
     def from_json(cls, data: dict) -> "DataSpec":
-        return cls([BagSource(**s) for s in data["train"]], [BagSource(**s) for s in data["val"]], data["augment"])
+        return cls([BagSource(**s) for s in data["train"]], [BagSource(**s) for s in data["val"]], data["augment"],
+                   data.get("perturbation", "none"))
 
 
 def _check_topics(topics: dict, where: str) -> dict:
@@ -104,15 +113,16 @@ def _check_topics(topics: dict, where: str) -> dict:
     return dict(topics)
 
 
-def build_dataset(sources: list, config, augment: bool, ground_truth: bool = False) -> Dataset:
+def build_dataset(sources: list, config, augment: bool, ground_truth: bool = False,
+                  perturbation: str = "none") -> Dataset:
     """One BagTripletDataset per group of bags with the same topics (concatenated). With `ground_truth`
     (validation) the depth topic defaults to the recording layout's."""
     groups: dict = {}
     for source in sources:
         topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) | source.topics
         groups.setdefault(tuple(sorted(topics.items())), []).append(source.path)
-    datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.frame_offsets), height=config.height,
-                                  width=config.width, augment=augment,
+    datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.loss.frame_offsets), height=config.height,
+                                  width=config.width, augment=augment, perturbation=perturbation,
                                   **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
