@@ -5,6 +5,7 @@ or, for a damaged message inside a good bag, skipped, counted and named in a war
 ever runs: the pickles here would create a marker file if they were unpickled.
 (Exported model files have the same cases in test_model_file.py.)
 """
+import dataclasses
 import os
 import pickle
 import warnings
@@ -19,7 +20,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 from rosbags.rosbag2 import Writer
 
-from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, load_checkpoint,
+from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint, load_checkpoint,
                                 save_checkpoint)
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagError, RecordingWriter,
                               camera_info_msg, image_msg)
@@ -66,8 +67,8 @@ def checkpoint_state():
     torch.manual_seed(0)
     config = TrainConfig(**TINY)
     nets = build_nets(config)
-    return config, {"step": 3, "nets": nets.state_dict(), "optimizer": build_optimizer(nets, config).state_dict(),
-                    "ema": None, "rng": capture_rng_state()}
+    return config, {"step": 3, "config": config.to_json(), "nets": nets.state_dict(),
+                    "optimizer": build_optimizer(nets, config).state_dict(), "ema": None, "rng": capture_rng_state()}
 
 
 @pytest.fixture(scope="module")
@@ -120,6 +121,19 @@ def test_resume_refuses_a_checkpoint_with_wrong_shapes(checkpoint_state, tmp_pat
     nets[key] = torch.zeros(3, 3, 3, 3)
     message = _resume_error(dict(state, nets=nets), tmp_path, config, tiny_set)
     assert "does not fit" in message and key in message
+
+
+def test_resume_refuses_changed_settings_naming_them_unless_overridden(checkpoint_state, tmp_path, tiny_set):
+    config, state = checkpoint_state
+    changed = dataclasses.replace(config, lr_followup=1e-3, loss=dataclasses.replace(config.loss, stm=False))
+    message = _resume_error(state, tmp_path / "a", changed, tiny_set)
+    assert "lr_followup (checkpoint 5e-05, given 0.001)" in message and "loss.stm" in message
+    run_dir = tmp_path / "b" / "run"
+    save_checkpoint(run_dir, state["step"], state)
+    result = train(dataclasses.replace(changed, warmup_steps=3, followup_steps=1, epoch_steps=1), tiny_set, run_dir,
+                   K_normalised=np.eye(3), resume=True, override=True)
+    assert result.step == 4
+    assert load_checkpoint(latest_checkpoint(run_dir))["config"]["lr_followup"] == 1e-3
 
 
 def test_checkpoint_with_nan_weights_is_refused_naming_the_tensor(checkpoint_state, tmp_path):
@@ -234,12 +248,14 @@ def test_damaged_message_deep_in_a_bag_is_skipped_counted_and_named(tmp_path):
     (["--batch-size", "0"], "batch_size"), (["--height", "100"], "height"), (["--ema-alpha", "1.5"], "ema_alpha"),
     (["--lr-rest=-1e-4"], "lr_rest"), (["--max-depth", "0.01"], "min_depth"),
     (["--frame-offsets", "0", "1"], "frame_offsets"), (["--checkpoint-every", "0"], "checkpoint_every"),
+    (["--source-reduction", "max"], "source_reduction"), (["--ema-refresh", "sometimes"], "ema_refresh"),
+    (["--pcp-features", "vgg"], "pcp_features"),
 ])
 def test_training_settings_out_of_range_are_rejected_naming_them(tmp_path, capsys, flag, setting):
     with pytest.raises(SystemExit) as exit_:
         train_cli.main([str(tmp_path / "nobag"), "--run-dir", str(tmp_path / "run"), *flag])
     assert exit_.value.code == 2
-    assert f"training setting {setting}" in capsys.readouterr().err
+    assert f"setting {setting} must be" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 
@@ -255,7 +271,8 @@ def test_training_yaml_and_saved_settings_with_unknown_keys_are_rejected_naming_
     assert "unknown topic key(s) imgae" in capsys.readouterr().err
     run = tmp_path / "old_run"
     run.mkdir()
-    (run / "config.json").write_text('{"train": {"batch_size": 2, "learning_rate": 1}, "data": {}}')
+    (run / "config.json").write_text('{"train": {"batch_size": 2}, "data": {}}')
+    save_checkpoint(run, 1, {"step": 1, "config": {"batch_size": 2, "learning_rate": 1}})
     with pytest.raises(SystemExit):
         train_cli.main(["--resume", str(run)])
     assert "unknown training settings: learning_rate" in capsys.readouterr().err
