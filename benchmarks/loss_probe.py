@@ -21,7 +21,7 @@ import argparse
 import numpy as np
 import torch
 
-from monopcc.cycle import cycle_warp
+from monopcc.cycle import warp_target_to_source
 from monopcc.data.synthetic import PERTURBATIONS, SyntheticConfig, make_scene, render_frame
 from monopcc.geometry import reproject, scale_intrinsics
 from monopcc.losses import photometric_error
@@ -75,8 +75,9 @@ def probe(sample: dict, objective: str, geometry: str) -> float:
         if objective == "forward":
             warped = reproject(sample["image"][s], depth, T, K, inv_K)
         else:
-            warped = cycle_warp(sample["image"][t], sample["image"][s], sample["depth"][s], sample["pose"][(s, t)],
-                                depth, T, K, inv_K, stm=True).cycle_warped_target
+            transplanted = warp_target_to_source(sample["image"][t], sample["image"][s], sample["depth"][s],
+                                                 sample["pose"][(s, t)], K, inv_K, stm=True)[1]
+            warped = reproject(transplanted, depth, T, K, inv_K)
         errors.append(photometric_error(warped, sample["image"][t]))
     return float(torch.minimum(*errors).mean())
 

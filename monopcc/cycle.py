@@ -1,18 +1,12 @@
 """Cycle warping t→s→t (paper Eq. 4–5): the target image comes back to its own view, so the
-photometric comparison sees the target's own brightness on both sides."""
-from typing import NamedTuple
-
+photometric comparison sees the target's own brightness on both sides. Eq. 4 (with STM) is
+`warp_target_to_source`; Eq. 5, the warp back with (D_t, T_t→s), is the same back-warp as forward
+warping's (`monopcc.geometry.reproject`, run per scale and source by `monopcc.steps.warped_photometric`)."""
 import torch
 import torch.nn.functional as F
 
 from monopcc.geometry import reproject, sample
 from monopcc.stm import structure_transplant
-
-
-class CycleWarp(NamedTuple):
-    target_in_source: torch.Tensor     # I_t→s: the target seen from the source view (Eq. 4)
-    transplanted: torch.Tensor         # I_t→s after STM (source phase); = target_in_source without STM
-    cycle_warped_target: torch.Tensor  # I_t⇄s: back in the target view (Eq. 5)
 
 
 def warp_target_to_source(target, source, depth_source, T_source_to_target, K, inv_K, stm: bool = True,
@@ -27,18 +21,6 @@ def warp_target_to_source(target, source, depth_source, T_source_to_target, K, i
     transplanted = (structure_transplant(target_in_source, source, amplitude_mix, all_axes, zero_out_of_range)
                     if stm else target_in_source)
     return target_in_source, transplanted
-
-
-def cycle_warp(target, source, depth_source, T_source_to_target, depth_target, T_target_to_source,
-               K, inv_K, stm: bool = True) -> CycleWarp:
-    """The full cycle: I_t→s from (D_s, T_s→t), optional STM with I_s, then back with (D_t, T_t→s).
-
-    Images (B,3,H,W), depths (B,1,H,W), poses and intrinsics (B,4,4) -> `CycleWarp` of (B,3,H,W).
-    """
-    target_in_source, transplanted = warp_target_to_source(target, source, depth_source, T_source_to_target,
-                                                           K, inv_K, stm)
-    cycle_warped_target = reproject(transplanted, depth_target, T_target_to_source, K, inv_K)
-    return CycleWarp(target_in_source, transplanted, cycle_warped_target)
 
 
 def grid_at_resolution(grid: torch.Tensor, height: int, width: int) -> torch.Tensor:

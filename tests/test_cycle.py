@@ -3,7 +3,9 @@ ignores the source's brightness while the ordinary forward loss does not (the pa
 import pytest
 import torch
 
-from monopcc.cycle import cycle_warp, grid_at_resolution, warp_features
+from typing import NamedTuple
+
+from monopcc.cycle import grid_at_resolution, warp_features, warp_target_to_source
 from monopcc.geometry import backproject, project, reproject, sample, valid_projection
 from monopcc.losses import photometric_error
 from plane_scene import HEIGHT, WIDTH, make_plane_scene
@@ -24,10 +26,20 @@ def _cycle_valid_region(scene) -> torch.Tensor:
     return inside_target & (sample(inside_source, grid_target) > 0.999)
 
 
-def _cycle(scene, source, depth_source=None, depth_target=None, stm=True):
-    return cycle_warp(scene.target, source, scene.depth_source if depth_source is None else depth_source,
-                      scene.T_source_to_target, scene.depth_target if depth_target is None else depth_target,
-                      scene.T_target_to_source, scene.K, scene.inv_K, stm=stm)
+class Cycle(NamedTuple):
+    target_in_source: torch.Tensor     # I_t→s (Eq. 4)
+    transplanted: torch.Tensor         # after STM
+    cycle_warped_target: torch.Tensor  # I_t⇄s (Eq. 5)
+
+
+def _cycle(scene, source, depth_source=None, depth_target=None, stm=True) -> Cycle:
+    """Eq. 4 with STM as training runs it, then Eq. 5, the back-warp training shares with forward warping."""
+    target_in_source, transplanted = warp_target_to_source(
+        scene.target, source, scene.depth_source if depth_source is None else depth_source,
+        scene.T_source_to_target, scene.K, scene.inv_K, stm=stm)
+    back = reproject(transplanted, scene.depth_target if depth_target is None else depth_target,
+                     scene.T_target_to_source, scene.K, scene.inv_K)
+    return Cycle(target_in_source, transplanted, back)
 
 
 def _cycle_error(result, scene, valid):
