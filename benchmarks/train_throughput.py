@@ -22,9 +22,9 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.ema import EMA
 from monopcc.geometry import scale_intrinsics
-from monopcc.trainer import FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer
+from monopcc.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
+                             new_ema, train_step)
 
 K_NORMALISED = ((0.82, 0.0, 0.5), (0.0, 1.02, 0.5), (0.0, 0.0, 1.0))
 
@@ -47,16 +47,14 @@ def time_steps(config: TrainConfig, batch: dict, phase: str, bf16: bool, warmup:
     modules = [nets.depth.encoder, nets.depth.decoder, nets.pose]
     handles = autocast_networks(modules, torch.device(config.device).type) if bf16 else []
     optimizer = build_optimizer(nets, config)
-    ema = EMA(nets, alpha=config.ema_alpha, every=config.ema_every) if phase == FOLLOWUP else None
+    ema = new_ema(nets, config) if phase == FOLLOWUP else None
+    rates = (config.lr_followup,) * 2 if phase == FOLLOWUP else (config.lr_depth_encoder, config.lr_rest)
     times = []
     for i in range(warmup + repeats):
         if config.device.startswith("cuda"):
             torch.cuda.synchronize()
         start = time.perf_counter()
-        losses = nets(batch, phase, ema.module if ema is not None else None)
-        optimizer.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        optimizer.step()
+        train_step(nets, nets, optimizer, batch, phase, ema, rates)
         if ema is not None:
             ema.update(nets, i + 1)
         if config.device.startswith("cuda"):
