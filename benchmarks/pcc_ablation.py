@@ -18,7 +18,8 @@ Each model is scored on the validation bags (choose settings there) and on the h
 and under `--corruptions` (`monopcc.evaluation.corrupt`). Seeds change the follow-up's data order,
 augmentation and perturbation draws. Per arm against the baseline: the ratio of Abs Rel and the paired
 t-test over (seed, frame) pairs; the ratio of the degradations from clean to each corruption and the
-paired test of the per-frame degradations. Written: OUT/ablation.json, OUT/ablation.md.
+paired test of the per-frame degradations. Written: OUT/ablation.json, OUT/ablation.md. Arms already
+trained in OUT are kept, so a rerun continues, and `--train-only` lets several processes share the arms.
 
     .venv/bin/python -m benchmarks.pcc_ablation --warmup runs/bundled_warmup --data data/varied/data.yaml \\
         --test data/varied/test/seq_300* --out runs/pcc_ablation
@@ -98,6 +99,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--frame-step", type=int, default=2, help="evaluate every N-th test and validation frame")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--train-only", action="store_true",
+                        help="train the arms (e.g. several processes, each some arms) and stop; a later run "
+                             "without it finds the trained arms and only evaluates")
     return parser
 
 
@@ -137,7 +141,7 @@ def main(argv=None) -> int:
     unknown = [arm for arm in args.arms if arm not in ARMS]
     if unknown:
         build_parser().error(f"unknown arm {unknown[0]!r}; choose from {', '.join(ARMS)}")
-    if "baseline" not in args.arms:
+    if "baseline" not in args.arms and not args.train_only:
         args.arms = ["baseline"] + args.arms
     torch.set_num_threads(args.threads)
     spec = DataSpec.from_yaml(args.data)
@@ -147,6 +151,8 @@ def main(argv=None) -> int:
     spec = dataclasses.replace(spec, perturbation=args.perturbation)
     started = time.perf_counter()
     models = _train_arms(args, spec)
+    if args.train_only:
+        return 0
     settings = EvalSettings(pictures=0, frame_step=args.frame_step)
     corruptions = corruption_list(args.corruptions)
     val_bags = [s.path for s in spec.val]

@@ -1,5 +1,7 @@
 """The synthetic renderer: ground truth that agrees with itself and with the images, determinism, perturbations."""
+import json
 from dataclasses import replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -188,3 +190,45 @@ def test_make_synthetic_command(tmp_path):
         assert reader.message_count(IMAGE_TOPIC) == 2
         info = next(m for _, _, m in reader.messages([CAMERA_INFO_TOPIC]))
     assert np.allclose(np.asarray(info.k).reshape(3, 3), [[43.2, 0, 24], [0, 35.2, 16], [0, 0, 1]])
+
+
+def test_random_scenes_vary_within_their_ranges_and_repeat_per_seed():
+    from monopcc.data.synthetic import IMAGE_SIZES, SCENE_RANGES, random_config
+    configs = [random_config(seed) for seed in range(40)]
+    assert random_config(3) == configs[3]
+    for name, (low, high) in SCENE_RANGES.items():
+        values = [getattr(c, name) for c in configs]
+        assert all(low <= v <= high for v in values), name
+        assert max(values) - min(values) > 0.3 * (high - low), name  # spread over the range, not one value
+    assert {(c.width, c.height) for c in configs} == set(IMAGE_SIZES)
+    assert len({c.texture_colour for c in configs}) == 40 and len({c.K_normalised[0][0] for c in configs}) == 40
+
+
+def test_style_settings_change_the_image_and_not_the_geometry():
+    base = SyntheticConfig(width=64, height=48, frames=2, seed=4, noise_std=0.0)
+    frame = render_frame(make_scene(base), 1)
+    for change in ({"light_power": 3.0}, {"texture_colour": (0.5, 0.5, 0.5)}, {"falloff": 2.3}, {"specular": 0.0},
+                   {"vignetting": 0.1}):
+        other = render_frame(make_scene(replace(base, **change)), 1)
+        assert not np.array_equal(other.image, frame.image), change
+        np.testing.assert_array_equal(other.depth, frame.depth)
+    bent = render_frame(make_scene(replace(base, bend=2.0, fold_height=1.4)), 1)
+    assert not np.allclose(np.nan_to_num(bent.depth), np.nan_to_num(frame.depth))
+
+
+def test_synthetic_set_has_disjoint_splits_and_a_training_description(tmp_path):
+    from monopcc.data.spec import DataSpec
+    from training import make_synthetic_set
+    out = tmp_path / "set"
+    argv = [str(out), "--train", "2", "--val", "1", "--test", "1", "--frames", "3", "--eval-frames", "3",
+            "--image-size", "64", "48"]
+    assert make_synthetic_set.main(argv) == 0
+    scenes = json.loads((out / "scenes.json").read_text())
+    assert sorted(scenes) == ["test/seq_3000", "train/seq_1000", "train/seq_1001", "val/seq_2000"]
+    assert len({s["seed"] for s in scenes.values()}) == 4
+    spec = DataSpec.from_yaml(out / "data.yaml")
+    assert [Path(s.path).name for s in spec.train] == ["seq_1000", "seq_1001"]
+    assert [Path(s.path).name for s in spec.val] == ["seq_2000"]
+    mtime = (out / "train" / "seq_1000" / "metadata.yaml").stat().st_mtime
+    assert make_synthetic_set.main(argv) == 0  # a rerun keeps finished sequences
+    assert (out / "train" / "seq_1000" / "metadata.yaml").stat().st_mtime == mtime

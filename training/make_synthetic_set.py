@@ -38,6 +38,8 @@ def parse_args(argv=None) -> argparse.Namespace:
                         help="MonoPCC brightness perturbation of the training and validation images")
     parser.add_argument("--test-perturbation", choices=PERTURBATIONS, default="none")
     parser.add_argument("--seed-offset", type=int, default=0)
+    parser.add_argument("--image-size", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"),
+                        help="render every sequence at this size instead of a drawn one")
     parser.add_argument("--workers", type=int, default=1, help="processes rendering frames")
     return parser.parse_args(argv)
 
@@ -50,6 +52,8 @@ def main(argv=None) -> int:
             seed = SPLIT_SEEDS[split] + args.seed_offset + i
             config = random_config(seed, frames=args.frames if split == "train" else args.eval_frames,
                                    perturbation=args.test_perturbation if split == "test" else args.perturbation)
+            if args.image_size:
+                config = dataclasses.replace(config, width=args.image_size[0], height=args.image_size[1])
             plan.append((split, args.output / split / f"seq_{seed:04d}", config))
     args.output.mkdir(parents=True, exist_ok=True)
     scenes = {str(path.relative_to(args.output)): dataclasses.asdict(config) for _, path, config in plan}
