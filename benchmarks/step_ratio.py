@@ -17,7 +17,7 @@ import time
 import torch
 
 from monopcc.ema import EMA
-from monopcc.geometry import scale_intrinsics
+from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.steps import LossConfig, followup_losses, warmup_losses
 
@@ -25,7 +25,7 @@ from monopcc.steps import LossConfig, followup_losses, warmup_losses
 def make_batch(batch_size: int, height: int, width: int, offsets) -> dict:
     g = torch.Generator().manual_seed(0)
     frames = torch.rand(batch_size, 1 + len(offsets), 3, height, width, generator=g)
-    K = scale_intrinsics(torch.tensor([[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]), height, width)
+    K = scale_intrinsics(torch.tensor(SCARED_K_NORMALISED), height, width)
     K = K.expand(batch_size, 4, 4).contiguous()
     return {"frames": frames, "frames_aug": frames, "K": K, "inv_K": torch.linalg.inv(K)}
 

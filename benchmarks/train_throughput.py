@@ -22,11 +22,10 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.geometry import scale_intrinsics
+from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
                              new_ema, train_step)
 
-K_NORMALISED = ((0.82, 0.0, 0.5), (0.0, 1.02, 0.5), (0.0, 0.0, 1.0))
 
 
 def bf16_supported(device: torch.device) -> bool:
@@ -37,7 +36,7 @@ def bf16_supported(device: torch.device) -> bool:
 
 def make_batch(batch_size: int, height: int, width: int, device) -> dict:
     frames = torch.rand(batch_size, 3, 3, height, width, generator=torch.Generator().manual_seed(0))
-    K = scale_intrinsics(torch.tensor(K_NORMALISED), height, width).expand(batch_size, 4, 4).contiguous()
+    K = scale_intrinsics(torch.tensor(SCARED_K_NORMALISED), height, width).expand(batch_size, 4, 4).contiguous()
     return {k: v.to(device) for k, v in
             {"frames": frames, "frames_aug": frames, "K": K, "inv_K": torch.linalg.inv(K)}.items()}
 

@@ -7,6 +7,9 @@ import torch
 import torch.nn.functional as F
 
 _EPS = 1e-7
+# SCARED's intrinsics normalised by image size (fx/W, fy/H, cx/W, cy/H), as the official loader stores them:
+# the default of the renderer, the released weights and the tests
+SCARED_K_NORMALISED = ((0.82, 0.0, 0.5), (0.0, 1.02, 0.5), (0.0, 0.0, 1.0))
 
 
 def pixel_grid(height: int, width: int, dtype=torch.float32, device=None) -> torch.Tensor:

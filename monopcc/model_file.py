@@ -18,13 +18,14 @@ import numpy as np
 import torch
 from torch import nn
 
+from monopcc.geometry import SCARED_K_NORMALISED
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.safe_load import load_weights_only
 
 FORMAT = "monopcc-model"
 # An official MonoPCC weights folder carries no metadata but its input size: it gets the SCARED setting,
 # SCAREDDataset's normalised K and the official evaluation depth range, in SCARED's millimetres.
-OFFICIAL_K_NORMALISED = ((0.82, 0.0, 0.5), (0.0, 1.02, 0.5), (0.0, 0.0, 1.0))
+OFFICIAL_K_NORMALISED = SCARED_K_NORMALISED  # the released weights were trained on SCARED
 OFFICIAL_MIN_DEPTH, OFFICIAL_MAX_DEPTH = 0.1, 150.0
 VERSION = 1
 DEPTH_UNITS = ("m", "mm")

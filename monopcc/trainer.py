@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
                                 load_checkpoint, restore_rng_state, save_checkpoint)
+from monopcc.data.dataset import collate_triplets
 from monopcc.ema import EMA
 from monopcc.init_weights import init_efficientnet
 from monopcc.evaluation import evaluate_depth
@@ -567,7 +568,7 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
                 sampler.set_position(epoch, offset * config.batch_size)
                 items.epoch = epoch
                 loader = DataLoader(items, batch_size=config.batch_size, sampler=sampler, drop_last=True,
-                                    num_workers=config.num_workers,
+                                    num_workers=config.num_workers, collate_fn=collate_triplets,
                                     generator=torch.Generator().manual_seed(config.seed + epoch))
                 tick = time.perf_counter()
                 for batch in loader:

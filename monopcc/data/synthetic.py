@@ -21,8 +21,9 @@ from typing import Callable, Iterator, NamedTuple
 import cv2
 import numpy as np
 
+from ..geometry import SCARED_K_NORMALISED
+
 PERTURBATIONS = ("none", "global", "global+local")
-SCARED_K_NORMALISED = ((0.82, 0.0, 0.5), (0.0, 1.02, 0.5), (0.0, 0.0, 1.0))
 SCENE_QUANTUM = 0.25  # metres: tube lengths are rounded up to a multiple of this
 
 
