@@ -155,3 +155,22 @@ def test_sigkill_part_way_then_resume_equals_an_uninterrupted_run(tiny_bag, tmp_
     assert straight["optimizer"]["state"].keys() == resumed["optimizer"]["state"].keys()
     for index, state in straight["optimizer"]["state"].items():
         assert torch.equal(state["exp_avg_sq"], resumed["optimizer"]["state"][index]["exp_avg_sq"])
+
+
+def test_release_recipe_from_the_command_line_is_printed_stored_and_refreshes_ema_on_validation(tiny_bag, tmp_path,
+                                                                                                 capsys):
+    from training import train as train_cli
+    run = tmp_path / "release"
+    argv = [str(tiny_bag), "--val", str(tiny_bag), "--run-dir", str(run), "--recipe", "release",
+            "--source-reduction", "min", "--height", "64", "--width", "64", "--batch-size", "2",
+            "--warmup-steps", "1", "--followup-steps", "2", "--epoch-steps", "2", "--validate-every", "1",
+            "--validate-frames", "2", "--checkpoint-every", "100", "--no-progress", "--threads", "1"]
+    assert train_cli.main(argv) == 0
+    printed = capsys.readouterr().err
+    assert "recipe release" in printed and "stm_amplitude_mix=0.5" in printed and "source_reduction=min" in printed
+    stored = json.loads((run / "config.json").read_text())["train"]
+    assert stored["recipe"] == "release" and stored["lr_followup"] == 2e-5 and stored["ema_refresh"] == "validation"
+    assert stored["loss"]["stm_all_axes"] and stored["loss"]["source_reduction"] == "min"  # the flag wins
+    log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    refreshes = [row["step"] for row in log if row["phase"] == "ema_refresh"]
+    assert refreshes and refreshes[0] == 2  # the first follow-up validation always improves on none
