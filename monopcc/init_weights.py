@@ -112,12 +112,8 @@ def init_depth_encoder(depth_net: nn.Module, path: str | Path) -> None:
     """ImageNet weights for the DepthNet encoder: ResNet18 (lite), MPViT-small (monovit) or
     EfficientNet-Lite0 (efficientnet_lite0; `imagenet` finds the installed package's file)."""
     encoder = depth_net.encoder
-    if isinstance(encoder, EfficientNetEncoder):
-        init_efficientnet(encoder.net, path)
+    if _init_if_efficientnet(encoder, path, "depth encoder"):
         return
-    if str(path) == IMAGENET:
-        raise InitWeightsError(f"'{IMAGENET}' weights exist for the efficientnet_lite0 encoder only; give a "
-                               f"weights file for {type(encoder).__name__}")
     path = Path(path)
     if hasattr(encoder, "encoder"):  # the lite ResnetEncoder wraps a torchvision-layout ResNet18
         init_resnet(encoder.encoder, path)
@@ -131,13 +127,19 @@ def init_depth_encoder(depth_net: nn.Module, path: str | Path) -> None:
 
 def init_pose_encoder(pose_net: nn.Module, path: str | Path) -> None:
     """ImageNet weights for the 6-channel pose encoder: ResNet18, or EfficientNet-Lite0 (`imagenet`)."""
-    if isinstance(pose_net.encoder, EfficientNetEncoder):
-        init_efficientnet(pose_net.encoder.net, path)
-        return
+    if not _init_if_efficientnet(pose_net.encoder, path, "pose encoder"):
+        init_resnet(pose_net.encoder.encoder, path, num_input_images=2)
+
+
+def _init_if_efficientnet(encoder: nn.Module, path: str | Path, what: str) -> bool:
+    """Load EfficientNet-Lite0 weights into `encoder` if it is one (True); refuse `imagenet` for others."""
+    if isinstance(encoder, EfficientNetEncoder):
+        init_efficientnet(encoder.net, path)
+        return True
     if str(path) == IMAGENET:
-        raise InitWeightsError(f"'{IMAGENET}' weights exist for the efficientnet_lite0 pose encoder only "
-                               f"(PoseNet encoder efficientnet_lite0); give a ResNet18 weights file")
-    init_resnet(pose_net.encoder.encoder, path, num_input_images=2)
+        raise InitWeightsError(f"'{IMAGENET}' weights exist for efficientnet_lite0 encoders only; give a weights "
+                               f"file for the {what} ({type(encoder).__name__})")
+    return False
 
 
 def _nets_state_from_run(run_dir: Path) -> tuple[dict, dict]:
