@@ -43,7 +43,7 @@ from inference import SAMPLE_BAG, machine, sample_frames  # noqa: E402
 
 SUMMARY = re.compile(
     r"frames in (\d+), out (\d+), dropped (\d+) \(busy\), (\d+) \(max_rate\), errors (\d+); output ([\d.]+) Hz; "
-    r"median/p95 receive→publish ([\d.]+)/([\d.]+) ms, stamp→publish ([-\d.]+)/([-\d.]+) ms, "
+    r"median/p95 receive→publish \(wall clock\) ([\d.]+)/([\d.]+) ms, stamp age ([-\d.]+)/([-\d.]+) ms, "
     r"network ([\d.]+)/([\d.]+) ms, node overhead ([-\d.]+)/([-\d.]+) ms")
 
 
@@ -60,7 +60,7 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args) -> dict:
     """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll)."""
     command = [sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p", f"model:={model}",
                "-p", "summary_period:=0.0", "-p", f"backend:={args.backend}", "-r", "image:=/bench/image",
-               "-r", "depth:=/bench/depth", "-r", "odom:=/bench/odom"]
+               "-r", "depth/image_rect:=/bench/depth", "-r", "odom:=/bench/odom"]
     if args.input_size:
         height, width = args.input_size.split("x")
         command += ["-p", f"input_height:={height}", "-p", f"input_width:={width}"]

@@ -160,3 +160,25 @@ def matrix_from_odometry(msg: Odometry) -> np.ndarray:
 def stamp_ns(header: Header) -> int:
     """A header's stamp in integer nanoseconds."""
     return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def output_size(image_height: int, image_width: int, width: int, height: int) -> tuple[int, int]:
+    """(height, width) of the depth output for an image of (image_height, image_width).
+
+    `width`/`height` 0 mean "from the image": both 0 gives the image's size, one of them 0 keeps the image's
+    aspect ratio for the one given (rounded, at least 1 pixel).
+    """
+    if width > 0 and height > 0:
+        return int(height), int(width)
+    if width > 0:
+        return max(1, round(image_height * width / image_width)), int(width)
+    if height > 0:
+        return int(height), max(1, round(image_width * height / image_height))
+    return int(image_height), int(image_width)
+
+
+def camera_info_topic(image_topic: str) -> str:
+    """The CameraInfo topic an image_transport camera subscriber pairs with `image_topic`: `camera_info`
+    in the image topic's namespace (`/a/depth/image_rect` → `/a/depth/camera_info`)."""
+    parent = image_topic.rsplit("/", 1)[0] if "/" in image_topic else ""
+    return f"{parent}/camera_info" if parent or image_topic.startswith("/") else "camera_info"

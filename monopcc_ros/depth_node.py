@@ -2,32 +2,41 @@
 
 Subscribes (relative names, remap them): `image` (sensor_msgs/Image; `image/compressed`, the
 image_transport convention, when `image_transport` is "compressed") and `camera_info`, with sensor-data
-QoS. Publishes, reliable, with the input image's header: `depth` (32FC1 metres, NaN invalid),
-`depth/camera_info`, `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, only while
-subscribed) and `odom` (nav_msgs/Odometry). Service `reset_odom` (std_srvs/Trigger).
+QoS. Publishes, reliable, with the input image's header: `depth/image_rect` (32FC1 metres, NaN invalid)
+and its sibling `depth/camera_info` (the layout depth_image_proc and image_transport camera subscribers
+expect), `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, only while subscribed),
+`odom` (nav_msgs/Odometry) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, about 1 Hz). Service
+`reset_odom` (std_srvs/Trigger).
 
 The image callback only keeps the newest message; one worker thread decodes it, runs the inference
 engine and publishes. A frame that arrives while the worker is busy replaces the pending one and is
 counted as dropped, so the node never queues stale frames.
+
+`depth_node --managed` (or the `managed_depth_node` executable) is the same node as a managed (lifecycle)
+node: configure loads the model (a failure is logged and the node stays unconfigured), activate subscribes
+and publishes, deactivate stops, cleanup frees the model.
 """
 from __future__ import annotations
 
+import gc
 import math
 import sys
 import threading
 import time
-from collections import Counter, deque
-from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
@@ -38,12 +47,17 @@ from monopcc.inference import BACKENDS, Engine, NonFiniteOutput, bundled_model_p
 from monopcc.model_file import resolve_model
 from monopcc.visualize import colorize_depth
 from monopcc_ros import conversions as cv
+from monopcc_ros import diagnostics
+from monopcc_ros.diagnostics import Stats
 from monopcc_ros.problem_log import ProblemLog
 
 OUTPUT_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 INPUT_QOS = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
                        history=qos_profile_sensor_data.history, durability=qos_profile_sensor_data.durability)
+DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LOG_THROTTLE_S = 2.0
+DEPTH_TOPIC, DEPTH_INFO_TOPIC, COLORED_TOPIC = "depth/image_rect", "depth/camera_info", "depth/colored"
+POINTS_TOPIC, ODOM_TOPIC, DIAGNOSTICS_TOPIC = "points", "odom", "/diagnostics"
 
 
 def _float_range(low, high):
@@ -54,20 +68,20 @@ def _int_range(low, high, step=1):
     return {"integer_range": [IntegerRange(from_value=low, to_value=high, step=step)]}
 
 
-# name → (default, description, descriptor extras). Read-only ones are fixed when the engine is built.
+# name → (default, description, descriptor extras). The user's parameters; config/depth_node.yaml lists each.
 PARAMETERS = {
-    "model": ("", "exported model file (.pt) or official MonoPCC weights folder; empty = the bundled model",
-              {"read_only": True}),
-    "device": ("auto", "auto | cpu | cuda | cuda:N", {"read_only": True}),
-    "backend": ("auto", "inference backend: " + " | ".join(BACKENDS), {"read_only": True}),
-    "input_width": (0, "network input width, multiple of 32; 0 = the model's", {"read_only": True, **_int_range(0, 2048, 32)}),
-    "input_height": (0, "network input height, multiple of 32; 0 = the model's", {"read_only": True, **_int_range(0, 2048, 32)}),
-    "depth_unit": ("auto", "depth unit of the model: auto (from the model file) | m | mm; output is always metres",
-                   {"read_only": True}),
+    "model": ("", "exported model file (.pt) or official MonoPCC weights folder; empty = the bundled model", {}),
+    "device": ("auto", "auto | cpu | cuda | cuda:N", {}),
+    "backend": ("auto", "inference backend: " + " | ".join(BACKENDS), {}),
+    "input_width": (0, "network input width, multiple of 32; 0 = the model's", _int_range(0, 2048, 32)),
+    "input_height": (0, "network input height, multiple of 32; 0 = the model's", _int_range(0, 2048, 32)),
+    "depth_unit": ("auto", "depth unit of the model: auto (from the model file) | m | mm; output is always metres", {}),
     "image_transport": ("raw", "raw (sensor_msgs/Image on `image`) | compressed (CompressedImage on `image/compressed`)",
-                        {"read_only": True}),
-    "output_width": (0, "depth output width; 0 = the input image's", _int_range(0, 8192)),
-    "output_height": (0, "depth output height; 0 = the input image's", _int_range(0, 8192)),
+                        {}),
+    "output_width": (0, "depth output width; 0 = the input image's (its aspect ratio when only output_height is set)",
+                     _int_range(0, 8192)),
+    "output_height": (0, "depth output height; 0 = the input image's (its aspect ratio when only output_width is set)",
+                      _int_range(0, 8192)),
     "min_depth": (0.0, "depth below this (m) is published as NaN; 0 = no limit", _float_range(0.0, 1000.0)),
     "max_depth": (0.0, "depth above this (m) is published as NaN; 0 = no limit", _float_range(0.0, 1000.0)),
     "intrinsics": ([0.0], "normalised fx/W, fy/H, cx/W, cy/H used when no camera_info arrives; [0] = the model's", {}),
@@ -75,7 +89,7 @@ PARAMETERS = {
     "odom_frame": ("odom", "frame_id of `odom`", {}),
     "camera_frame": ("", "child_frame_id of `odom`; empty = the image's frame_id", {}),
     "pose_scale": (1.0, "metres per PoseNet translation unit (monocular scale is unknown)", _float_range(1e-6, 1e6)),
-    "publish_depth": (True, "publish `depth` and `depth/camera_info`", {}),
+    "publish_depth": (True, "publish `depth/image_rect` and `depth/camera_info`", {}),
     "publish_colored": (True, "publish `depth/colored` while it has subscribers", {}),
     "publish_points": (True, "publish `points` while it has subscribers", {}),
     "points_rgb": (True, "colour the points with the image", {}),
@@ -83,7 +97,18 @@ PARAMETERS = {
     "max_rate": (0.0, "process at most this many frames per second; 0 = as fast as possible", _float_range(0.0, 1000.0)),
     "summary_period": (10.0, "seconds between throughput/latency summaries in the log; 0 = never",
                        _float_range(0.0, 3600.0)),
+    "diagnostics_period": (1.0, "seconds between /diagnostics messages; 0 = none", _float_range(0.0, 3600.0)),
+    "expected_rate": (0.0, "diagnostics warn when the output rate falls below this (Hz); 0 = no rate check",
+                      _float_range(0.0, 1000.0)),
+    "max_drop_share": (0.1, "diagnostics warn when more than this share of the frames is dropped while busy",
+                       _float_range(0.0, 1.0)),
 }
+# Fixed while the engine exists: at start-up for depth_node, while configured for the managed node (which
+# takes new values while unconfigured). Setting one to its current value is accepted (`ros2 param load`).
+STARTUP = ("model", "device", "backend", "input_width", "input_height", "depth_unit", "image_transport")
+# Set by the node itself once the engine is built, for `ros2 param get`; read-only for everyone else.
+REPORTED = {"resolved_backend": "the backend the engine runs (what `backend: auto` resolved to)",
+            "resolved_device": "the device the engine runs on (what `device: auto` resolved to)"}
 CHOICES = {"device": None, "backend": BACKENDS, "depth_unit": ("auto", "m", "mm"), "image_transport": ("raw", "compressed")}
 
 
@@ -94,58 +119,41 @@ def check_device(value: str) -> str | None:
     return f"device must be auto, cpu, cuda or cuda:N, got {value!r}"
 
 
-def check_parameters(values: dict) -> str | None:
-    """The reason a set of parameter values is inconsistent, or None when it is fine."""
+def check_parameters(values: dict, changed: set | None = None) -> str | None:
+    """The reason a set of parameter values is unusable, or None when it is fine.
+
+    `changed`: the names being set in one request (None: all, at start-up). Pairs are checked against
+    each other only when both are in the request, so that `ros2 param set` and `ros2 param load`, which
+    set one parameter at a time, never depend on the order; the node checks the pairs where it uses them.
+    """
+    changed = set(values) if changed is None else set(changed)
     for name, choices in CHOICES.items():
-        if name in values:
+        if name in values and name in changed:
             if name == "device":
                 if (reason := check_device(values[name])) is not None:
                     return reason
             elif values[name] not in choices:
                 return f"{name} must be one of {', '.join(choices)}, got {values[name]!r}"
-    low, high = values.get("min_depth", 0.0), values.get("max_depth", 0.0)
-    if high > 0 and low >= high:
-        return f"min_depth ({low}) must be below max_depth ({high})"
-    if "intrinsics" in values:
+    if {"min_depth", "max_depth"} <= changed:
+        if (reason := check_depth_range(values.get("min_depth", 0.0), values.get("max_depth", 0.0))) is not None:
+            return reason
+    if "intrinsics" in values and "intrinsics" in changed:
         k = list(values["intrinsics"])
         if k != [0.0] and (len(k) != 4 or not all(math.isfinite(v) and v > 0 for v in k)):
             return f"intrinsics must be [fx/W, fy/H, cx/W, cy/H], four positive numbers (or [0]), got {k}"
-    for kind in ("input", "output"):
-        if (values.get(f"{kind}_width", 0) == 0) != (values.get(f"{kind}_height", 0) == 0):
-            return f"{kind}_width and {kind}_height must both be 0 or both be set"
     return None
 
 
-@dataclass
-class Stats:
-    """Counters and recent latencies (seconds) since start; `summary()` is what the log prints."""
+def check_depth_range(low: float, high: float) -> str | None:
+    if high > 0 and low >= high:
+        return f"min_depth ({low}) must be below max_depth ({high})"
+    return None
 
-    received: int = 0
-    processed: int = 0
-    dropped: int = 0          # replaced while the worker was busy
-    rate_skipped: int = 0     # above max_rate
-    errors: int = 0           # bad messages or model outputs, logged and dropped
-    published: Counter = field(default_factory=Counter)  # messages out, by topic
-    receive_to_publish: deque = field(default_factory=lambda: deque(maxlen=1000))
-    stamp_to_publish: deque = field(default_factory=lambda: deque(maxlen=1000))
-    forward: deque = field(default_factory=lambda: deque(maxlen=1000))
-    overhead: deque = field(default_factory=lambda: deque(maxlen=1000))
-    publish_times: deque = field(default_factory=lambda: deque(maxlen=1000))
 
-    def output_rate(self) -> float:
-        times = self.publish_times
-        return (len(times) - 1) / (times[-1] - times[0]) if len(times) > 1 and times[-1] > times[0] else 0.0
-
-    def summary(self) -> str:
-        def ms(values):
-            if not values:
-                return "-"
-            median, p95 = np.percentile(np.asarray(values), (50, 95)) * 1e3
-            return f"{median:.1f}/{p95:.1f} ms"
-        return (f"frames in {self.received}, out {self.processed}, dropped {self.dropped} (busy), "
-                f"{self.rate_skipped} (max_rate), errors {self.errors}; output {self.output_rate():.1f} Hz; "
-                f"median/p95 receive→publish {ms(self.receive_to_publish)}, stamp→publish {ms(self.stamp_to_publish)}, "
-                f"network {ms(self.forward)}, node overhead {ms(self.overhead)}")
+def check_input_size(width: int, height: int) -> str | None:
+    if (width == 0) != (height == 0):
+        return f"input_width and input_height must both be 0 or both be set, got {width}×{height}"
+    return None
 
 
 def _frame_problem_kind(error: Exception) -> tuple[str, str]:
@@ -159,25 +167,37 @@ def _frame_problem_kind(error: Exception) -> tuple[str, str]:
     return "internal", "error"
 
 
-class DepthNode(Node):
-    """The node; see the module docstring. `stats` holds its counters and latencies."""
+class DepthNodeCore:
+    """Everything depth_node does, for a `Node` (DepthNode) or a `LifecycleNode` (ManagedDepthNode).
 
-    def __init__(self, **kwargs):
-        super().__init__("depth_node", **kwargs)
+    `_setup` declares the parameters; `_configure` builds the engine, publishers and service; `_activate`
+    subscribes and starts the worker and timers; `_deactivate` and `_cleanup` undo them in turn.
+    """
+
+    def _setup(self) -> None:
         for name, (default, description, extras) in PARAMETERS.items():
+            if name in STARTUP:
+                description += " (read-only while the engine exists)"
             self.declare_parameter(name, default, ParameterDescriptor(description=description, **extras))
         # rclpy ignores overrides (-p, params files) of names never declared: a misspelt one must not pass silently
-        unknown = sorted(name for name in self._parameter_overrides if not self.has_parameter(name))
+        given = set(self._parameter_overrides)
+        unknown = sorted(name for name in given if not self.has_parameter(name) and name not in REPORTED)
         if unknown:
             raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; see depth_node --help")
-        values = {name: self.get_parameter(name).value for name in PARAMETERS}
-        if (reason := check_parameters(values)) is not None:
+        if reported := sorted(given & set(REPORTED)):
+            raise ValueError(f"{', '.join(reported)} are reported by the node and cannot be set")
+        for name, description in REPORTED.items():
+            self.declare_parameter(name, "", ParameterDescriptor(description=description + " (read-only)"))
+        if (reason := check_parameters(self._values())) is not None:
             raise ValueError(reason)
+        self._internal_setter = None  # thread that may set REPORTED parameters
+        self.engine = self.model = None
+        self._inputs, self._periodic, self._outputs = [], {}, []
         self.add_on_set_parameters_callback(self._on_set_parameters)
+        self.add_post_set_parameters_callback(self._after_set_parameters)
         self.stats = Stats()
         self._log = self.get_logger()
         self.problems = ProblemLog(self._log, LOG_THROTTLE_S)  # bad input by kind, one log line per kind per interval
-        self._build_engine(values)
         self._camera_info = None  # (CameraInfo, its normalised K), replaced as one
         self._odom_T_cam = np.eye(4)
         self._last_stamp_ns = None
@@ -186,27 +206,97 @@ class DepthNode(Node):
         self._pending = None
         self._condition = threading.Condition()
         self._stopping = False
+        self._worker = None
+        self._input_topic = ""
+        self._reset_service = None
+        self._sizes = {"input size": "-", "output size": "-"}
+        self._steady = Clock(clock_type=ClockType.STEADY_TIME)
 
-        self.depth_pub = self.create_publisher(Image, "depth", OUTPUT_QOS)
-        self.info_pub = self.create_publisher(CameraInfo, "depth/camera_info", OUTPUT_QOS)
-        self.colored_pub = self.create_publisher(Image, "depth/colored", OUTPUT_QOS)
-        self.points_pub = self.create_publisher(PointCloud2, "points", OUTPUT_QOS)
-        self.odom_pub = self.create_publisher(Odometry, "odom", OUTPUT_QOS)
-        if values["image_transport"] == "compressed":
-            topic = self.resolve_topic_name("image") + "/compressed"
-            self.create_subscription(CompressedImage, topic, self._on_image, INPUT_QOS)
-        else:
-            topic = self.resolve_topic_name("image")
-            self.create_subscription(Image, "image", self._on_image, INPUT_QOS)
-        self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, INPUT_QOS)
-        self.create_service(Trigger, "reset_odom", self._on_reset)
-        if values["summary_period"] > 0:
-            self.create_timer(values["summary_period"], lambda: self._log.info(self.summary()))
+    def _values(self) -> dict:
+        return {name: self.get_parameter(name).value for name in PARAMETERS}
+
+    def param(self, name: str):
+        return self.get_parameter(name).value
+
+    # --------------------------------------------------------------------------------------- transitions
+    def _configure(self) -> None:
+        """Build the engine (ValueError/FileNotFoundError/RuntimeError name what is wrong) and the outputs."""
+        values = self._values()
+        if (reason := check_input_size(values["input_width"], values["input_height"])) is not None:
+            raise ValueError(reason)
+        self._build_engine(values)
+        self._internal_setter = threading.get_ident()
+        try:
+            self.set_parameters([Parameter("resolved_backend", value=str(self.engine.backend)),
+                                 Parameter("resolved_device", value=str(self.engine.device))])
+        finally:
+            self._internal_setter = None
+        self.depth_pub = self._create_output(Image, DEPTH_TOPIC)
+        self.info_pub = self._create_output(CameraInfo, DEPTH_INFO_TOPIC)
+        self.colored_pub = self._create_output(Image, COLORED_TOPIC)
+        self.points_pub = self._create_output(PointCloud2, POINTS_TOPIC)
+        self.odom_pub = self._create_output(Odometry, ODOM_TOPIC)
+        self.diagnostics_pub = self._create_output(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
+        self._reset_service = self.create_service(Trigger, "reset_odom", self._on_reset)
+
+    def _activate(self) -> None:
+        self.stats.restart_window()
+        self._stopping = False
         self._worker = threading.Thread(target=self._work, name="depth_node_inference", daemon=True)
         self._worker.start()
-        self._log.info(f"listening on {topic} ({values['image_transport']}); publishing depth, odom, points")
+        if self.param("image_transport") == "compressed":
+            topic = self.resolve_topic_name("image") + "/compressed"
+            self._inputs.append(self.create_subscription(CompressedImage, topic, self._on_image, INPUT_QOS))
+        else:
+            topic = self.resolve_topic_name("image")
+            self._inputs.append(self.create_subscription(Image, "image", self._on_image, INPUT_QOS))
+        self._inputs.append(self.create_subscription(CameraInfo, "camera_info", self._on_camera_info, INPUT_QOS))
+        self._input_topic = topic
+        for name in ("summary_period", "diagnostics_period"):
+            self._start_timer(name, self.param(name))
+        self._log.info(f"listening on {topic} ({self.param('image_transport')}); publishing "
+                       f"{self.depth_pub.topic_name}, {self.info_pub.topic_name}, {self.odom_pub.topic_name}")
 
-    # --------------------------------------------------------------------------------------------- setup
+    def _deactivate(self) -> None:
+        for subscription in self._inputs:
+            self.destroy_subscription(subscription)
+        self._inputs.clear()
+        for name in list(self._periodic):
+            self._start_timer(name, 0.0)
+        self.stop()
+        with self._condition:
+            self._pending = None
+
+    def _cleanup(self) -> None:
+        for publisher in self._outputs:
+            self._destroy_output(publisher)
+        self._outputs.clear()
+        if self._reset_service is not None:
+            self.destroy_service(self._reset_service)
+            self._reset_service = None
+        self.engine = self.model = None
+        self._camera_info, self._last_stamp_ns, self._odom_T_cam = None, None, np.eye(4)
+        gc.collect()
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+
+    def _create_output(self, msg_type, topic, qos=OUTPUT_QOS):
+        publisher = self.create_publisher(msg_type, topic, qos)
+        self._outputs.append(publisher)
+        return publisher
+
+    def _destroy_output(self, publisher) -> None:
+        self.destroy_publisher(publisher)
+
+    def _start_timer(self, name: str, period: float) -> None:
+        """(Re)start the steady-clock timer `name` with `period` s (0: none), so that summaries and
+        diagnostics keep coming while a sim-time clock stands still."""
+        if (timer := self._periodic.pop(name, None)) is not None:
+            self.destroy_timer(timer)
+        if period > 0:
+            callback = self._log_summary if name == "summary_period" else self._publish_diagnostics
+            self._periodic[name] = self.create_timer(period, callback, clock=self._steady)
+
     def _build_engine(self, values: dict) -> None:
         path = values["model"] or str(bundled_model_path())
         if not values["model"]:
@@ -222,27 +312,40 @@ class DepthNode(Node):
             settings["depth_unit"] = values["depth_unit"]
         self.engine = Engine.from_model(model, **settings)
         self.model = model
+        self._model_path = path
         self._log.info(f"model {path}: {model.depth_net_name} DepthNet, network input "
                        f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}"
                        + (f" ({self.engine.parity})" if self.engine.parity else ""))
 
+    # -------------------------------------------------------------------------------------- parameters
     def _on_set_parameters(self, parameters) -> SetParametersResult:
-        values = {name: self.get_parameter(name).value for name in PARAMETERS}
-        values.update({p.name: p.value for p in parameters})
-        reason = check_parameters(values)
+        current = {p.name: self.get_parameter(p.name).value for p in parameters if self.has_parameter(p.name)}
+        for p in parameters:
+            unchanged = current.get(p.name) == p.value
+            if p.name in REPORTED and not unchanged and self._internal_setter != threading.get_ident():
+                return SetParametersResult(successful=False, reason=f"{p.name} is read-only: the node reports it")
+            if p.name in STARTUP and self.engine is not None and not unchanged:
+                hint = ("deactivate and clean up the managed node, set it, configure again" if self.managed
+                        else "restart depth_node with the new value")
+                return SetParametersResult(successful=False,
+                                           reason=f"{p.name} is read-only while the engine runs ({hint})")
+        values = self._values()
+        values.update({p.name: p.value for p in parameters if p.name in PARAMETERS})
+        reason = check_parameters(values, changed={p.name for p in parameters})
         return SetParametersResult(successful=reason is None, reason=reason or "")
 
-    def param(self, name: str):
-        return self.get_parameter(name).value
+    def _after_set_parameters(self, parameters) -> None:
+        """A new summary or diagnostics period takes effect at once while the node is active."""
+        for p in parameters:
+            if p.name in ("summary_period", "diagnostics_period") and self._inputs:
+                self._start_timer(p.name, p.value)
 
     # ----------------------------------------------------------------------------------------- callbacks
     def _on_image(self, msg) -> None:
         """Keep only the newest message; never blocks on inference."""
         received = time.monotonic()
         with self._condition:
-            self.stats.received += 1
-            if self._pending is not None:
-                self.stats.dropped += 1
+            self.stats.record_received(received, replaced_pending=self._pending is not None)
             self._pending = (msg, received)
             self._condition.notify()
 
@@ -259,6 +362,22 @@ class DepthNode(Node):
         response.success, response.message = True, "odometry restarts at the identity with the next frame"
         return response
 
+    def _log_summary(self) -> None:
+        self._log.info(self.summary())
+
+    def _publish_diagnostics(self) -> None:
+        if self.engine is None:
+            return
+        info = {"backend": str(self.engine.backend), "device": str(self.engine.device), "model": str(self._model_path),
+                "network input": f"{self.engine.width}×{self.engine.height}", **self._sizes,
+                "input topic": self._input_topic, "image transport": self.param("image_transport"),
+                "clock": "sim time (/clock)" if self.get_parameter("use_sim_time").value else "ROS time",
+                "ignored camera_info": str(self.problems.counts["camera_info"])}
+        status = diagnostics.diagnostic_status(
+            f"{self.get_fully_qualified_name()}: depth", self.stats, time.monotonic(),
+            expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info)
+        self.diagnostics_pub.publish(diagnostics.diagnostic_array(status, self.get_clock().now().to_msg()))
+
     # -------------------------------------------------------------------------------------------- worker
     def _work(self) -> None:
         while True:
@@ -271,13 +390,13 @@ class DepthNode(Node):
                 self._pending = None
             max_rate = self.param("max_rate")
             if max_rate > 0 and received - self._last_processed < 1.0 / max_rate:
-                self.stats.rate_skipped += 1
+                self.stats.record_rate_skipped()
                 continue
             try:
                 self._process(msg, received)
             except Exception as error:  # nothing one frame provokes may end the worker
-                self.stats.errors += 1
                 kind, severity = _frame_problem_kind(error)
+                self.stats.record_error(time.monotonic(), kind)
                 detail = str(error) if severity == "warning" else f"{type(error).__name__}: {error}"
                 self.problems.report(kind, f"dropped frame {cv.stamp_ns(msg.header)}: {detail}", severity)
 
@@ -293,13 +412,20 @@ class DepthNode(Node):
             return np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])
         return self.model.K_normalised
 
+    def _depth_limits(self) -> tuple[float, float]:
+        low, high = self.param("min_depth"), self.param("max_depth")
+        if (reason := check_depth_range(low, high)) is not None:
+            self._log.warning(f"{reason}: depth limits not applied until that is fixed",
+                              throttle_duration_sec=LOG_THROTTLE_S)
+            return 0.0, 0.0
+        return low, high
+
     def _process(self, msg, received: float) -> None:
         started = time.monotonic()
         rgb = cv.rgb_from_compressed(msg) if isinstance(msg, CompressedImage) else cv.rgb_from_image(msg)
         height, width = rgb.shape[:2]
         K_normalised = self._intrinsics(height, width)
-        out_size = (self.param("output_height"), self.param("output_width"))
-        out_h, out_w = out_size if out_size[0] > 0 else (height, width)
+        out_h, out_w = cv.output_size(height, width, self.param("output_width"), self.param("output_height"))
         stamp = cv.stamp_ns(msg.header)
         # a stamp going backwards is a new sequence (a bag played again): start the odometry afresh
         if self._reset_requested or (self._last_stamp_ns is not None and stamp <= self._last_stamp_ns):
@@ -308,7 +434,7 @@ class DepthNode(Node):
             self._odom_T_cam = np.eye(4)
         prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom"))
         depth = prediction.depth
-        low, high = self.param("min_depth"), self.param("max_depth")
+        low, high = self._depth_limits()
         if low > 0:
             depth[depth < low] = np.nan
         if high > 0:
@@ -320,25 +446,22 @@ class DepthNode(Node):
             self.info_pub.publish(cv.camera_info(K_normalised, out_h, out_w, header, like=like))
         if self.param("publish_colored") and self.colored_pub.get_subscription_count() > 0:
             self.colored_pub.publish(cv.bgr8_image(colorize_depth(depth), header))
-            self.stats.published["depth/colored"] += 1
+            self.stats.published[COLORED_TOPIC] += 1
         if self.param("publish_points") and self.points_pub.get_subscription_count() > 0:
             colors = None
             if self.param("points_rgb"):
                 colors = rgb if (out_h, out_w) == (height, width) else cv2.resize(rgb, (out_w, out_h))
             self.points_pub.publish(cv.point_cloud(depth, self._rays(K_normalised, out_h, out_w), header, colors))
-            self.stats.published["points"] += 1
+            self.stats.published[POINTS_TOPIC] += 1
         if self.param("publish_odom"):
             self._publish_odom(prediction.T_prev_to_curr, header, stamp)
         self._last_stamp_ns = stamp
         published = time.monotonic()
         self._last_processed = received
+        self._sizes = {"input size": f"{width}×{height}", "output size": f"{out_w}×{out_h}"}
         forward = prediction.timings["depth_forward"] + prediction.timings["pose_forward"]
-        self.stats.processed += 1
-        self.stats.publish_times.append(published)
-        self.stats.receive_to_publish.append(published - received)
-        self.stats.stamp_to_publish.append(time.time() - stamp * 1e-9)
-        self.stats.forward.append(forward)
-        self.stats.overhead.append(published - started - forward)
+        stamp_age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
+        self.stats.record_processed(received, started, published, forward, stamp_age)
 
     def _rays(self, K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
         key = (K_normalised.tobytes(), height, width)
@@ -370,27 +493,101 @@ class DepthNode(Node):
         with self._condition:
             self._stopping = True
             self._condition.notify_all()
-        self._worker.join(timeout=5.0)
+        if self._worker is not None:
+            self._worker.join(timeout=5.0)
+
+
+class DepthNode(DepthNodeCore, Node):
+    """The node, configured and running from construction; see the module docstring."""
+
+    managed = False
+
+    def __init__(self, **kwargs):
+        Node.__init__(self, "depth_node", **kwargs)
+        self._setup()
+        self._configure()
+        self._activate()
+
+
+class ManagedDepthNode(DepthNodeCore, LifecycleNode):
+    """The same node as a managed (lifecycle) node: it starts unconfigured."""
+
+    managed = True
+
+    def __init__(self, **kwargs):
+        LifecycleNode.__init__(self, "depth_node", **kwargs)
+        self._setup()
+
+    def _create_output(self, msg_type, topic, qos=OUTPUT_QOS):
+        publisher = self.create_lifecycle_publisher(msg_type, topic, qos)
+        self._outputs.append(publisher)
+        return publisher
+
+    def _destroy_output(self, publisher) -> None:
+        self.destroy_lifecycle_publisher(publisher)
+
+    def on_configure(self, state) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except (ValueError, FileNotFoundError, RuntimeError, OSError) as error:
+            self._log.error(f"configure failed: {error}")
+            self._cleanup()
+            return TransitionCallbackReturn.FAILURE
+        self._log.info("configured: model loaded; activate to process frames")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state) -> TransitionCallbackReturn:
+        result = super().on_activate(state)  # enables the lifecycle publishers
+        if result == TransitionCallbackReturn.SUCCESS:
+            self._activate()
+        return result
+
+    def on_deactivate(self, state) -> TransitionCallbackReturn:
+        self._deactivate()
+        self._log.info(f"deactivated: {self.summary()}")
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state) -> TransitionCallbackReturn:
+        self._cleanup()
+        self._log.info("cleaned up: model released")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state) -> TransitionCallbackReturn:
+        if self._inputs:
+            self._deactivate()
+        self._cleanup()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state) -> TransitionCallbackReturn:
+        self._deactivate()
+        self._cleanup()
+        return TransitionCallbackReturn.SUCCESS
 
 
 def help_text() -> str:
-    lines = [__doc__.strip(), "", "usage: depth_node [--ros-args -p NAME:=VALUE ... -r image:=/camera/image_raw ...]",
-             "", "parameters:"]
+    lines = [__doc__.strip(), "",
+             "usage: depth_node [--managed] [--ros-args -p NAME:=VALUE ... -r image:=/camera/image_raw ...]",
+             "", "parameters (read-only ones are fixed while the engine exists):"]
     for name, (default, description, _) in PARAMETERS.items():
-        lines.append(f"  {name} (default {default!r}): {description}")
+        lines.append(f"  {name} (default {default!r}{', read-only' if name in STARTUP else ''}): {description}")
+    for name, description in REPORTED.items():
+        lines.append(f"  {name} (read-only, set by the node): {description}")
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, managed: bool = False) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     user_args = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
     if "-h" in user_args or "--help" in user_args:
         print(help_text())
         return 0
+    if "--managed" in user_args:
+        managed = True
+        argv.remove("--managed")
     rclpy.init(args=["depth_node", *argv])
     node = None
     try:
-        node = DepthNode()
+        node = ManagedDepthNode() if managed else DepthNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
         executor.spin()
@@ -409,6 +606,10 @@ def main(argv: list[str] | None = None) -> int:
             rclpy.logging.get_logger("depth_node").info(summary)
         rclpy.try_shutdown()
     return 0
+
+
+def managed_main(argv: list[str] | None = None) -> int:
+    return main(argv, managed=True)
 
 
 if __name__ == "__main__":

@@ -91,8 +91,8 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
                                                   ("camera_info", CAMERA_INFO_TOPIC)],
                            image_transport="compressed", backend="auto"))
     recorder_node = add(rclpy.create_node("recorder", context=context))
-    recorder = BagRecorder(recorder_node, tmp_path / "out", ["/depth", "/odom", "/depth/camera_info"],
-                           types={"/depth": "sensor_msgs/msg/Image", "/odom": "nav_msgs/msg/Odometry",
+    recorder = BagRecorder(recorder_node, tmp_path / "out", ["/depth/image_rect", "/odom", "/depth/camera_info"],
+                           types={"/depth/image_rect": "sensor_msgs/msg/Image", "/odom": "nav_msgs/msg/Odometry",
                                   "/depth/camera_info": "sensor_msgs/msg/CameraInfo"})
     player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, rate=0.25,
                        topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC])
@@ -120,7 +120,7 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
     assert stats.processed >= 0.5 * len(input_stamps), stats.summary()
 
     with BagReader(tmp_path / "out") as out:
-        depth = [m for _, _, m in out.messages(["/depth"])]
+        depth = [m for _, _, m in out.messages(["/depth/image_rect"])]
         odom = [m for _, _, m in out.messages(["/odom"])]
     stamps = [stamp_to_ns(m.header.stamp) for m in depth]
     assert len(depth) == stats.processed and set(stamps) <= set(input_stamps) and stamps == sorted(stamps)
@@ -164,7 +164,7 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
     images = client.create_publisher(Image, "image", 10)
     infos = client.create_publisher(CameraInfo, "camera_info", 10)
     depth = []
-    client.create_subscription(Image, "depth", depth.append, 10)
+    client.create_subscription(Image, "depth/image_rect", depth.append, 10)
     assert _wait(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
 
     def send(msg, expect_error):
@@ -251,30 +251,36 @@ def test_parameters_are_validated_with_reasons(graph, random_model):
     node = add(_depth_node(context, random_model))
     results = node.set_parameters([Parameter("pose_scale", value=-1.0)])
     assert not results[0].successful
-    first, second = node.set_parameters([Parameter("max_depth", value=1.0), Parameter("min_depth", value=2.0)])
-    assert first.successful and not second.successful and "below max_depth" in second.reason
+    # a pair set in one request is checked as a pair; one at a time (ros2 param set/load) never depends on order
     result = node.set_parameters_atomically([Parameter("min_depth", value=3.0), Parameter("max_depth", value=2.5)])
-    assert not result.successful and node.get_parameter("max_depth").value == 1.0
+    assert not result.successful and "below max_depth" in result.reason and node.get_parameter("max_depth").value == 0.0
+    first, second = node.set_parameters([Parameter("max_depth", value=1.0), Parameter("min_depth", value=2.0)])
+    assert first.successful and second.successful
     result = node.set_parameters([Parameter("intrinsics", value=[0.8, 1.0, 0.5])])[0]
     assert not result.successful and "four positive numbers" in result.reason
     result = node.set_parameters([Parameter("model", value="/elsewhere.pt")])[0]
     assert not result.successful and "read-only" in result.reason
+    assert node.set_parameters([Parameter("model", value=str(random_model))])[0].successful  # unchanged: accepted
+    result = node.set_parameters([Parameter("resolved_backend", value="onnx")])[0]
+    assert not result.successful and "read-only" in result.reason
+    assert node.get_parameter("resolved_backend").value == "fp32" == node.engine.backend
+    assert node.get_parameter("resolved_device").value == "cpu"
     assert node.set_parameters([Parameter("max_rate", value=15.0)])[0].successful
     assert node.get_parameter("max_rate").value == 15.0
-    result = node.set_parameters([Parameter("output_width", value=320)])[0]
-    assert not result.successful and "both be 0 or both be set" in result.reason
     with pytest.raises(ValueError, match="input_width and input_height"):
         _depth_node(context, random_model, input_width=320)
     with pytest.raises(ValueError, match="backend must be one of"):
         _depth_node(context, random_model, backend="tpu")
     with pytest.raises(ValueError, match="model file not found"):
         _depth_node(context, "/nonexistent/model.pt")
+    with pytest.raises(ValueError, match="resolved_device are reported by the node"):
+        _depth_node(context, random_model, resolved_device="cuda")
 
 
 def test_config_file_documents_every_parameter_with_its_default():
     import yaml
     from monopcc_ros.depth_node import PARAMETERS
-    values = yaml.safe_load((REPO / "config" / "depth_node.yaml").read_text())["depth_node"]["ros__parameters"]
+    values = yaml.safe_load((REPO / "config" / "depth_node.yaml").read_text())["/**"]["ros__parameters"]
     assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
 
 

@@ -235,7 +235,7 @@ def test_fuzzed_messages_are_counted_logged_per_kind_and_never_crash(graph, mode
     rgb = np.random.default_rng(7).integers(0, 256, (24, 40, 3), dtype=np.uint8)
     viewer = add(rclpy.create_node("viewer", context=context))
     published = []
-    viewer.create_subscription(Image, "depth", published.append, 10)
+    viewer.create_subscription(Image, "depth/image_rect", published.append, 10)
     assert _wait(lambda: node.depth_pub.get_subscription_count() > 0, 10.0)
     feed_image(Image(height=24, width=40, encoding="rgb8", step=120, data=rgb.tobytes()))
     assert _wait(lambda: published, 10.0) and node._worker.is_alive()
@@ -252,7 +252,7 @@ def test_bad_and_good_messages_on_a_real_graph(graph, model):
     images = client.create_publisher(CompressedImage, "image/compressed", 10)
     infos = client.create_publisher(CameraInfo, "camera_info", 10)
     depth = []
-    client.create_subscription(Image, "depth", depth.append, 10)
+    client.create_subscription(Image, "depth/image_rect", depth.append, 10)
     assert _wait(lambda: images.get_subscription_count() and infos.get_subscription_count()
                  and node.depth_pub.get_subscription_count(), 10.0)
     ok, jpeg = cv2.imencode(".jpg", np.full((20, 30, 3), 120, np.uint8))
