@@ -116,17 +116,18 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     rclpy.init()
     node = rclpy.create_node("bag_record")
-    log = node.get_logger()
+    log = rclpy.logging.get_logger("bag_record")  # not the node's: its rosout publisher dies with a signal
     executor = SingleThreadedExecutor()
     executor.add_node(node)
-    recorder = None
+    recorder, status = None, 0
     try:
         recorder = BagRecorder(node, args.output, args.topics, storage=args.storage)
         missing = recorder.discover(args.discovery_timeout)
-        if missing:
+        if missing and rclpy.ok():
             log.warning(f"no publisher found for {', '.join(missing)} within {args.discovery_timeout} s; "
                         "not recording them")
-        log.info(f"recording {', '.join(t for t in recorder.topics if t not in missing)} into {recorder.path}")
+        if rclpy.ok():
+            log.info(f"recording {', '.join(t for t in recorder.topics if t not in missing)} into {recorder.path}")
         deadline = time.monotonic() + args.duration if args.duration > 0 else None
         while rclpy.ok() and (deadline is None or time.monotonic() < deadline):
             executor.spin_once(timeout_sec=0.1)
@@ -134,16 +135,17 @@ def main(argv: list[str] | None = None) -> int:
         pass
     except (ValueError, FileExistsError) as error:
         log.error(str(error))
-        return 2
+        status = 2
     finally:
         if recorder is not None:
             recorder.close()
-            log.info(f"wrote {sum(recorder.counts.values())} messages to {recorder.path}: "
-                     + ", ".join(f"{t} {n}" for t, n in recorder.counts.items()))
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-    return 0
+    if recorder is not None:
+        log.info(f"wrote {sum(recorder.counts.values())} messages to {recorder.path}: "
+                 + ", ".join(f"{t} {n}" for t, n in recorder.counts.items()))
+    return status
 
 
 if __name__ == "__main__":

@@ -1,10 +1,13 @@
-"""`python -m monopcc_ros.demo --out out/demo`: the sample bag through depth_node, recorded and scored.
+"""`python -m monopcc_ros.demo --out out/demo`: the sample bag through depth_node as a deployment runs it.
 
-Runs one ROS graph in this process (on localhost only): bag_play's player publishes the sample bag's
-images and camera_info in real time, depth_node (bundled model unless `--model`) turns them into depth and
-odometry, bag_record's recorder writes those into `OUT/output_bag`. Then it leaves in OUT:
-`frames/NNNN.png` (input | depth | ground truth | error), `preview.mp4`, `trajectory.png` (odometry against
-ground truth after scale alignment), `summary.json`, and prints the summary.
+Three processes, the installed executables (`ros2 run monopcc_ros …` finds the same ones): `depth_node`
+(bundled model unless `--model`, `use_sim_time`), `bag_record` recording what it publishes into
+`OUT/output_bag`, and `bag_play --clock` playing the sample bag's images and camera_info in real time. When
+the node has handled every frame, the recorder and the node are stopped with SIGINT and the recording is
+scored: frames processed and latency (from the node's own /diagnostics, recorded with the rest), Abs Rel
+against the bag's ground truth, odometry ATE. It leaves in OUT: `frames/NNNN.png` (input | depth | ground
+truth | error), `preview.mp4`, `trajectory.png`, `summary.json`, `logs/` (each process's output), and
+prints a short table.
 """
 from __future__ import annotations
 
@@ -12,6 +15,8 @@ import argparse
 import json
 import os
 import shutil
+import signal
+import subprocess
 import sys
 import threading
 import time
@@ -24,21 +29,21 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
-from rclpy.parameter import Parameter  # noqa: E402
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
                               image_from_msg, pose_from_odometry, stamp_to_ns)
 from monopcc.metrics import compute_ate, compute_depth_errors  # noqa: E402
 from monopcc.visualize import colorize_depth, colorize_error  # noqa: E402
-from monopcc_ros.bag_play import BagPlayer  # noqa: E402
-from monopcc_ros.bag_record import BagRecorder  # noqa: E402
-from monopcc_ros.depth_node import DepthNode  # noqa: E402
+from monopcc_ros.diagnostics import status_values  # noqa: E402
 
 SAMPLE_BAGS = Path(__file__).resolve().parents[1] / "bags"
-OUTPUTS = {"/depth": "sensor_msgs/msg/Image", "/depth/camera_info": "sensor_msgs/msg/CameraInfo",
-           "/odom": "nav_msgs/msg/Odometry"}
+DEPTH, DEPTH_INFO, ODOM, DIAGNOSTICS = "/depth/image_rect", "/depth/camera_info", "/odom", "/diagnostics"
+RECORDED = [DEPTH, DEPTH_INFO, ODOM, DIAGNOSTICS]
+TARGETS = {"processed_share": 0.95, "latency_ms_p95": 60.0}  # at the recorded rate, with the bundled model
+START_TIMEOUT_S = 180.0  # the node loads the model and checks the backend before it subscribes
 
 
 def sample_bag() -> Path:
@@ -49,58 +54,163 @@ def sample_bag() -> Path:
     return bags[0]
 
 
-def run_graph(bag: Path, output_bag: Path, model: str, rate: float, parameters: dict) -> dict:
-    """Play `bag` through a depth_node into `output_bag`; returns the node's counters and latencies."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
+def executable(name: str) -> list[str]:
+    """The command of this package's executable `name`, found as `ros2 run monopcc_ros NAME` finds it (the
+    ament index); `python -m monopcc_ros.NAME` from this checkout when the package is not installed."""
     try:
-        with BagReader(bag) as reader:
-            topics = reader.topics
+        from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+        try:
+            path = Path(get_package_prefix("monopcc_ros")) / "lib" / "monopcc_ros" / name
+            if path.is_file() and os.access(path, os.X_OK):
+                return [str(path)]
+        except (PackageNotFoundError, ValueError, OSError):
+            pass
+    except ImportError:
+        pass
+    return [sys.executable, "-m", f"monopcc_ros.{name}"]
+
+
+class Process:
+    """A child process whose output goes to a log file; `stop()` sends SIGINT and waits."""
+
+    def __init__(self, name: str, command: list[str], logs: Path):
+        self.name, self.command, self.log_path = name, command, logs / f"{name}.log"
+        self._log = open(self.log_path, "w")
+        self.popen = subprocess.Popen(command, stdout=self._log, stderr=subprocess.STDOUT, env=dict(os.environ))
+
+    def running(self) -> bool:
+        return self.popen.poll() is None
+
+    def stop(self, timeout: float = 30.0) -> int:
+        if self.running():
+            self.popen.send_signal(signal.SIGINT)
+        try:
+            self.popen.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.popen.kill()
+            self.popen.wait()
+        self._log.close()
+        return self.popen.returncode
+
+    def tail(self, lines: int = 15) -> str:
+        self._log.flush()
+        return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
+
+
+class Watcher:
+    """A small rclpy node of the demo's own: it counts subscribers and keeps depth_node's latest diagnostics."""
+
+    def __init__(self):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node("demo_watch", context=self.context)
+        self.latest: dict[str, str] | None = None
+        self.updates = 0
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, 10)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self.executor.spin, daemon=True)
+        self._thread.start()
+
+    def _on_diagnostics(self, msg: DiagnosticArray) -> None:
+        for status in msg.status:
+            if status.name.endswith("depth_node: depth"):
+                self.latest, self.updates = status_values(status), self.updates + 1
+
+    def subscribed(self, topic: str) -> bool:
+        return self.node.count_subscribers(topic) > 0
+
+    def close(self) -> None:
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.try_shutdown(context=self.context)
+
+
+def _wait(condition, timeout: float, processes: list[Process], what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        for process in processes:
+            if not process.running():
+                raise RuntimeError(f"{process.name} exited ({process.popen.returncode}) while waiting for {what}:\n"
+                                   + process.tail())
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"timed out after {timeout:.0f} s waiting for {what}")
+        time.sleep(0.05)
+
+
+def _settled(watcher: Watcher, frames_sent: int, hold: float = 2.5, timeout: float = 30.0) -> None:
+    """Wait until the node's diagnostics account for every frame it received and stop changing."""
+    deadline, last, since = time.monotonic() + timeout, None, time.monotonic()
+    while time.monotonic() < deadline:
+        values = watcher.latest or {}
+        counts = tuple(int(values.get(k, -1)) for k in ("frames in", "frames out", "dropped (busy)",
+                                                          "skipped (max_rate)", "errors"))
+        if counts != last:
+            last, since = counts, time.monotonic()
+        elif counts[0] >= 0 and counts[0] == sum(counts[1:]) and time.monotonic() - since >= hold:
+            return
+        time.sleep(0.1)
+
+
+def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str) -> dict:
+    """depth_node, bag_record and bag_play as separate processes; returns what the node reported."""
+    output_bag, logs = out / "output_bag", out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    with BagReader(bag) as reader:
+        topics = reader.topics
         compressed = COMPRESSED_IMAGE_TOPIC in topics and IMAGE_TOPIC not in topics
         image_topic = COMPRESSED_IMAGE_TOPIC if compressed else IMAGE_TOPIC
-        overrides = [Parameter("model", value=model), Parameter("summary_period", value=5.0),
-                     Parameter("image_transport", value="compressed" if compressed else "raw")]
-        overrides += [Parameter(k, value=v) for k, v in parameters.items()]
-        node = DepthNode(context=context, parameter_overrides=overrides,
-                         cli_args=["--ros-args", "-r", f"image:={IMAGE_TOPIC}", "-r", f"camera_info:={CAMERA_INFO_TOPIC}"])
-        recorder_node = rclpy.create_node("demo_record", context=context)
-        recorder = BagRecorder(recorder_node, output_bag, list(OUTPUTS), types=OUTPUTS)
-        executor = MultiThreadedExecutor(num_threads=3, context=context)
-        executor.add_node(node)
-        executor.add_node(recorder_node)
-        spinner = threading.Thread(target=executor.spin, daemon=True)
-        spinner.start()
-        player = BagPlayer(rclpy.create_node("demo_play", context=context), bag, rate=rate,
-                           topics=[t for t in (image_topic, CAMERA_INFO_TOPIC) if t in topics])
-        if not player.wait_for_subscribers(15.0):
-            raise RuntimeError("depth_node did not subscribe to the bag's topics within 15 s")
-        deadline = time.monotonic() + 15.0
-        while not all(p.get_subscription_count() for p in (node.depth_pub, node.odom_pub)):
-            if time.monotonic() > deadline:
-                raise RuntimeError("the recorder did not subscribe to depth_node's outputs within 15 s")
-            time.sleep(0.01)
-        player.play()
-        stats = node.stats
-        deadline = time.monotonic() + 15.0
-        while stats.received > stats.processed + stats.dropped + stats.rate_skipped + stats.errors or \
-                sum(recorder.counts.values()) < len(OUTPUTS) * stats.processed:
-            if time.monotonic() > deadline:
-                break
-            time.sleep(0.02)
-        node.stop()
-        recorder.close()
-        player.close()
-        executor.shutdown()
-        latency = np.asarray(stats.receive_to_publish) * 1e3
-        return {"frames_in": stats.received, "frames_out": stats.processed, "dropped": stats.dropped,
-                "errors": stats.errors, "output_rate_hz": round(stats.output_rate(), 2),
-                "latency_ms_median": round(float(np.median(latency)), 2) if latency.size else None,
-                "latency_ms_p95": round(float(np.percentile(latency, 95)), 2) if latency.size else None,
-                "network_ms_median": round(float(np.median(stats.forward)) * 1e3, 2) if stats.forward else None,
-                "node_overhead_ms_median": round(float(np.median(stats.overhead)) * 1e3, 2) if stats.overhead else None,
-                "backend": node.engine.backend, "model": str(node.model.path)}
+        frames = reader.message_count(image_topic)
+    node_args = ["--ros-args", *(["-p", f"model:={model}"] if model else []), "-p", f"backend:={backend}",
+                 "-p", "use_sim_time:=true",
+                 "-p", f"image_transport:={'compressed' if compressed else 'raw'}", "-p", "summary_period:=0.0",
+                 "-r", f"image:={IMAGE_TOPIC}", "-r", f"camera_info:={CAMERA_INFO_TOPIC}"]
+    processes = []
+    watcher = Watcher()
+    try:
+        node = Process("depth_node", executable("depth_node") + node_args, logs)
+        recorder = Process("bag_record", executable("bag_record") + [
+            str(output_bag), "--topics", *RECORDED, "--discovery-timeout", str(START_TIMEOUT_S)], logs)
+        processes = [node, recorder]
+        _wait(lambda: watcher.subscribed(image_topic) and all(watcher.subscribed(t) for t in (DEPTH, ODOM)),
+              START_TIMEOUT_S, processes, "depth_node to subscribe and bag_record to subscribe to its outputs")
+        player = Process("bag_play", executable("bag_play") + [
+            str(bag), "--clock", "--rate", str(rate), "--wait-for-subscribers", "30",
+            "--topics", *[t for t in (image_topic, CAMERA_INFO_TOPIC) if t in topics]], logs)
+        processes.append(player)
+        if player.popen.wait(timeout=60 + 2 * frames / 30.0 / rate) != 0:
+            raise RuntimeError("bag_play failed:\n" + player.tail())
+        _settled(watcher, frames)
+        report = dict(watcher.latest or {})
+        status = {"bag_record": recorder.stop(), "depth_node": node.stop()}
+        if any(status.values()):
+            raise RuntimeError(f"exit status {status}:\n" + recorder.tail() + "\n" + node.tail())
     finally:
-        rclpy.try_shutdown(context=context)
+        for process in processes:
+            process.stop(timeout=10.0)
+        watcher.close()
+    with BagReader(output_bag) as recorded:
+        depth_count = recorded.message_count(DEPTH)
+        arrivals = [t for _, t, _ in recorded.raw_messages([DEPTH])]  # the recorder's receive times, ns
+        recorded_report = None
+        for _, _, msg in recorded.messages([DIAGNOSTICS]):
+            for status in msg.status:
+                if status.name.endswith("depth_node: depth"):
+                    recorded_report = status_values(status)
+    report = recorded_report if recorded_report and recorded_report.get("frames in") == report.get("frames in") \
+        else report
+    number = lambda key: float(report[key]) if report.get(key) not in (None, "", "n/a") else None  # noqa: E731
+    return {"frames_in_bag": frames, "frames_in": int(report.get("frames in", 0)),
+            "frames_out": depth_count, "processed_share": round(depth_count / frames, 3) if frames else 0.0,
+            "dropped": int(report.get("dropped (busy)", 0)), "errors": int(report.get("errors", 0)),
+            "output_rate_hz": round((len(arrivals) - 1) / ((arrivals[-1] - arrivals[0]) * 1e-9), 2)
+            if len(arrivals) > 1 and arrivals[-1] > arrivals[0] else 0.0,
+            "latency_ms_median": number("receive→publish median (ms)"),
+            "latency_ms_p95": number("receive→publish p95 (ms)"),
+            "stamp_age_ms_median": number("stamp age median (ms)"), "stamp_age_ms_p95": number("stamp age p95 (ms)"),
+            "network_ms_median": number("network median (ms)"),
+            "backend": report.get("backend"), "device": report.get("device"), "model": report.get("model"),
+            "rate": rate, "logs": str(logs)}
 
 
 def read_by_stamp(bag: Path, topics: list[str], decode) -> dict:
@@ -186,8 +296,8 @@ def score(bag: Path, output_bag: Path, out: Path, fps: float) -> dict:
     images = read_by_stamp(bag, [IMAGE_TOPIC, COMPRESSED_IMAGE_TOPIC], image_from_msg)
     gt_depth = read_by_stamp(bag, [DEPTH_GT_TOPIC, COMPRESSED_DEPTH_GT_TOPIC], depth_from_msg)
     gt_pose = read_by_stamp(bag, [ODOM_GT_TOPIC], pose_from_odometry)
-    depth = read_by_stamp(output_bag, ["/depth"], depth_from_msg)
-    odom = read_by_stamp(output_bag, ["/odom"], pose_from_odometry)
+    depth = read_by_stamp(output_bag, [DEPTH], depth_from_msg)
+    odom = read_by_stamp(output_bag, [ODOM], pose_from_odometry)
     frames_dir = out / "frames"
     shutil.rmtree(frames_dir, ignore_errors=True)
     frames_dir.mkdir(parents=True)
@@ -222,6 +332,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def table(summary: dict) -> str:
+    """The demo's result as a short table, with the targets where there are some."""
+    def met(ok):
+        return "met" if ok else "MISSED"
+    share, p95 = summary["processed_share"], summary["latency_ms_p95"]
+    rows = [
+        ("frames in the bag", f"{summary['frames_in_bag']}", ""),
+        ("frames processed", f"{summary['frames_out']} ({share:.0%})",
+         f"≥ {TARGETS['processed_share']:.0%}: {met(share >= TARGETS['processed_share'])}"),
+        ("dropped (busy) / errors", f"{summary['dropped']} / {summary['errors']}", ""),
+        ("output rate", f"{summary['output_rate_hz']} Hz", f"bag played at {summary['rate']:g}× its 30 Hz"),
+        ("receive→publish median / p95", f"{summary['latency_ms_median']} / {p95} ms",
+         f"p95 ≤ {TARGETS['latency_ms_p95']:g} ms: {met(p95 is not None and p95 <= TARGETS['latency_ms_p95'])}"),
+        ("stamp age median / p95 (sim time)", f"{summary['stamp_age_ms_median']} / {summary['stamp_age_ms_p95']} ms", ""),
+        ("backend / device", f"{summary['backend']} / {summary['device']}", ""),
+        ("Abs Rel, median-scaled / metric", f"{summary['abs_rel_median_scaled']} / {summary['abs_rel_metric']}", ""),
+        ("odometry ATE (scale-aligned)", f"{summary.get('ate_m')} m", ""),
+    ]
+    width = max(len(r[0]) for r in rows)
+    value_width = max(len(r[1]) for r in rows)
+    return "\n".join(f"  {name:<{width}}  {value:<{value_width}}  {note}".rstrip() for name, value, note in rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
@@ -231,22 +364,20 @@ def main(argv: list[str] | None = None) -> int:
         bag = args.bag or sample_bag()
         out.mkdir(parents=True, exist_ok=True)
         shutil.rmtree(output_bag, ignore_errors=True)
-        print(f"playing {bag} through depth_node into {output_bag} …", flush=True)
-        summary = run_graph(bag, output_bag, args.model, args.rate, {"backend": args.backend})
+        shutil.rmtree(out / "logs", ignore_errors=True)
+        print(f"playing {bag} through depth_node into {output_bag} (bag_play → depth_node → bag_record, "
+              "three processes) …", flush=True)
+        summary = run_processes(bag, out, args.model, args.rate, args.backend)
     except (FileNotFoundError, ValueError, RuntimeError) as error:  # no model, bad bag, graph never came up
         print(f"demo: {error}", file=sys.stderr)
         return 2
     summary.update(score(bag, output_bag, out, fps=max(summary["output_rate_hz"], 1.0)))
     summary["output_bag"] = str(output_bag)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"frames in {summary['frames_in']}, out {summary['frames_out']}, dropped {summary['dropped']}, "
-          f"errors {summary['errors']}; output {summary['output_rate_hz']} Hz; latency receive→publish median "
-          f"{summary['latency_ms_median']} ms, p95 {summary['latency_ms_p95']} ms; backend {summary['backend']}")
-    print(f"Abs Rel against the bag's ground truth: {summary['abs_rel_median_scaled']} median-scaled, "
-          f"{summary['abs_rel_metric']} as published (metric); "
-          f"odometry ATE after scale alignment: {summary.get('ate_m')} m")
-    print(f"wrote {out}: output_bag/, frames/, {Path(summary.get('video', 'preview.mp4')).name}, trajectory.png, "
-          "summary.json")
+    print(table(summary))
+    print(f"pictures: {summary['preview_frames']}/*.png (input | depth | ground truth | error), "
+          f"{summary.get('video', '-')}, {summary.get('trajectory_plot', '-')}")
+    print(f"also in {out}: output_bag/ (the recorded topics), summary.json, logs/ (each process's output)")
     return 0
 
 

@@ -584,7 +584,11 @@ def main(argv: list[str] | None = None, managed: bool = False) -> int:
     if "--managed" in user_args:
         managed = True
         argv.remove("--managed")
-    rclpy.init(args=["depth_node", *argv])
+    try:
+        rclpy.init(args=["depth_node", *argv])
+    except RuntimeError as error:  # rcl's own argument errors (RCLError), e.g. `-p name:=` without a value
+        print(f"depth_node: bad command line: {error}", file=sys.stderr)
+        return 2
     node = None
     try:
         node = ManagedDepthNode() if managed else DepthNode()
