@@ -4,9 +4,12 @@
 these tests do exactly that lookup instead of assuming paths.
 """
 import os
+import re
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -44,13 +47,58 @@ def test_pip_install_ships_launch_and_config():
     assert (share / "config" / "depth_node.yaml").is_file()
 
 
-def test_colcon_build_workspace(tmp_path):
+def readme_command(prefix: str) -> str:
+    """The first command line in README.md's bash blocks that starts with `prefix`."""
+    text = (REPO / "README.md").read_text()
+    lines = [line.strip() for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines()]
+    found = [line for line in lines if line.startswith(prefix)]
+    assert found, f"README.md has no command line starting with {prefix!r}"
+    return found[0]
+
+
+@pytest.fixture(scope="module")
+def colcon_workspace(tmp_path_factory) -> Path:
+    """A workspace with this repository in src/, built by a plain `colcon build` (no --symlink-install)."""
+    workspace = tmp_path_factory.mktemp("ws")
     colcon = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
-    source = tmp_path / "src" / "monopcc_ros"
-    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".venv", ".git", "out", "build", "install", "log", "runs", "*.egg-info"))
-    done = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    source = workspace / "src" / "monopcc_ros"
+    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".venv", ".git", "out", "build", "install", "log", "runs",
+                                                                "*.egg-info", "__pycache__"))
+    done = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=workspace, capture_output=True, text=True,
+                          timeout=300)
     assert done.returncode == 0, done.stdout + done.stderr
-    install = tmp_path / "install"
+    return workspace
+
+
+def workspace_env(workspace: Path) -> dict:
+    """A shell environment like a user's: no AMENT_PREFIX_PATH or PYTHONPATH of ours (install/setup.bash
+    sets them), this interpreter's bin/ on PATH for rclpy, and a `ros2` that does what `ros2 run` does: ask
+    the ament index for the package's prefix and run `<prefix>/lib/<package>/<executable>`."""
+    bin_dir = workspace / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    ros2 = bin_dir / "ros2"
+    ros2.write_text(f"#!{sys.executable}\n" + '''import os, sys
+from ament_index_python.packages import get_package_prefix
+if len(sys.argv) < 4 or sys.argv[1] != "run":
+    sys.exit("this ros2 knows only: ros2 run PACKAGE EXECUTABLE [ARGS]")
+package, name = sys.argv[2], sys.argv[3]
+path = os.path.join(get_package_prefix(package), "lib", package, name)
+os.execv(path, [path, *sys.argv[4:]])
+''')
+    ros2.chmod(0o755)
+    env = {k: v for k, v in os.environ.items() if k not in ("AMENT_PREFIX_PATH", "PYTHONPATH", "COLCON_PREFIX_PATH")}
+    env["PATH"] = os.pathsep.join([str(bin_dir), str(Path(sys.executable).parent), "/usr/bin", "/bin"])
+    return env
+
+
+def in_workspace(workspace: Path, command: str, log: Path, env: dict) -> subprocess.Popen:
+    """`command` as typed after `source install/setup.bash` in the workspace's root."""
+    return subprocess.Popen(["bash", "-c", f"source install/setup.bash && exec {command}"], cwd=workspace, env=env,
+                            stdout=open(log, "w"), stderr=subprocess.STDOUT, start_new_session=True)
+
+
+def test_colcon_build_workspace(colcon_workspace):
+    install = colcon_workspace / "install"
     env = dict(os.environ, AMENT_PREFIX_PATH=f"{install / 'monopcc_ros'}")
     lookup = subprocess.run(
         [sys.executable, "-c", "from ament_index_python.packages import get_package_prefix as g; print(g('monopcc_ros'))"],
@@ -64,3 +112,67 @@ def test_colcon_build_workspace(tmp_path):
     env["PATH"] = f"{Path(sys.executable).parent}{os.pathsep}{env['PATH']}"
     for name in ROS_EXECUTABLES:
         assert "usage" in run_help(prefix / "lib" / "monopcc_ros" / name, env=env).lower()
+    assert (prefix / "share" / "monopcc_ros" / "models").glob("*.pt")
+
+
+def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace, ros_domain, tmp_path):
+    """The README's `ros2 run` lines for the node and the player, as written, in a colcon workspace: the
+    node finds the bundled model in the workspace's share directory, depth arrives with the bag's stamps,
+    the stamp age is a real figure under sim time, and both stop with status 0 on SIGINT."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from sensor_msgs.msg import Image
+    node_line = readme_command("ros2 run monopcc_ros depth_node ")
+    player_line = readme_command("ros2 run monopcc_ros bag_play ")
+    env = workspace_env(colcon_workspace)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    processes = {}
+    try:
+        listener = rclpy.create_node("listener", context=context)
+        stamps = []
+        listener.create_subscription(Image, "/depth/image_rect", lambda m: stamps.append(m.header.stamp.sec), 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(listener)
+        processes["node"] = in_workspace(colcon_workspace, node_line, tmp_path / "node.log", env)
+        processes["player"] = in_workspace(colcon_workspace, player_line, tmp_path / "player.log", env)
+        deadline = time.monotonic() + 150
+        while len(stamps) < 10 and time.monotonic() < deadline and all(p.poll() is None for p in processes.values()):
+            executor.spin_once(timeout_sec=0.1)
+        for process in processes.values():
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+        status = {name: process.wait(timeout=30) for name, process in processes.items()}
+    finally:
+        for process in processes.values():
+            if process.poll() is None:
+                process.kill()
+        rclpy.try_shutdown(context=context)
+    node_log, player_log = (tmp_path / "node.log").read_text(), (tmp_path / "player.log").read_text()
+    assert len(stamps) >= 10, f"{len(stamps)} depth messages\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
+    assert all(1_700_000_000 <= s < 1_700_000_100 for s in stamps)  # the bag's header stamps
+    share = colcon_workspace / "install" / "monopcc_ros" / "share" / "monopcc_ros" / "models"
+    assert f"using the bundled model {share}/" in node_log, node_log[-3000:]
+    assert status == {"node": 0, "player": 0}, f"{status}\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
+    assert "[ERROR]" not in player_log and "Failed to publish" not in player_log, player_log
+    age = re.findall(r"stamp age ([^,;]+)", node_log)[-1]
+    assert re.fullmatch(r"-?[\d.]+/-?[\d.]+ ms", age), age  # not "n/a": the node follows the bag's /clock
+
+
+def test_training_tools_run_as_the_readme_says_under_colcon(colcon_workspace, tmp_path):
+    text = " ".join((REPO / "README.md").read_text().split())
+    command = re.search(r"`(ros2 run monopcc_ros monopcc-train --help)`", text)
+    assert command, "README.md does not say how to run the training tools in a colcon workspace"
+    process = in_workspace(colcon_workspace, command.group(1), tmp_path / "train.log", workspace_env(colcon_workspace))
+    assert process.wait(timeout=120) == 0, (tmp_path / "train.log").read_text()
+    assert "usage: monopcc-train" in (tmp_path / "train.log").read_text()
+
+
+def test_training_tools_are_on_path_after_pip_install():
+    text = " ".join((REPO / "README.md").read_text().split())
+    assert "After `pip install .` (and in the `.venv` that `make` creates) the `monopcc-*` commands are on PATH" in text
+    bin_dir = Path(sys.prefix) / "bin"
+    found = shutil.which("monopcc-train", path=str(bin_dir))
+    assert found, f"monopcc-train is not in {bin_dir}"
+    done = subprocess.run([found, "--help"], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and "usage: monopcc-train" in done.stdout, done.stderr
