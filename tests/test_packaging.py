@@ -120,6 +120,7 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     node finds the bundled model in the workspace's share directory, depth arrives with the bag's stamps,
     the stamp age is a real figure under sim time, and both stop with status 0 on SIGINT."""
     import rclpy
+    from rcl_interfaces.srv import GetParameters
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image
     node_line = readme_command("ros2 run monopcc_ros depth_node ")
@@ -139,6 +140,15 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
         deadline = time.monotonic() + 150
         while len(stamps) < 10 and time.monotonic() < deadline and all(p.poll() is None for p in processes.values()):
             executor.spin_once(timeout_sec=0.1)
+        # what `ros2 param get /depth_node backend` and `… resolved_backend` answer
+        parameters = {}
+        get = listener.create_client(GetParameters, "/depth_node/get_parameters")
+        if stamps and get.wait_for_service(timeout_sec=10.0):
+            future = get.call_async(GetParameters.Request(names=["backend", "resolved_backend", "resolved_device"]))
+            executor.spin_until_future_complete(future, timeout_sec=10.0)
+            if future.done():
+                parameters = dict(zip(("backend", "resolved_backend", "resolved_device"),
+                                      (v.string_value for v in future.result().values)))
         for process in processes.values():
             if process.poll() is None:
                 process.send_signal(signal.SIGINT)
@@ -155,6 +165,9 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     assert f"using the bundled model {share}/" in node_log, node_log[-3000:]
     assert status == {"node": 0, "player": 0}, f"{status}\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
     assert "[ERROR]" not in player_log and "Failed to publish" not in player_log, player_log
+    assert parameters.get("backend") == "auto" and parameters.get("resolved_device") == "cpu", parameters
+    assert parameters["resolved_backend"] in ("bf16", "channels_last", "fp32")  # what `auto` chose
+    assert f"backend {parameters['resolved_backend']} on cpu" in node_log
     age = re.findall(r"stamp age ([^,;]+)", node_log)[-1]
     assert re.fullmatch(r"-?[\d.]+/-?[\d.]+ ms", age), age  # not "n/a": the node follows the bag's /clock
 
