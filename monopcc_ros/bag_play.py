@@ -138,7 +138,7 @@ class BagPlayer:
     def play(self, should_stop=lambda: False) -> PlayStats:
         """Publish until the bag ends (or forever with `loop`), `should_stop()` is true or rclpy shuts down
         (SIGINT, SIGTERM); the last two set `interrupted`."""
-        stats = PlayStats(published={self.publishers[t].topic_name: 0 for t in self.topics})
+        stats = self.stats = PlayStats(published={self.publishers[t].topic_name: 0 for t in self.topics})
         while True:
             stats.passes += 1
             wall_start, played = time.monotonic(), 0
@@ -201,8 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         if rclpy.ok():
             log.error(str(error))
             status = 2
-    except KeyboardInterrupt:
-        pass
+    except KeyboardInterrupt:  # SIGINT between rclpy's checks: as interrupted as a shutdown
+        stats = getattr(player, "stats", None)
+        if stats is not None:
+            stats.interrupted = True
     finally:
         if player is not None:
             player.close()

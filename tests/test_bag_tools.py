@@ -146,3 +146,27 @@ def test_cli_errors_are_clear(small_bag, tmp_path, ros_domain, capsys):
     with pytest.raises(SystemExit):
         play_main(["--help"])
     assert "--start-offset" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_play_cli_publishes_the_bags_clock_and_exits_0_on_a_signal(context, small_bag, signum):
+    from rosgraph_msgs.msg import Clock
+    proc = subprocess.Popen([sys.executable, "-m", "monopcc_ros.bag_play", str(small_bag), "--loop", "--clock", "100"],
+                            env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    node = rclpy.create_node("listener", context=context)
+    ticks, images = [], []
+    node.create_subscription(Clock, "/clock", lambda m: ticks.append(m.clock.sec * 10**9 + m.clock.nanosec), 10)
+    node.create_subscription(Image, IMAGE_TOPIC, images.append, 10)
+    executor, thread = _spin(context, node)
+    try:
+        assert _wait(lambda: len(images) >= 2 * FRAMES and len(ticks) >= 20, 30.0), (len(images), len(ticks))
+    finally:
+        proc.send_signal(signum)
+        output, _ = proc.communicate(timeout=20)
+        executor.shutdown()
+    assert proc.returncode == 0, output
+    assert "[ERROR]" not in output and "Failed to publish" not in output and "Traceback" not in output, output
+    assert "stopped: published" in output
+    # bag time, from the first message's recorded time through each (looped) pass
+    assert all(T0 <= t <= T0 + FRAMES * PERIOD_NS for t in ticks), (ticks[:3], T0)
+    assert any(b < a for a, b in zip(ticks, ticks[1:]))  # the loop starts the clock over

@@ -308,17 +308,31 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
     print(f"depth_node stopped {stopped_in:.2f} s after SIGTERM")
 
 
-def test_demo_leaves_bag_previews_video_plot_and_summary(random_model, ros_domain, tmp_path, capsys):
+def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recording(ros_domain, tmp_path, capsys):
     import json
     from monopcc_ros.demo import main as demo
+    torch.manual_seed(0)
+    model = export_model(tmp_path / "random_lite16.pt", build_depth_net("lite", width=16), PoseNet(width=16),
+                         depth_net_name="lite", depth_net_kwargs={"width": 16}, pose_net_kwargs={"width": 16},
+                         input_height=64, input_width=96, K_normalised=K_NORM, min_depth=0.1, max_depth=100.0)
     out = tmp_path / "demo"
-    assert demo(["--out", str(out), "--model", str(random_model), "--rate", "2.0", "--backend", "fp32"]) == 0
+    assert demo(["--out", str(out), "--model", str(model), "--rate", "1.0", "--backend", "fp32"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     with BagReader(out / "output_bag") as bag:
-        assert bag.message_count("/depth") == summary["frames_out"] > 0
+        assert bag.message_count("/depth/image_rect") == summary["frames_out"] > 0
+        assert bag.message_count("/diagnostics") > 0
+    # three processes, each with its own log: the player, the node (its final summary) and the recorder
+    logs = {name: (out / "logs" / f"{name}.log").read_text() for name in ("bag_play", "depth_node", "bag_record")}
+    assert "published 200 messages" in logs["bag_play"] and "/clock" in logs["bag_play"]
+    assert f"frames in {summary['frames_in']}, out {summary['frames_out']}" in logs["depth_node"]
+    assert f"/depth/image_rect {summary['frames_out']}" in logs["bag_record"]
     assert len(list((out / "frames").glob("*.png"))) == summary["frames_out"]
     assert (out / "preview.mp4").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
-    assert summary["frames_in"] >= summary["frames_out"] + summary["dropped"]
+    assert summary["frames_in_bag"] == 100 and summary["frames_in"] >= summary["frames_out"] + summary["dropped"]
+    # a small model in its own process keeps up with most frames even on a loaded machine (in one
+    # process with the player and the recorder, the bundled model's node lost 70 % of them)
+    assert summary["processed_share"] >= 0.5, summary
     assert 0 < summary["abs_rel_median_scaled"] < 10 and summary["latency_ms_p95"] >= summary["latency_ms_median"]
+    assert summary["stamp_age_ms_median"] is not None and abs(summary["stamp_age_ms_median"]) < 1000  # sim time
     printed = capsys.readouterr().out
-    assert f"frames in {summary['frames_in']}, out {summary['frames_out']}" in printed and "Abs Rel" in printed
+    assert "frames processed" in printed and "receive→publish median / p95" in printed and "pictures:" in printed
