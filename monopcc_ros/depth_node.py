@@ -184,10 +184,12 @@ class DepthNodeCore:
         unknown = sorted(name for name in given if not self.has_parameter(name) and name not in REPORTED)
         if unknown:
             raise ValueError(f"unknown parameter(s) {', '.join(unknown)}; see depth_node --help")
+        for name, description in REPORTED.items():  # a `ros2 param dump` used as a params file has them
+            self.declare_parameter(name, "", ParameterDescriptor(description=description + " (read-only)"),
+                                   ignore_override=True)
         if reported := sorted(given & set(REPORTED)):
-            raise ValueError(f"{', '.join(reported)} are reported by the node and cannot be set")
-        for name, description in REPORTED.items():
-            self.declare_parameter(name, "", ParameterDescriptor(description=description + " (read-only)"))
+            self.get_logger().warning(f"ignoring the given {', '.join(reported)}: the node reports "
+                                      f"{'them' if len(reported) > 1 else 'it'} once the engine is built")
         if (reason := check_parameters(self._values())) is not None:
             raise ValueError(reason)
         self._internal_setter = None  # thread that may set REPORTED parameters

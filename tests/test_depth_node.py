@@ -273,8 +273,10 @@ def test_parameters_are_validated_with_reasons(graph, random_model):
         _depth_node(context, random_model, backend="tpu")
     with pytest.raises(ValueError, match="model file not found"):
         _depth_node(context, "/nonexistent/model.pt")
-    with pytest.raises(ValueError, match="resolved_device are reported by the node"):
-        _depth_node(context, random_model, resolved_device="cuda")
+    # a `ros2 param dump` used as a params file carries the reported ones: ignored, not an error
+    dumped = add(_depth_node(context, random_model, resolved_device="cuda", resolved_backend="onnx"))
+    assert (dumped.get_parameter("resolved_device").value, dumped.get_parameter("resolved_backend").value) == \
+        ("cpu", "fp32")
 
 
 def test_config_file_documents_every_parameter_with_its_default():

@@ -323,3 +323,29 @@ def test_managed_node_through_its_lifecycle_services(graph, model):
     assert _wait(lambda: len(depth) == 2 and depth[-1].header.stamp.sec == 3, 10.0), node.summary()
     assert transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
     assert state() == State.PRIMARY_STATE_FINALIZED and node.engine is None
+
+
+def test_depth_node_managed_flag_starts_unconfigured_and_stops_on_sigint(model, ros_domain):
+    import os
+    import signal
+    import subprocess
+    import sys
+    process = subprocess.Popen([sys.executable, "-m", "monopcc_ros.depth_node", "--managed", "--ros-args", "-p",
+                                f"model:={model}", "-p", "backend:=fp32"], cwd=REPO, env=dict(os.environ),
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        with spinning_graph(lambda c: MultiThreadedExecutor(num_threads=2, context=c)) as (context, add):
+            client = add(rclpy.create_node("lifecycle_manager", context=context))
+            get_state = client.create_client(GetState, "/depth_node/get_state")
+            assert _call(get_state, GetState.Request(), timeout=60.0).current_state.label == "unconfigured"
+            change = client.create_client(ChangeState, "/depth_node/change_state")
+            request = ChangeState.Request(transition=Transition(id=Transition.TRANSITION_CONFIGURE))
+            assert _call(change, request, timeout=60.0).success
+            assert _call(get_state, GetState.Request()).current_state.label == "inactive"
+        process.send_signal(signal.SIGINT)
+        output, _ = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+    assert process.returncode == 0, output
+    assert "configured: model loaded" in output and "Traceback" not in output
