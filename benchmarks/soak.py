@@ -86,7 +86,7 @@ class Listener:
 def start_node(model: Path, backend: str) -> subprocess.Popen:
     command = [sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p", f"model:={model}",
                "-p", f"backend:={backend}", "-p", "image_transport:=compressed", "-p", "summary_period:=0.0",
-               "-r", "image:=/soak/image", "-r", "camera_info:=/soak/camera_info", "-r", "depth:=/soak/depth"]
+               "-r", "image:=/soak/image", "-r", "camera_info:=/soak/camera_info", "-r", "depth/image_rect:=/soak/depth"]
     return subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
 
 
