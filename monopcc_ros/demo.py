@@ -338,7 +338,8 @@ def table(summary: dict) -> str:
         return "met" if ok else "MISSED"
     share, p95 = summary["processed_share"], summary["latency_ms_p95"]
     rows = [
-        ("frames in the bag", f"{summary['frames_in_bag']}", ""),
+        ("frames in the bag / received by the node", f"{summary['frames_in_bag']} / {summary['frames_in']}",
+         "best-effort input: a frame the node's executor is too late for is replaced"),
         ("frames processed", f"{summary['frames_out']} ({share:.0%})",
          f"≥ {TARGETS['processed_share']:.0%}: {met(share >= TARGETS['processed_share'])}"),
         ("dropped (busy) / errors", f"{summary['dropped']} / {summary['errors']}", ""),
