@@ -42,10 +42,21 @@ def evaluate_depth_image(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
     if gt_depth.ndim != 2 or np.asarray(pred_disp).ndim != 2:
         raise ValueError(f"need 2-D maps, got gt {gt_depth.shape} and prediction {np.shape(pred_disp)}")
     height, width = gt_depth.shape
-    pred_disp = cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
-    pred_depth = 1.0 / pred_disp
+    pred_depth = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
+    return evaluate_depth_map(gt_depth, pred_depth, min_depth, max_depth, median_scaling, scale_factor)
+
+
+def evaluate_depth_map(gt_depth: np.ndarray, pred_depth: np.ndarray, min_depth: float = 1e-3,
+                       max_depth: float = 150.0, median_scaling: bool = True, scale_factor: float = 1.0) -> tuple:
+    """Errors of a predicted depth map (H,W) (e.g. what depth_node publishes, NaN invalid) against
+    ground truth (H,W) of the same size: mask (ground truth in range, prediction finite), times
+    `scale_factor`, median scaling when asked, clip. Returns (errors dict, ratio; 1.0 without scaling)."""
+    gt_depth = np.asarray(gt_depth, dtype=np.float32)
+    pred_depth = np.asarray(pred_depth, dtype=np.float32)
+    if gt_depth.shape != pred_depth.shape:
+        raise ValueError(f"ground truth {gt_depth.shape} and prediction {pred_depth.shape} differ in size")
     with np.errstate(invalid="ignore"):
-        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
+        mask = (gt_depth > min_depth) & (gt_depth < max_depth) & np.isfinite(pred_depth)
     if not mask.any():
         raise ValueError(f"no ground-truth pixel inside ({min_depth}, {max_depth})")
     gt = gt_depth[mask]

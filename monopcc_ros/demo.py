@@ -35,7 +35,8 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
                               image_from_msg, pose_from_odometry, stamp_to_ns)
-from monopcc.metrics import compute_ate, compute_depth_errors  # noqa: E402
+from monopcc.evaluation import aligned_trajectory  # noqa: E402
+from monopcc.metrics import compute_ate, evaluate_depth_map  # noqa: E402
 from monopcc.visualize import colorize_depth, colorize_error  # noqa: E402
 from monopcc_ros.diagnostics import status_values  # noqa: E402
 
@@ -233,12 +234,12 @@ def side_by_side(rgb: np.ndarray, depth: np.ndarray, gt: np.ndarray | None) -> t
         gt = cv2.resize(gt, (width, height), interpolation=cv2.INTER_NEAREST) if gt.shape != depth.shape else gt
         valid = np.isfinite(gt) & (gt > 0) & np.isfinite(depth)
         low, high = np.percentile(gt[valid], (2, 98)) if valid.any() else (None, None)
-        scaled = depth * (np.median(gt[valid]) / np.median(depth[valid])) if valid.any() else depth
-        error = np.full(depth.shape, np.nan, np.float32)
-        error[valid] = np.abs(scaled[valid] - gt[valid]) / gt[valid]
+        scaled, error = depth, np.full(depth.shape, np.nan, np.float32)
         if valid.any():
-            abs_rel = (compute_depth_errors(gt[valid], scaled[valid])["abs_rel"],
-                       compute_depth_errors(gt[valid], depth[valid])["abs_rel"])
+            errors, ratio = evaluate_depth_map(gt, depth)
+            abs_rel = (errors["abs_rel"], evaluate_depth_map(gt, depth, median_scaling=False)[0]["abs_rel"])
+            scaled = depth * ratio
+            error[valid] = np.abs(scaled[valid] - gt[valid]) / gt[valid]
         panels += [colorize_depth(scaled, low, high), colorize_depth(gt, low, high), colorize_error(error, 0.3)]
     else:
         panels += [colorize_depth(depth)] + [np.zeros_like(panels[0])] * 2
@@ -264,22 +265,12 @@ def write_video(frames: list[np.ndarray], path: Path, fps: float) -> Path:
     return gif
 
 
-def aligned_trajectory(gt_poses: list[np.ndarray], odom_poses: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (N, 3) of ground truth (in the first camera's frame) and odometry scaled by least squares."""
-    first = np.linalg.inv(gt_poses[0])
-    gt = np.array([(first @ p)[:3, 3] for p in gt_poses])
-    odom = np.array([p[:3, 3] for p in odom_poses])
-    odom = odom - odom[0]
-    scale = float(np.sum(gt * odom) / max(np.sum(odom ** 2), 1e-18))
-    return gt, odom * scale
-
-
 def plot_trajectory(gt: np.ndarray, odom: np.ndarray, ate: float, path: Path) -> None:
     """Top (x–z) and side (z–y) views of both trajectories in the first camera's optical frame."""
     figure, axes = plt.subplots(1, 2, figsize=(10, 4.5))
     for axis, (i, j, names) in zip(axes, ((0, 2, "x, z"), (2, 1, "z, y"))):
         axis.plot(gt[:, i] * 1e3, gt[:, j] * 1e3, "k-", label="ground truth")
-        axis.plot(odom[:, i] * 1e3, odom[:, j] * 1e3, "r.-", markersize=3, label="odom (scale-aligned)")
+        axis.plot(odom[:, i] * 1e3, odom[:, j] * 1e3, "r.-", markersize=3, label="odom (sim(3)-aligned)")
         axis.set_xlabel(f"{names.split(', ')[0]} (mm)")
         axis.set_ylabel(f"{names.split(', ')[1]} (mm)")
         axis.axis("equal")
@@ -315,7 +306,9 @@ def score(bag: Path, output_bag: Path, out: Path, fps: float) -> dict:
         result["video"] = str(write_video(panels, out / "preview.mp4", fps))
     stamps = [s for s in sorted(odom) if s in gt_pose]
     if len(stamps) > 2:
-        gt, aligned = aligned_trajectory([gt_pose[s] for s in stamps], [odom[s] for s in stamps])
+        odom_T_cam = np.stack([odom[s] for s in stamps])
+        gt, aligned = aligned_trajectory(np.stack([gt_pose[s] for s in stamps]),
+                                         np.linalg.inv(odom_T_cam[:-1]) @ odom_T_cam[1:])
         ate = compute_ate(gt, aligned)
         plot_trajectory(gt, aligned, ate, out / "trajectory.png")
         result.update(ate_m=round(ate, 6), trajectory_plot=str(out / "trajectory.png"))

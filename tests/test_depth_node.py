@@ -16,7 +16,7 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT
                               pose_from_odometry, stamp_to_ns)
 from monopcc.data.images import decode_compressed_depth
 from monopcc.inference import bundled_model_path
-from monopcc.metrics import compute_ate, compute_depth_errors
+from monopcc.metrics import compute_ate, evaluate_depth_map
 from monopcc.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros import conversions as cv
@@ -130,9 +130,7 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
         pred = np.frombuffer(msg.data, "<f4").reshape(msg.height, msg.width)
         assert not np.isinf(pred).any()
         gt = gt_depth[stamp_to_ns(msg.header.stamp)]
-        valid = np.isfinite(gt) & (gt > 0) & np.isfinite(pred)
-        ratio = np.median(gt[valid]) / np.median(pred[valid])
-        abs_rels.append(compute_depth_errors(gt[valid], pred[valid] * ratio)["abs_rel"])
+        abs_rels.append(evaluate_depth_map(gt, pred)[0]["abs_rel"])
     abs_rel = float(np.mean(abs_rels))
     print(f"{model}: median-scaled Abs Rel over {len(depth)} recorded frames: {abs_rel:.4f} "
           f"(models/README.md: {threshold})")
