@@ -155,8 +155,9 @@ def _nets_state_from_model_file(path: Path) -> tuple[dict, dict]:
     return payload["depth_state_dict"], payload["pose_state_dict"]
 
 
-def init_from(depth_net: nn.Module, pose_net: nn.Module, path: str | Path) -> None:
-    """Both networks from a run directory, an exported model file or an official MonoPCC folder."""
+def init_from(depth_net: nn.Module | None, pose_net: nn.Module | None, path: str | Path) -> None:
+    """Both networks from a run directory, an exported model file or an official MonoPCC folder (a network
+    given as None is left as it is: `init_from(None, pose_net, path)` takes the PoseNet alone)."""
     path = Path(path)
     if is_official_folder(path):
         official = load_official_folder(path)
@@ -168,6 +169,8 @@ def init_from(depth_net: nn.Module, pose_net: nn.Module, path: str | Path) -> No
     else:
         raise InitWeightsError(f"{path}: neither a run directory, a model file nor an official weights folder")
     for net, state, what in ((depth_net, depth_state, "depth"), (pose_net, pose_state, "pose")):
+        if net is None:
+            continue
         try:
             net.load_state_dict(state)
         except RuntimeError as e:

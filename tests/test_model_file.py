@@ -124,3 +124,18 @@ def test_a_pickle_carrying_code_is_refused_without_running_it(tmp_path):
     with pytest.raises(ModelFileError, match="not a readable model file"):
         load_model(path)
     assert not _Payload.marker.exists()
+
+
+def test_init_pose_from_takes_the_pose_net_alone(tmp_path):
+    from monopcc.init_weights import init_from
+    torch.manual_seed(0)
+    source = tmp_path / "source.pt"
+    export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
+                 depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=64, input_width=64,
+                 K_normalised=np.eye(3), min_depth=0.1, max_depth=100.0)
+    depth_net, pose_net = build_depth_net("lite", width=8), PoseNet(width=8)
+    depth_before = {k: v.clone() for k, v in depth_net.state_dict().items()}
+    init_from(None, pose_net, source)
+    stored = torch.load(source, weights_only=True)
+    assert all(torch.equal(v, stored["pose_state_dict"][k]) for k, v in pose_net.state_dict().items())
+    assert all(torch.equal(v, depth_before[k]) for k, v in depth_net.state_dict().items())

@@ -137,6 +137,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "or a torchvision ResNet18 file")
     parser.add_argument("--init-from", type=Path, metavar="PATH",
                         help="both networks from a previous run, a model file or an official MonoPCC folder")
+    parser.add_argument("--init-pose-from", type=Path, metavar="PATH",
+                        help="the PoseNet alone from a previous run, a model file or an official folder (after "
+                             "--init-from)")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     _add_config_flags(parser)
     return parser
@@ -219,6 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(config.seed)
     try:
         result = run_training(config, spec, run_dir, init_from_path=args.init_from,
+                              init_pose_from_path=args.init_pose_from,
                               init_depth_encoder_path=args.init_depth_encoder,
                               init_pose_encoder_path=args.init_pose_encoder, resume=args.resume is not None,
                               override=args.override, provenance=_provenance(argv, config))
