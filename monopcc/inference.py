@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import copy
 import logging
+import hashlib
 import math
+import os
 import sys
 import tempfile
 import time
@@ -31,7 +33,6 @@ from torch import nn
 
 from monopcc.geometry import disp_to_depth, transformation_from_parameters
 
-BACKENDS = ("auto", "fp32", "channels_last", "bf16", "compile", "cuda", "onnx")
 DEPTH_UNIT_METRES = {"m": 1.0, "mm": 1e-3}
 PARITY_MAX_ABS_REL = 0.01
 
@@ -61,36 +62,149 @@ def cpu_supports_bf16() -> bool:
     return torch.backends.cpu.get_cpu_capability() == "AVX512_BF16"  # not Linux, or no /proc
 
 
+def resolve_device(device: str) -> str:
+    """"auto" → "cuda" when torch sees a GPU, else "cpu"; any other device name is returned unchanged."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return str(device)
+
+
+class Backend:
+    """One backend as a strategy: where it runs, its dtype and memory layout, and how it builds a head.
+
+    Subclasses override what differs. `fold`: Conv+BatchNorm folded first. `layout`: memory format of
+    the weights and the prepared frames. `unavailable()`: why it cannot run here, or None.
+    `dtype(cuda_dtype)`: dtype of weights and frames. `build(head, example, cache_dir)`: the callable
+    that runs a head (already folded, cast and moved) on inputs shaped like `example`.
+    """
+
+    name = ""
+    on_gpu = False
+    fold = True
+    layout = torch.channels_last
+
+    def unavailable(self) -> str | None:
+        return None
+
+    def dtype(self, cuda_dtype: torch.dtype) -> torch.dtype:
+        return torch.float32
+
+    def build(self, head: nn.Module, example: torch.Tensor, cache_dir):
+        return head
+
+
+class _Fp32(Backend):
+    name, fold, layout = "fp32", False, torch.contiguous_format
+
+
+class _ChannelsLast(Backend):
+    name = "channels_last"
+
+
+class _Bf16(Backend):
+    """bf16 weights and activations (CPU autocast would re-cast every op)."""
+
+    name = "bf16"
+
+    def unavailable(self):
+        if not cpu_supports_bf16():
+            return ("backend 'bf16' needs a CPU with avx512_bf16 or AMX; this one has neither "
+                    "(bf16 would be emulated and slower than fp32): use 'channels_last'")
+        return None
+
+    def dtype(self, cuda_dtype):
+        return torch.bfloat16
+
+
+class _Compile(Backend):
+    """The bf16 (else channels_last) setting under `torch.compile` with frozen weights: inductor fuses the
+    elementwise work into few kernels and packs the weights for oneDNN once. Minutes at start-up on 2 cores."""
+
+    name = "compile"
+
+    def dtype(self, cuda_dtype):
+        return torch.bfloat16 if cpu_supports_bf16() else torch.float32
+
+    def build(self, head, example, cache_dir):
+        import torch._inductor.config as inductor_config
+        inductor_config.freezing = True  # weights as constants: folded, pre-packed, never re-read as parameters
+        compiled = torch.compile(head, dynamic=False)
+        with torch.inference_mode():
+            compiled(example)  # compiles now, at start-up
+        return compiled
+
+
+class _Cuda(Backend):
+    """fp16 or bf16 (`cuda_dtype`) weights under autocast on an NVIDIA GPU."""
+
+    name, on_gpu = "cuda", True
+
+    def unavailable(self):
+        return None if torch.cuda.is_available() else "backend 'cuda' asked for, but torch sees no CUDA GPU"
+
+    def dtype(self, cuda_dtype):
+        return cuda_dtype
+
+    def build(self, head, example, cache_dir):
+        def run(x):
+            with torch.autocast("cuda", dtype=example.dtype):
+                return head(x)
+        return run
+
+
+class _Onnx(Backend):
+    """onnxruntime's CPU provider on a float32 export of the head (exported once per model and size)."""
+
+    name, fold, layout = "onnx", False, torch.contiguous_format
+
+    def unavailable(self):
+        import importlib.util
+        if importlib.util.find_spec("onnxruntime") is None:
+            return "backend 'onnx' needs onnxruntime, which is not installed: pip install 'monopcc_ros[onnx]'"
+        return None
+
+    def build(self, head, example, cache_dir):
+        return _onnx_runner(head, example, cache_dir)
+
+
+STRATEGIES = {backend.name: backend for backend in (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx())}
+BACKENDS = ("auto",) + tuple(STRATEGIES)
+
+
 def resolve_backend(backend: str, device: str) -> str:
-    """"auto" → cuda | bf16 | channels_last for this machine; other names are checked for availability."""
+    """"auto" → cuda | bf16 | channels_last for this device; other names are checked for availability."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    on_gpu = str(device).startswith("cuda")
+    on_gpu = resolve_device(device).startswith("cuda")
     if backend == "auto":
-        return "cuda" if on_gpu else ("bf16" if cpu_supports_bf16() else "channels_last")
-    if (backend == "cuda") != on_gpu:
+        backend = "cuda" if on_gpu else ("bf16" if cpu_supports_bf16() else "channels_last")
+    strategy = STRATEGIES[backend]
+    if strategy.on_gpu != on_gpu:
         raise BackendUnavailable(f"backend {backend!r} does not run on device {device!r}: "
                                  "use backend 'cuda' with device 'cuda[:N]' and a CPU backend otherwise")
-    if on_gpu and not torch.cuda.is_available():
-        raise BackendUnavailable(f"device {device!r} asked for, but torch sees no CUDA GPU")
-    if backend == "bf16" and not cpu_supports_bf16():
-        raise BackendUnavailable("backend 'bf16' needs a CPU with avx512_bf16 or AMX; this one has neither "
-                                 "(bf16 would be emulated and slower than fp32): use 'channels_last'")
+    reason = strategy.unavailable()
+    if reason is not None:
+        raise BackendUnavailable(reason)
     return backend
 
 
 def fold_batch_norm(module: nn.Module) -> nn.Module:
-    """A copy of `module` with each Conv2d→BatchNorm2d folded into one Conv2d (eval-mode arithmetic).
+    """A copy of `module` with each Conv2d→BatchNorm2d folded into one Conv2d (eval-mode arithmetic)."""
+    return _fold_in_place(copy.deepcopy(module))
 
-    Networks that torch.fx cannot trace (data-dependent control flow, as in MPViT) are returned as an
-    unfolded copy.
-    """
+
+def _fold_in_place(module: nn.Module) -> nn.Module:
+    """Fold `module` as one torch.fx graph where it traces; where it does not (shape-dependent code, as in
+    MonoViT's transformer), fold each child on its own, so that its convolution units are still folded."""
     from torch.fx.experimental.optimization import fuse
+    if not any(isinstance(m, nn.BatchNorm2d) for m in module.modules()):
+        return module
     try:
-        return fuse(copy.deepcopy(module))
-    except Exception as error:  # torch.fx raises TraceError and assorted errors on untraceable code
-        log.debug("Conv+BatchNorm folding skipped for %s: %s", type(module).__name__, error)
-        return copy.deepcopy(module)
+        return fuse(module, inplace=True)
+    except Exception:  # torch.fx raises TraceError and assorted errors on code it cannot trace
+        for name, child in module.named_children():
+            setattr(module, name, _fold_in_place(child))
+        return module
 
 
 def abs_rel(prediction: np.ndarray, reference: np.ndarray) -> float:
@@ -191,7 +305,8 @@ class Engine:
 
     depth_net, pose_net: the networks (copied, never modified). input_height/width: network input size
     (multiples of 32). Depth in metres = depth from `disp_to_depth(disp, min_depth, max_depth)` ×
-    `metric_scale` (model units) × the unit's metres (`depth_unit` "m" or "mm").
+    `metric_scale` (model units) × the unit's metres (`depth_unit` "m" or "mm"). device: "cpu", "cuda[:N]"
+    or "auto" (`resolve_device`). `startup_seconds`: building, compiling and warming up, parity excluded.
     """
 
     def __init__(self, depth_net: nn.Module, pose_net: nn.Module, *, input_height: int, input_width: int,
@@ -204,44 +319,52 @@ class Engine:
             raise ValueError(f"depth_unit must be one of {sorted(DEPTH_UNIT_METRES)}, got {depth_unit!r}")
         if not 0 < min_depth < max_depth:
             raise ValueError(f"need 0 < min_depth < max_depth, got {min_depth}, {max_depth}")
-        requested = backend
-        self.backend = resolve_backend(backend, device)
-        self.device = torch.device(device if self.backend == "cuda" else "cpu")
+        self.requested = backend
+        device = resolve_device(device)
         self.height, self.width = int(input_height), int(input_width)
         self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.metres_per_depth = float(metric_scale) * DEPTH_UNIT_METRES[depth_unit]
         self._source_nets = (depth_net, pose_net)
         self._settings = dict(input_height=input_height, input_width=input_width, min_depth=min_depth,
                               max_depth=max_depth, metric_scale=metric_scale, depth_unit=depth_unit)
-        frames = warmup_frames(self.height, self.width, count=max(warmup, 2))
-        self._build(cuda_dtype, onnx_dir)
-        self._allocate()
-        self._warm_up(frames[:warmup], requested)
-        self.parity = None
-        if check_parity and self.backend != "fp32":
-            self.parity = parity(self, Engine(depth_net, pose_net, **self._settings, backend="fp32", warmup=0,
-                                              check_parity=False), frames)
-            log.info("%s", self.parity)
-            if not self.parity.accepted:
-                if requested != "auto":
-                    raise BackendRejected(f"{self.parity}: more than {PARITY_MAX_ABS_REL:.0%} Abs Rel")
-                log.warning("%s: falling back to fp32 eager", self.parity)
-                self.backend, self.device = "fp32", torch.device("cpu")
-                self._build(cuda_dtype, onnx_dir)
-                self._allocate()
-                self._warm_up(frames[:warmup], requested)
+        self._cuda_dtype, self._onnx_dir = cuda_dtype, onnx_dir
+        self._frames_for_checks = warmup_frames(self.height, self.width, count=max(warmup, 2))
+        self._warmup = warmup
+        self._start(resolve_backend(backend, device), device)
+        self.parity = self.check_parity() if check_parity and self.backend != "fp32" else None
 
-    def _warm_up(self, frames, requested: str) -> None:
-        """Run a few frames so that the first live one is not slow (kernel selection, allocator, compile)."""
+    def _start(self, backend: str, device: str) -> None:
+        """Build the heads for `backend`, allocate the frame buffers and warm up (timed as start-up)."""
         started = time.perf_counter()
+        self.backend = backend
+        self.strategy = STRATEGIES[backend]
+        self.device = torch.device(device if self.strategy.on_gpu else "cpu")
+        self.dtype = self.strategy.dtype(self._cuda_dtype)
+        self.memory_format = self.strategy.layout
+        self._allocate()
+        self._depth, self._pose = self._build()
         try:
-            for frame in frames:
+            for frame in self._frames_for_checks[:self._warmup]:
                 self.infer(frame)
         except NonFiniteOutput as error:
             log.warning("warm-up: %s; frames giving NaN will be refused", error)
         self.reset()
-        log.info("inference backend %s (asked for %s) on %s, %d×%d, warm-up %.2f s", self.backend, requested,
-                 self.device, self.height, self.width, time.perf_counter() - started)
+        self.startup_seconds = time.perf_counter() - started
+        log.info("inference backend %s (asked for %s) on %s, %d×%d, start-up %.2f s", self.backend, self.requested,
+                 self.device, self.height, self.width, self.startup_seconds)
+
+    def check_parity(self) -> Parity:
+        """Compare this engine's depth with fp32 eager's on the warm-up frames. A departure above
+        `PARITY_MAX_ABS_REL` raises `BackendRejected`, or with backend "auto" falls back to fp32 eager."""
+        reference = Engine(*self._source_nets, **self._settings, backend="fp32", warmup=0, check_parity=False)
+        report = parity(self, reference, self._frames_for_checks)
+        log.info("%s", report)
+        if not report.accepted:
+            if self.requested != "auto":
+                raise BackendRejected(f"{report}: more than {PARITY_MAX_ABS_REL:.0%} Abs Rel")
+            log.warning("%s: falling back to fp32 eager", report)
+            self._start("fp32", "cpu")
+        return report
 
     @classmethod
     def from_model(cls, model, **kwargs) -> "Engine":
@@ -253,29 +376,16 @@ class Engine:
         return cls(model.depth_net, model.pose_net, **settings)
 
     # ------------------------------------------------------------------------------------------- building
-    def _build(self, cuda_dtype: torch.dtype, onnx_dir) -> None:
-        depth_net, pose_net = (copy.deepcopy(net).float().eval() for net in self._source_nets)
-        depth_head, pose_head = _DepthHead(depth_net), _PoseHead(pose_net)
-        self.memory_format = torch.contiguous_format
-        self.dtype = torch.float32
-        self._autocast = None
-        if self.backend == "onnx":
-            self._depth, self._pose = _onnx_runners(depth_head, pose_head, self.height, self.width, onnx_dir)
-            return
-        if self.backend != "fp32":
-            depth_head, pose_head = fold_batch_norm(depth_head), fold_batch_norm(pose_head)
-            self.memory_format = torch.channels_last
-        if self.backend == "cuda":
-            self.dtype = cuda_dtype
-            self._autocast = ("cuda", cuda_dtype)
-        elif self.backend == "bf16" or (self.backend == "compile" and cpu_supports_bf16()):
-            self.dtype = torch.bfloat16  # weights and activations: CPU autocast would re-cast every op
-        depth_head = depth_head.to(self.device, self.dtype).to(memory_format=self.memory_format)
-        pose_head = pose_head.to(self.device, self.dtype).to(memory_format=self.memory_format)
-        if self.backend == "compile":
-            log.warning("backend 'compile': torch.compile is building kernels, start-up takes tens of seconds")
-            depth_head, pose_head = torch.compile(depth_head, dynamic=False), torch.compile(pose_head, dynamic=False)
-        self._depth, self._pose = depth_head, pose_head
+    def _build(self) -> tuple:
+        """(depth head, pose head) as the strategy runs them: copied, folded, cast, laid out, built."""
+        heads = []
+        for wrap, net, example in zip((_DepthHead, _PoseHead), self._source_nets, (self._frames[0], self._pair)):
+            head = wrap(copy.deepcopy(net).float().eval())
+            if self.strategy.fold:
+                head = _fold_in_place(head)
+            head = head.to(self.device, self.dtype).to(memory_format=self.memory_format)
+            heads.append(self.strategy.build(head, torch.rand_like(example), self._onnx_dir))
+        return tuple(heads)
 
     def _allocate(self) -> None:
         """The per-frame buffers, made once: resized uint8 frame, two prepared frames, the pose pair."""
@@ -285,10 +395,9 @@ class Engine:
         self._resized = self._resized_tensor.numpy()
         self._resized_device = (torch.empty((h, w, 3), dtype=torch.uint8, device=self.device) if pin
                                 else self._resized_tensor)
-        frame_dtype = torch.float32 if self.backend == "onnx" else self.dtype
-        self._frames = [torch.empty((1, 3, h, w), dtype=frame_dtype, device=self.device)
+        self._frames = [torch.empty((1, 3, h, w), dtype=self.dtype, device=self.device)
                         .contiguous(memory_format=self.memory_format) for _ in range(2)]
-        self._pair = torch.empty((1, 6, h, w), dtype=frame_dtype, device=self.device
+        self._pair = torch.empty((1, 6, h, w), dtype=self.dtype, device=self.device
                                  ).contiguous(memory_format=self.memory_format)
         self._current = 0
         self._has_previous = False
@@ -316,12 +425,6 @@ class Engine:
         torch.mul(self._resized_device.permute(2, 0, 1).unsqueeze(0), 1.0 / 255.0, out=frame)
         return frame
 
-    def _run(self, net, x):
-        if self._autocast is None:
-            return net(x)
-        with torch.autocast(self._autocast[0], dtype=self._autocast[1]):
-            return net(x)
-
     def _sync(self) -> None:
         if self.device.type == "cuda":
             torch.cuda.synchronize(self.device)
@@ -341,14 +444,14 @@ class Engine:
         frame = self.prepare(rgb)
         self._sync()
         t1 = time.perf_counter()
-        disp = self._run(self._depth, frame)
+        disp = self._depth(frame)
         self._sync()
         t2 = time.perf_counter()
         T = None
         if pose and self._has_previous:
             self._pair[:, :3].copy_(self._frames[self._current ^ 1])
             self._pair[:, 3:].copy_(frame)
-            axisangle, translation = self._run(self._pose, self._pair)
+            axisangle, translation = self._pose(self._pair)
             T = transformation_from_parameters(axisangle.float(), translation.float())[0]
             T = T.to(torch.float64).cpu().numpy()
         self._sync()
@@ -390,26 +493,45 @@ def bundled_model_path() -> Path:
 
 
 # ------------------------------------------------------------------------------------------------- ONNX
-def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir: str | Path, height: int, width: int,
-                opset: int = 17) -> tuple[Path, Path]:
-    """Write `depth.onnx` ((1,3,H,W) → scale-0 disparity) and `pose.onnx` ((1,6,H,W) → axisangle,
-    translation (1,1,3)) with dynamic H and W; returns their paths."""
+_ONNX_HEADS = {_DepthHead: ("depth.onnx", ["disp"]), _PoseHead: ("pose.onnx", ["axisangle", "translation"])}
+
+
+def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int) -> None:
+    """One head to ONNX at `path`, dynamic H and W; written beside it first, then renamed into place."""
     import importlib.util
     if importlib.util.find_spec("onnx") is None:
         raise BackendUnavailable("ONNX export needs the 'onnx' package, which is not installed: "
                                  "pip install 'monopcc_ros[onnx]'")
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    heads = ((_DepthHead(copy.deepcopy(depth_net).float().eval()), 3, "depth.onnx", ["disp"]),
-             (_PoseHead(copy.deepcopy(pose_net).float().eval()), 6, "pose.onnx", ["axisangle", "translation"]))
-    paths = []
-    for head, channels, name, outputs in heads:
-        path = out_dir / name
-        torch.onnx.export(head, (torch.rand(1, channels, height, width),), str(path), input_names=["image"],
-                          output_names=outputs, opset_version=opset, dynamo=False,
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".export-") as scratch:
+        partial = Path(scratch) / path.name
+        torch.onnx.export(head, (example,), str(partial), input_names=["image"],
+                          output_names=_ONNX_HEADS[type(head)][1], opset_version=opset, dynamo=False,
                           dynamic_axes={"image": {2: "height", 3: "width"}})
+        os.replace(partial, path)
+
+
+def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir: str | Path, height: int, width: int,
+                opset: int = 17) -> tuple[Path, Path]:
+    """Write `depth.onnx` ((1,3,H,W) → scale-0 disparity) and `pose.onnx` ((1,6,H,W) → axisangle,
+    translation (1,1,3)) with dynamic H and W; returns their paths."""
+    paths = []
+    for head, channels in ((_DepthHead(copy.deepcopy(depth_net).float().eval()), 3),
+                           (_PoseHead(copy.deepcopy(pose_net).float().eval()), 6)):
+        path = Path(out_dir) / _ONNX_HEADS[type(head)][0]
+        _export_head(head, torch.rand(1, channels, height, width), path, opset)
         paths.append(path)
     return paths[0], paths[1]
+
+
+def onnx_cache_key(head: nn.Module, example: torch.Tensor) -> str:
+    """A digest of the head's class, its weights, the input shape and the torch version: the name its
+    export is cached under, so that another model or input size never reuses a stale file."""
+    digest = hashlib.sha256(f"{type(head).__name__} {tuple(example.shape)} {torch.__version__}".encode())
+    for name, value in head.state_dict().items():
+        digest.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
+        digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()[:16]
 
 
 class _OnnxRunner:
@@ -424,17 +546,17 @@ class _OnnxRunner:
         return outputs[0] if len(outputs) == 1 else tuple(outputs)
 
 
-def _onnx_runners(depth_head: nn.Module, pose_head: nn.Module, height: int, width: int, onnx_dir):
-    try:
-        import onnxruntime
-    except ImportError as error:
-        raise BackendUnavailable("backend 'onnx' needs onnxruntime, which is not installed: "
-                                 "pip install 'monopcc_ros[onnx]'") from error
-    out_dir = Path(onnx_dir) if onnx_dir is not None else Path(tempfile.mkdtemp(prefix="monopcc-onnx-"))
-    depth_path, pose_path = out_dir / "depth.onnx", out_dir / "pose.onnx"
-    if not (depth_path.is_file() and pose_path.is_file()):
-        depth_path, pose_path = export_onnx(depth_head.depth_net, pose_head.pose_net, out_dir, height, width)
+def _onnx_runner(head: nn.Module, example: torch.Tensor, cache_dir) -> _OnnxRunner:
+    """An onnxruntime session of `head`: exported into `cache_dir` under `onnx_cache_key` and reused from
+    there, or, without `cache_dir`, exported into a temporary folder that is removed once loaded."""
+    import onnxruntime
     options = onnxruntime.SessionOptions()
     options.intra_op_num_threads = torch.get_num_threads()
-    return tuple(_OnnxRunner(onnxruntime.InferenceSession(str(p), options, providers=["CPUExecutionProvider"]))
-                 for p in (depth_path, pose_path))
+    stem, suffix = _ONNX_HEADS[type(head)][0].split(".")
+    with tempfile.TemporaryDirectory(prefix="monopcc-onnx-") as scratch:
+        folder = Path(cache_dir) if cache_dir is not None else Path(scratch)
+        path = folder / f"{stem}-{onnx_cache_key(head, example)}.{suffix}"
+        if not path.is_file():
+            _export_head(head, example, path, opset=17)
+        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    return _OnnxRunner(session)
