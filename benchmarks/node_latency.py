@@ -47,11 +47,12 @@ SUMMARY = re.compile(
     r"network ([\d.]+)/([\d.]+) ms, node overhead ([-\d.]+)/([-\d.]+) ms")
 
 
-def random_model(height: int, width: int) -> Path:
-    """Randomly initialised lite networks as a model file: speed does not depend on the weights."""
+def random_model(height: int, width: int, depth_net: str = "lite") -> Path:
+    """Randomly initialised networks (`depth_net` DepthNet, ResNet18 PoseNet) as a model file: speed does
+    not depend on the weights."""
     torch.manual_seed(0)
-    path = Path(tempfile.mkdtemp(prefix="node-latency-")) / "lite_random.pt"
-    return export_model(path, build_depth_net("lite"), PoseNet(), depth_net_name="lite", depth_net_kwargs={},
+    path = Path(tempfile.mkdtemp(prefix="node-latency-")) / f"{depth_net}_random.pt"
+    return export_model(path, build_depth_net(depth_net), PoseNet(), depth_net_name=depth_net, depth_net_kwargs={},
                         input_height=height, input_width=width,
                         K_normalised=[[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]], min_depth=0.1, max_depth=100.0)
 
@@ -59,8 +60,8 @@ def random_model(height: int, width: int) -> Path:
 def run_rate(model: Path, rate: float, seconds: float, frames, args) -> dict:
     """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll)."""
     command = [sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p", f"model:={model}",
-               "-p", "summary_period:=0.0", "-p", f"backend:={args.backend}", "-r", "image:=/bench/image",
-               "-r", "depth:=/bench/depth", "-r", "odom:=/bench/odom"]
+               "-p", "summary_period:=0.0", "-p", f"backend:={args.backend}", "-p", f"device:={args.device}",
+               "-r", "image:=/bench/image", "-r", "depth:=/bench/depth", "-r", "odom:=/bench/odom"]
     if args.input_size:
         height, width = args.input_size.split("x")
         command += ["-p", f"input_height:={height}", "-p", f"input_width:={width}"]
@@ -137,6 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", help="model file (default: the bundled model, else random lite networks)")
     parser.add_argument("--input-size", default="256x320", help="network input HxW (default 256x320; '' = the model's)")
     parser.add_argument("--backend", default="auto", help="depth_node backend (default auto)")
+    parser.add_argument("--device", default="auto", help="depth_node device: auto | cpu | cuda[:N] (default auto)")
     args = parser.parse_args(argv)
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

@@ -16,8 +16,8 @@ against fp32 eager when built (`parity`), and refused when its depth departs by 
 from __future__ import annotations
 
 import copy
-import logging
 import hashlib
+import logging
 import math
 import os
 import sys
