@@ -3,9 +3,10 @@
     .venv/bin/python benchmarks/inference.py                       # everything (several minutes on 2 cores)
     .venv/bin/python benchmarks/inference.py --nets lite --sizes 256x320 --repeats 20
 
-For each DepthNet (lite, monovit) and each network input size, one engine per backend is built on the
-same (randomly initialised, or `--model`) weights; the backends then run in interleaved rounds on frames
-of the sample bag, so that a noisy shared machine slows them alike. Printed per backend: median and p95
+For each DepthNet (lite, efficientnet_lite0 with the EfficientNet PoseNet, monovit) and each network
+input size, one engine per backend is built on the same (randomly initialised, or `--model`) weights;
+the backends then run in interleaved rounds on frames of the sample bag, so that a noisy shared machine
+slows them alike. Printed per backend: median and p95
 of the DepthNet forward, the PoseNet forward, the engine's own overhead (prepare + postprocess, i.e.
 everything except the forwards) and the whole frame; then the parity of each backend's depth against fp32
 eager on the same frames (max and median |Δdepth|, Abs Rel; refused above 1 %). Times are median, p95
@@ -106,7 +107,8 @@ def bench_size(nets, name: str, height: int, width: int, backends: list[str], fr
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--nets", default="lite,monovit", help="DepthNets to time (lite, monovit)")
+    parser.add_argument("--nets", default="lite,efficientnet_lite0,monovit",
+                        help="DepthNets to time (lite, efficientnet_lite0 with its PoseNet, monovit)")
     parser.add_argument("--sizes", default="128x160,192x256,256x320", help="HxW network input sizes")
     parser.add_argument("--backends", default="fp32,channels_last,bf16" + (",cuda" if torch.cuda.is_available() else ""),
                         help="backends to compare (add compile, onnx to try them)")
@@ -126,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
             model = resolve_model(args.model)
             nets = (model.depth_net, model.pose_net)
         else:
-            nets = (build_depth_net(name).eval(), PoseNet().eval())
+            pose_encoder = "efficientnet_lite0" if name == "efficientnet_lite0" else "resnet18"
+            nets = (build_depth_net(name).eval(), PoseNet(encoder=pose_encoder).eval())
         for size in args.sizes.split(","):
             height, width = (int(v) for v in size.split("x"))
             print(f"\n{name} DepthNet + PoseNet at {height}×{width}, batch 1:")

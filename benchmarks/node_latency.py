@@ -81,7 +81,7 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args) -> dict:
     for rgb in frames:
         encoding, step, data = encode_rgb8(rgb)
         messages.append(Image(height=rgb.shape[0], width=rgb.shape[1], encoding=encoding, step=step, data=data))
-    deadline = time.monotonic() + 120.0
+    deadline = time.monotonic() + 600.0  # backend compile builds its kernels at start-up
     while publisher.get_subscription_count() == 0 or node.count_publishers("/bench/depth") == 0:
         if time.monotonic() > deadline or node_process.poll() is not None:
             raise RuntimeError("depth_node did not come up:\n" + (node_process.stdout.read() if node_process.poll() is not None else ""))

@@ -8,10 +8,11 @@ One `Engine` holds a DepthNet and a PoseNet prepared for one backend and one net
 
 Backends (`BACKENDS`): "fp32" eager (the reference); "channels_last" (Conv+BatchNorm folded, NHWC);
 "bf16" (that, in bf16 weights and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best
-CPU setting under `torch.compile`: tens of seconds at start-up); "cuda" (fp16 or bf16 on an NVIDIA GPU,
-pinned host buffers and non-blocking copies); "onnx" (onnxruntime, when installed). "auto" takes cuda
-on a GPU, else bf16 where the CPU has it, else channels_last. Every backend but fp32 is checked
-against fp32 eager when built (`parity`), and refused when its depth departs by more than 1 % Abs Rel.
+CPU setting under `torch.compile` with frozen weights: the fastest here, minutes at start-up); "cuda"
+(fp32, fp16 or bf16 on an NVIDIA GPU, pinned host buffers and non-blocking copies); "onnx" (onnxruntime,
+when installed). Each is a `Backend` strategy in `STRATEGIES`. "auto" takes cuda on a GPU, else bf16
+where the CPU has it, else channels_last. Every backend but fp32 is checked against fp32 eager when
+built (`Engine.check_parity`), and refused when its depth departs by more than 1 % Abs Rel.
 """
 from __future__ import annotations
 
@@ -117,8 +118,8 @@ class _Bf16(Backend):
 
 
 class _Compile(Backend):
-    """The bf16 (else channels_last) setting under `torch.compile` with frozen weights: inductor fuses the
-    elementwise work into few kernels and packs the weights for oneDNN once. Minutes at start-up on 2 cores."""
+    """The bf16 (else channels_last) setting under `torch.compile`: frozen weights (folded, packed for oneDNN
+    once) and inductor's C++ wrapper (no Python between kernels). Minutes at start-up on 2 cores."""
 
     name = "compile"
 
@@ -127,15 +128,14 @@ class _Compile(Backend):
 
     def build(self, head, example, cache_dir):
         import torch._inductor.config as inductor_config
-        inductor_config.freezing = True  # weights as constants: folded, pre-packed, never re-read as parameters
         compiled = torch.compile(head, dynamic=False)
-        with torch.inference_mode():
+        with inductor_config.patch(freezing=True, cpp_wrapper=True), torch.inference_mode():
             compiled(example)  # compiles now, at start-up
         return compiled
 
 
 class _Cuda(Backend):
-    """fp16 or bf16 (`cuda_dtype`) weights under autocast on an NVIDIA GPU."""
+    """`cuda_dtype` weights on an NVIDIA GPU, under autocast when that is fp16 or bf16."""
 
     name, on_gpu = "cuda", True
 
@@ -146,6 +146,9 @@ class _Cuda(Backend):
         return cuda_dtype
 
     def build(self, head, example, cache_dir):
+        if example.dtype == torch.float32:
+            return head
+
         def run(x):
             with torch.autocast("cuda", dtype=example.dtype):
                 return head(x)

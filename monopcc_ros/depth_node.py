@@ -223,7 +223,8 @@ class DepthNode(Node):
         self.engine = Engine.from_model(model, **settings)
         self.model = model
         self._log.info(f"model {path}: {model.depth_net_name} DepthNet, network input "
-                       f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}"
+                       f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}, "
+                       f"start-up {self.engine.startup_seconds:.1f} s"
                        + (f" ({self.engine.parity})" if self.engine.parity else ""))
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
