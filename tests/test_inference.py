@@ -202,3 +202,55 @@ def test_official_weights_folder_loads_as_a_model(tmp_path):
             assert torch.equal(loaded.state_dict()[key], value), key
     with pytest.raises(ModelFileError, match="nor an official MonoPCC weights folder"):
         resolve_model(tmp_path)
+
+
+def _randomise_batch_norms(net):
+    generator = torch.Generator().manual_seed(1)
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            channels = module.num_features
+            module.running_mean.copy_(torch.randn(channels, generator=generator) * 0.1)
+            module.running_var.copy_(torch.rand(channels, generator=generator) + 0.5)
+            module.weight.data.copy_(torch.rand(channels, generator=generator) + 0.5)
+            module.bias.data.copy_(torch.randn(channels, generator=generator) * 0.1)
+    return net
+
+
+@pytest.mark.parametrize("name", ["efficientnet_lite0", "monovit"])
+def test_batch_norm_folds_into_every_convolution(name):
+    """EfficientNet (F.pad, depthwise convolutions, ReLU6) folds as one graph; MonoViT, which torch.fx cannot
+    trace as a whole, folds submodule by submodule. The outputs stay those of the unfolded network."""
+    from monopcc.inference import fold_batch_norm
+    torch.manual_seed(0)
+    net = _randomise_batch_norms(build_depth_net(name).eval())
+    folded = fold_batch_norm(net)
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in folded.modules())
+    image = torch.rand(1, 3, H, W)
+    with torch.no_grad():
+        for got, want in zip(folded(image), net(image)):
+            torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+
+
+def test_engine_resolves_device_auto(nets):
+    engine = _engine(nets, backend="auto", device="auto", check_parity=False)
+    assert engine.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
+    assert engine.backend == resolve_backend("auto", "auto") and engine.startup_seconds > 0
+
+
+@pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime not installed")
+def test_onnx_cache_is_keyed_by_model_and_size(nets, tmp_path):
+    """Another model or input size in the same cache folder gets its own export; scratch files are removed."""
+    depth_net, pose_net = nets
+    other = copy.deepcopy(depth_net)
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.5)
+    frame = _frames(1)[0]
+    for depth, height in ((depth_net, H), (other, H), (depth_net, 2 * H)):
+        engine = _engine((depth, pose_net), backend="onnx", onnx_dir=tmp_path, input_height=height)
+        reference = _engine((depth, pose_net), input_height=height)
+        assert abs_rel(engine.infer(frame).depth, reference.infer(frame).depth) < 1e-5
+    assert len(list(tmp_path.glob("depth-*.onnx"))) == 3 and len(list(tmp_path.glob("pose-*.onnx"))) == 2
+    assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".onnx")) == []
+    _engine(nets, backend="onnx", onnx_dir=tmp_path)  # a cache hit: no new file
+    assert len(list(tmp_path.iterdir())) == 5
