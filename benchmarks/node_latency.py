@@ -136,6 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rates", default="30,60", help="input rates in Hz (default 30,60)")
     parser.add_argument("--seconds", type=float, default=8.0, help="measured seconds per rate (default 8)")
     parser.add_argument("--model", help="model file (default: the bundled model, else random lite networks)")
+    parser.add_argument("--depth-net", help="random networks with this DepthNet instead (lite, efficientnet_lite0, monovit)")
     parser.add_argument("--input-size", default="256x320", help="network input HxW (default 256x320; '' = the model's)")
     parser.add_argument("--backend", default="auto", help="depth_node backend (default auto)")
     parser.add_argument("--device", default="auto", help="depth_node device: auto | cpu | cuda[:N] (default auto)")
@@ -144,6 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     if args.model:
         model = Path(args.model)
+    elif args.depth_net:
+        height, width = (int(v) for v in (args.input_size or "256x320").split("x"))
+        model = random_model(height, width, args.depth_net)
     else:
         try:
             model = bundled_model_path()
