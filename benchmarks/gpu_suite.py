@@ -74,7 +74,8 @@ def bench_engines(net_name: str, device: str, size: tuple, frames: list, repeats
             if i > 0:  # the first frame has no pose
                 times[mode]["depth"].append(result.timings["depth_forward"])
                 times[mode]["frame"].append(time.perf_counter() - started)
-    baseline = {part: stats(times[next(iter(times))][part])["median_ms"] for part in ("depth", "frame")} if times else {}
+    first = next(iter(times), None)
+    baseline = {part: stats(times[first][part])["median_ms"] for part in ("depth", "frame")} if first else {}
     for mode, (engine, startup) in engines.items():
         depth, frame = stats(times[mode]["depth"]), stats(times[mode]["frame"])
         rows.append({"net": net_name, "mode": mode, "backend": engine.backend, "startup_s": startup,
@@ -124,9 +125,9 @@ def markdown(report: dict) -> str:
         if "error" in r:
             lines.append(f"| {r['net']} | {r['mode']} | unavailable: {r['error']} |||||||")
             continue
-        lines.append(f"| {r['net']} | {r['mode']} | {r['backend']} | {r['abs_rel_vs_fp32']:.1e} | {pair(r['depth'])} | "
-                     f"{r['depth_speedup']:.2f} | {pair(r['frame'])} | {r['frame_speedup']:.2f} | {r['frame_hz']:.1f} | "
-                     f"{r['startup_s']:.1f} |")
+        lines.append(f"| {r['net']} | {r['mode']} | {r['backend']} | {r['abs_rel_vs_fp32']:.1e} | "
+                     f"{pair(r['depth'])} | {r['depth_speedup']:.2f} | {pair(r['frame'])} | {r['frame_speedup']:.2f} | "
+                     f"{r['frame_hz']:.1f} | {r['startup_s']:.1f} |")
     lines += ["", "depth_node (backend auto), receive→publish and network median / p95 ms:", "",
               "| net | input Hz | depth Hz | dropped / in | receive→publish | network |", "|---|---|---|---|---|---|"]
     for r in report["node"]:

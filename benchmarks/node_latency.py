@@ -136,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rates", default="30,60", help="input rates in Hz (default 30,60)")
     parser.add_argument("--seconds", type=float, default=8.0, help="measured seconds per rate (default 8)")
     parser.add_argument("--model", help="model file (default: the bundled model, else random lite networks)")
-    parser.add_argument("--depth-net", help="random networks with this DepthNet instead (lite, efficientnet_lite0, monovit)")
+    parser.add_argument("--depth-net", help="random networks with this DepthNet instead of the bundled model "
+                        "(lite, efficientnet_lite0, monovit)")
     parser.add_argument("--input-size", default="256x320", help="network input HxW (default 256x320; '' = the model's)")
     parser.add_argument("--backend", default="auto", help="depth_node backend (default auto)")
     parser.add_argument("--device", default="auto", help="depth_node device: auto | cpu | cuda[:N] (default auto)")
