@@ -316,7 +316,8 @@ class DepthNodeCore:
         self.model = model
         self._model_path = path
         self._log.info(f"model {path}: {model.depth_net_name} DepthNet, network input "
-                       f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}"
+                       f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}, "
+                       f"start-up {self.engine.startup_seconds:.1f} s"
                        + (f" ({self.engine.parity})" if self.engine.parity else ""))
 
     # -------------------------------------------------------------------------------------- parameters
