@@ -4,8 +4,9 @@
     (needs the optional extra: pip install 'monopcc_ros[onnx]')
 
 Writes OUT/depth.onnx (`image` (1,3,H,W) in [0,1] → `disp` (1,1,H,W) sigmoid disparity at full resolution)
-and OUT/pose.onnx (`image` (1,6,H,W), earlier frame first → `axisangle`, `translation` (1,1,3)), which the
-inference engine's "onnx" backend runs when given `onnx_dir=OUT`.
+and OUT/pose.onnx (`image` (1,6,H,W), earlier frame first → `axisangle`, `translation` (1,1,3)), for
+onnxruntime or another ONNX runtime. (The inference engine's "onnx" backend exports its own, cached under
+names keyed by the model's weights and the input size.)
 """
 from __future__ import annotations
 
