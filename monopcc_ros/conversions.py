@@ -148,20 +148,6 @@ def odometry(odom_T_cam: np.ndarray, header: Header, odom_frame: str, child_fram
     return msg
 
 
-def matrix_from_odometry(msg: Odometry) -> np.ndarray:
-    """nav_msgs/Odometry → (4, 4) float64 odom_T_cam (the inverse of `odometry`'s pose part)."""
-    p, q = msg.pose.pose.position, msg.pose.pose.orientation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = (p.x, p.y, p.z)
-    return T
-
-
-def stamp_ns(header: Header) -> int:
-    """A header's stamp in integer nanoseconds."""
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
-
-
 def output_size(image_height: int, image_width: int, width: int, height: int) -> tuple[int, int]:
     """(height, width) of the depth output for an image of (image_height, image_width).
 

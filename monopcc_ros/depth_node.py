@@ -42,6 +42,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
+from monopcc.data.bag import stamp_to_ns
 from monopcc.data.images import ImageDecodeError
 from monopcc.inference import BACKENDS, Engine, NonFiniteOutput, bundled_model_path
 from monopcc.model_file import resolve_model
@@ -401,7 +402,7 @@ class DepthNodeCore:
                 kind, severity = _frame_problem_kind(error)
                 self.stats.record_error(time.monotonic(), kind)
                 detail = str(error) if severity == "warning" else f"{type(error).__name__}: {error}"
-                self.problems.report(kind, f"dropped frame {cv.stamp_ns(msg.header)}: {detail}", severity)
+                self.problems.report(kind, f"dropped frame {stamp_to_ns(msg.header.stamp)}: {detail}", severity)
 
     def _intrinsics(self, height: int, width: int) -> np.ndarray:
         """Normalised K for this frame: camera_info (which must match the image), else the parameter, else the model's."""
@@ -429,7 +430,7 @@ class DepthNodeCore:
         height, width = rgb.shape[:2]
         K_normalised = self._intrinsics(height, width)
         out_h, out_w = cv.output_size(height, width, self.param("output_width"), self.param("output_height"))
-        stamp = cv.stamp_ns(msg.header)
+        stamp = stamp_to_ns(msg.header.stamp)
         # a stamp going backwards is a new sequence (a bag played again): start the odometry afresh
         if self._reset_requested or (self._last_stamp_ns is not None and stamp <= self._last_stamp_ns):
             self._reset_requested = False

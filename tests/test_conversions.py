@@ -6,6 +6,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
+from monopcc.data.bag import pose_from_odometry, stamp_to_ns
 from monopcc.data.images import ImageDecodeError, encode_compressed
 from monopcc_ros import conversions as cv
 
@@ -110,10 +111,10 @@ def test_odometry_round_trip_and_unknown_covariance():
     msg = cv.odometry(T, HEADER, "odom", "endoscope_optical", twist_linear=[1.0, 0, 0])
     assert msg.header.frame_id == "odom" and msg.child_frame_id == "endoscope_optical"
     assert msg.header.stamp == HEADER.stamp
-    np.testing.assert_allclose(cv.matrix_from_odometry(msg), T, atol=1e-12)
+    np.testing.assert_allclose(pose_from_odometry(msg), T, atol=1e-12)
     assert not np.any(msg.pose.covariance) and not np.any(msg.twist.covariance)
     assert msg.twist.twist.linear.x == 1.0
 
 
 def test_stamp_ns():
-    assert cv.stamp_ns(HEADER) == 12_000_000_345
+    assert stamp_to_ns(HEADER.stamp) == 12_000_000_345

@@ -232,8 +232,8 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     assert (got["colored"][-1].encoding, got["colored"][-1].width) == ("bgr8", 32)
     info = got["info"][-1]
     np.testing.assert_allclose(np.asarray(info.k).reshape(3, 3)[0], [0.82 * 32, 0, 16])
-    assert cv.matrix_from_odometry(got["odom"][0]) == pytest.approx(np.eye(4))
-    moved = cv.matrix_from_odometry(got["odom"][-1])
+    assert pose_from_odometry(got["odom"][0]) == pytest.approx(np.eye(4))
+    moved = pose_from_odometry(got["odom"][-1])
     assert not np.allclose(moved, np.eye(4))
 
     assert reset.wait_for_service(timeout_sec=10.0)
@@ -241,7 +241,7 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     assert _wait(future.done, 10.0) and future.result().success
     images.publish(_good_image(stamp_sec=4))
     assert _wait(lambda: len(got["odom"]) == 4, 10.0)
-    assert cv.matrix_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
+    assert pose_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
 
 
 def test_parameters_are_validated_with_reasons(graph, random_model):
