@@ -324,7 +324,11 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     # three processes, each with its own log: the player, the node (its final summary) and the recorder
     logs = {name: (out / "logs" / f"{name}.log").read_text() for name in ("bag_play", "depth_node", "bag_record")}
     assert "published 200 messages" in logs["bag_play"] and "/clock" in logs["bag_play"]
-    assert f"frames in {summary['frames_in']}, out {summary['frames_out']}" in logs["depth_node"]
+    # the node's own final totals: at least what its last 1 Hz diagnostics reported and what was recorded
+    totals = re.findall(r"frames in (\d+), out (\d+)", logs["depth_node"])
+    assert totals, logs["depth_node"]
+    frames_in, frames_out = (int(v) for v in totals[-1])
+    assert frames_in >= summary["frames_in"] and summary["frames_out"] <= frames_out <= frames_in
     assert f"/depth/image_rect {summary['frames_out']}" in logs["bag_record"]
     assert len(list((out / "frames").glob("*.png"))) == summary["frames_out"]
     assert (out / "preview.mp4").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
