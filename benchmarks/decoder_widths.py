@@ -19,7 +19,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.inference import cpu_supports_bf16  # noqa: E402
+from monopcc.inference.backends import cpu_supports_bf16  # noqa: E402
 from monopcc.networks import build_depth_net  # noqa: E402
 
 WIDTHS = ((16, 32, 64, 128, 256), (16, 24, 48, 96, 160), (16, 24, 40, 80, 128), (8, 16, 32, 64, 128))

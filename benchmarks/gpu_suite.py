@@ -33,7 +33,8 @@ sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
 from inference import SAMPLE_BAG, machine, sample_frames  # noqa: E402
-from monopcc.inference import BackendRejected, BackendUnavailable, Engine, cpu_supports_bf16  # noqa: E402
+from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
+from monopcc.inference.engine import Engine  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
 
 NETS = ("lite", "monovit")
@@ -100,7 +101,7 @@ def bench_node(net_name: str, device: str, size: tuple, rates: list, seconds: fl
 
 
 def bench_training(net_name: str, device: str, size: tuple, batch_size: int, warmup: int, repeats: int) -> list:
-    from monopcc.trainer import FOLLOWUP, WARMUP, TrainConfig
+    from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig
     from train_throughput import bf16_supported, make_batch, time_steps
     config = TrainConfig(height=size[0], width=size[1], batch_size=batch_size, device=device, depth_net=net_name)
     batch = make_batch(batch_size, *size, torch.device(device))

@@ -27,9 +27,9 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg  # noqa: E402
-from monopcc.inference import (BackendRejected, BackendUnavailable, Engine, abs_rel,  # noqa: E402
-                               cpu_supports_bf16)
-from monopcc.model_file import resolve_model  # noqa: E402
+from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
+from monopcc.inference.engine import Engine, abs_rel  # noqa: E402
+from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
 
 SAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon"

@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from monopcc.data.images import encode_rgb8  # noqa: E402
-from monopcc.inference import bundled_model_path  # noqa: E402
-from monopcc.model_file import export_model  # noqa: E402
+from monopcc.inference.model_file import bundled_model_path  # noqa: E402
+from monopcc.inference.model_file import export_model  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))

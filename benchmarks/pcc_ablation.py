@@ -15,7 +15,7 @@ bundled model's; or, without it, a warm-up trained here per seed from the ImageN
 | `release_pcp` | the release with L_pcp on frozen ImageNet EfficientNet-Lite0 features at `--pcp-weight` |
 
 Each model is scored on the validation bags (choose settings there) and on the held-out test bags, clean
-and under `--corruptions` (`monopcc.evaluation.corrupt`). Seeds change the follow-up's data order,
+and under `--corruptions` (`monopcc.evaluation.scoring.corrupt`). Seeds change the follow-up's data order,
 augmentation and perturbation draws. Per arm against the baseline: the ratio of Abs Rel and the paired
 t-test over (seed, frame) pairs; the ratio of the degradations from clean to each corruption and the
 paired test of the per-frame degradations. Written: OUT/ablation.json, OUT/ablation.md. Arms already
@@ -40,12 +40,12 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from monopcc.data.spec import DataSpec  # noqa: E402
-from monopcc.evaluation import (EvalSettings, corruption_list, degradation_test, evaluate_corruptions,  # noqa: E402
+from monopcc.evaluation.scoring import (EvalSettings, corruption_list, degradation_test, evaluate_corruptions,  # noqa: E402
                                 evaluate_model, paired_test)
-from monopcc.model_file import resolve_model  # noqa: E402
-from monopcc.recipes import resolve  # noqa: E402
-from monopcc.trainer import TrainConfig  # noqa: E402
-from monopcc.training_run import run_training  # noqa: E402
+from monopcc.inference.model_file import resolve_model  # noqa: E402
+from monopcc.training.recipes import resolve  # noqa: E402
+from monopcc.training.trainer import TrainConfig  # noqa: E402
+from monopcc.training.run import run_training  # noqa: E402
 
 ARMS = {  # arm → (recipe, loss settings)
     "baseline": ("paper", {"cycle": False}),

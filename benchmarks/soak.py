@@ -34,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, BagReader, intrinsics_from_camera_info  # noqa: E402
-from monopcc.inference import bundled_model_path  # noqa: E402
+from monopcc.inference.model_file import bundled_model_path  # noqa: E402
 from monopcc_ros import conversions as cv  # noqa: E402
 
 sys.path.insert(0, str(REPO / "benchmarks"))

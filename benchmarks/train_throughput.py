@@ -1,6 +1,6 @@
 """Training throughput (target images/s) of warm-up and follow-up steps, float32 vs bf16 networks.
 
-One step = forward of the step's losses, backward and AdamW update, exactly as `monopcc.trainer` runs it
+One step = forward of the step's losses, backward and AdamW update, exactly as `monopcc.training.trainer` runs it
 (follow-up: EMA first warp, STM, cycle, L_pcp). Batches are random images already in memory, so data
 loading is not counted. bf16 autocasts the networks only (`trainer.autocast_networks`); geometry,
 sampling and losses stay float32. Fp32 and bf16 are timed alternately in one run; the median of
@@ -23,7 +23,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
-from monopcc.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
+from monopcc.training.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
                              new_ema, train_step)
 
 

@@ -44,9 +44,11 @@ from std_srvs.srv import Trigger
 
 from monopcc.data.bag import stamp_to_ns
 from monopcc.data.images import ImageDecodeError
-from monopcc.inference import BACKENDS, Engine, NonFiniteOutput, bundled_model_path
-from monopcc.model_file import resolve_model
-from monopcc.visualize import colorize_depth
+from monopcc.inference.backends import BACKENDS
+from monopcc.inference.engine import Engine, NonFiniteOutput
+from monopcc.inference.model_file import bundled_model_path
+from monopcc.inference.model_file import resolve_model
+from monopcc.evaluation.visualize import colorize_depth
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats

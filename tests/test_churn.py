@@ -15,7 +15,7 @@ from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
 
-from monopcc.model_file import export_model
+from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros.depth_node import DepthNode
 

@@ -15,10 +15,10 @@ import torch
 
 from torch.utils.data import default_collate
 
-from monopcc.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
+from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
-from monopcc.trainer import WARMUP, ResumableSampler, SeededItems, TrainConfig, build_nets, build_optimizer
+from monopcc.training.trainer import WARMUP, ResumableSampler, SeededItems, TrainConfig, build_nets, build_optimizer
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = ["--height", "64", "--width", "64", "--warmup-steps", "2", "--followup-steps", "1", "--epoch-steps", "1",

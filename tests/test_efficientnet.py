@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from conftest import EFFICIENTNET_REFERENCE
-from monopcc.init_weights import InitWeightsError, imagenet_weights_path, init_depth_encoder, init_efficientnet, \
+from monopcc.training.init_weights import InitWeightsError, imagenet_weights_path, init_depth_encoder, init_efficientnet, \
     init_pose_encoder
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.networks.efficientnet import FEATURE_BLOCKS, EfficientNetLite0, same_padding

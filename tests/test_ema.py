@@ -5,7 +5,7 @@ import pytest
 import torch
 from torch import nn
 
-from monopcc.ema import EMA
+from monopcc.method.ema import EMA
 
 
 def _model(seed: int) -> nn.Module:

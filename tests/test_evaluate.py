@@ -9,12 +9,12 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import ttest_rel
 
 from monopcc.data.synthetic import SCARED_K_NORMALISED, SyntheticConfig, write_synthetic_bag
-from monopcc.model_file import export_model
+from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
-from monopcc.metrics import DEPTH_ERROR_NAMES
-from monopcc.evaluation import (CORRUPTION_LEVELS, EvalSettings, Evaluation, align_trajectory, corrupt,
+from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
+from monopcc.evaluation.scoring import (CORRUPTION_LEVELS, EvalSettings, Evaluation, align_trajectory, corrupt,
                                 corruption_list, degradation_test, evaluate_model, paired_test)
-from monopcc.model_file import resolve_model
+from monopcc.inference.model_file import resolve_model
 from training.evaluate import main
 
 FRAMES = 6

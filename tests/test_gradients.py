@@ -1,8 +1,8 @@
 """Every trainable parameter of both live networks gets a real gradient from a full step."""
 import torch
 
-from monopcc.ema import EMA
-from monopcc.steps import LossConfig, followup_losses, warmup_losses
+from monopcc.method.ema import EMA
+from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
 from step_fixtures import make_batch, make_nets
 
 

@@ -1,4 +1,4 @@
-"""monopcc.inference.Engine on the real lite networks, at a small size."""
+"""monopcc.inference.engine.Engine on the real lite networks, at a small size."""
 import copy
 import importlib.util
 
@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from monopcc.geometry import disp_to_depth
-from monopcc.inference import (BackendUnavailable, Engine, NonFiniteOutput, abs_rel, cpu_supports_bf16, parity,
-                               resolve_backend, warmup_frames)
+from monopcc.inference.backends import BackendUnavailable, cpu_supports_bf16, resolve_backend
+from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity, warmup_frames
 from monopcc.networks import PoseNet, build_depth_net, pose_target_to_source
 
 H, W = 64, 96
@@ -106,7 +106,7 @@ def test_onnx_backend_runs_or_says_what_is_missing(nets):
 def test_monovit_exports_to_onnx_with_dynamic_size(tmp_path):
     """MonoViT's merged relative-position kernels must keep static shapes, or the exporter refuses the graph."""
     import onnxruntime
-    from monopcc.inference import export_onnx
+    from monopcc.inference.onnx import export_onnx
     torch.manual_seed(0)
     depth_net, pose_net = build_depth_net("monovit").eval(), PoseNet().eval()
     depth_path, _ = export_onnx(depth_net, pose_net, tmp_path, 128, 160)
@@ -142,7 +142,7 @@ def test_nan_producing_model_raises_a_clear_error(nets):
 
 @pytest.fixture(scope="module")
 def model_file(nets, tmp_path_factory):
-    from monopcc.model_file import export_model
+    from monopcc.inference.model_file import export_model
     return export_model(tmp_path_factory.mktemp("model") / "lite.pt", *nets, depth_net_name="lite",
                         depth_net_kwargs={}, input_height=H, input_width=W,
                         K_normalised=[[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]], min_depth=0.1, max_depth=100.0)
@@ -189,7 +189,7 @@ def test_predict_and_export_onnx_fail_clearly(model_file, tmp_path, capsys):
 
 
 def test_official_weights_folder_loads_as_a_model(tmp_path):
-    from monopcc.model_file import OFFICIAL_K_NORMALISED, ModelFileError, resolve_model
+    from monopcc.inference.model_file import OFFICIAL_K_NORMALISED, ModelFileError, resolve_model
     from monopcc.networks.official import official_layout, write_official_folder
     torch.manual_seed(3)
     depth_net, pose_net = build_depth_net("monovit"), PoseNet()
@@ -220,7 +220,7 @@ def _randomise_batch_norms(net):
 def test_batch_norm_folds_into_every_convolution(name):
     """EfficientNet (F.pad, depthwise convolutions, ReLU6) folds as one graph; MonoViT, which torch.fx cannot
     trace as a whole, folds submodule by submodule. The outputs stay those of the unfolded network."""
-    from monopcc.inference import fold_batch_norm
+    from monopcc.inference.backends import fold_batch_norm
     torch.manual_seed(0)
     net = _randomise_batch_norms(build_depth_net(name).eval())
     folded = fold_batch_norm(net)

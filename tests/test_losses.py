@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from monopcc import losses
+from monopcc.method import losses
 
 
 def test_ssim_matches_reference(reference_dir):

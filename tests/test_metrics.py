@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from monopcc import metrics
+from monopcc.evaluation import metrics
 
 
 @pytest.fixture(scope="module")

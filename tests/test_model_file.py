@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from monopcc.model_file import FORMAT, ModelFileError, export_model, load_model, read_model_file
+from monopcc.inference.model_file import FORMAT, ModelFileError, export_model, load_model, read_model_file
 from monopcc.networks import PoseNet, build_depth_net
 
 K = [[0.82, 0.0, 0.5], [0.0, 1.02, 0.5], [0.0, 0.0, 1.0]]
@@ -127,7 +127,7 @@ def test_a_pickle_carrying_code_is_refused_without_running_it(tmp_path):
 
 
 def test_init_pose_from_takes_the_pose_net_alone(tmp_path):
-    from monopcc.init_weights import init_from
+    from monopcc.training.init_weights import init_from
     torch.manual_seed(0)
     source = tmp_path / "source.pt"
     export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",

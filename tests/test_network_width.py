@@ -1,7 +1,7 @@
 """Narrow lite networks (the bundled model's) keep the official parameter names and survive export."""
 import torch
 
-from monopcc.model_file import export_model, load_model
+from monopcc.inference.model_file import export_model, load_model
 from monopcc.networks import PoseNet, build_depth_net
 
 

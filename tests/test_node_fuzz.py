@@ -26,8 +26,8 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from monopcc.data.images import SUPPORTED_ENCODINGS
-from monopcc.inference import Engine
-from monopcc.model_file import export_model, load_model
+from monopcc.inference.engine import Engine
+from monopcc.inference.model_file import export_model, load_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros.depth_node import LOG_THROTTLE_S, DepthNode

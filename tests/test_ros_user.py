@@ -20,7 +20,7 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image
 
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC
-from monopcc.model_file import export_model
+from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics

@@ -5,9 +5,9 @@ import dataclasses
 import pytest
 import torch
 
-from monopcc.ema import EMA
+from monopcc.method.ema import EMA
 from monopcc.networks import build_depth_net
-from monopcc.steps import LossConfig, followup_losses, multiscale_smoothness, warmup_losses
+from monopcc.method.steps import LossConfig, followup_losses, multiscale_smoothness, warmup_losses
 from step_fixtures import BATCH, HEIGHT, WIDTH, make_batch, make_nets
 
 CONFIG = LossConfig()
@@ -141,7 +141,7 @@ def test_release_settings_change_the_cycle_term_and_only_it(followup):
 
 
 def test_pcp_variants_l1_and_frozen_imagenet_features(nets, batch):
-    from monopcc.trainer import frozen_imagenet_encoder
+    from monopcc.training.trainer import frozen_imagenet_encoder
     net = frozen_imagenet_encoder()
     outs = {}
     for distance in ("cosine", "l1"):
@@ -156,7 +156,7 @@ def test_pcp_variants_l1_and_frozen_imagenet_features(nets, batch):
 
 
 def test_abt_makes_forward_warping_blind_to_a_source_gain(nets, batch):
-    from monopcc.losses import affine_brightness_transform
+    from monopcc.method.losses import affine_brightness_transform
     image, target = torch.rand(2, 3, 8, 8), torch.rand(2, 3, 8, 8)
     torch.testing.assert_close(affine_brightness_transform(0.6 * image + 0.1, target),
                                affine_brightness_transform(image, target), atol=1e-5, rtol=0)

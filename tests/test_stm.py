@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 import torch
 
-from monopcc.stm import structure_transplant
+from monopcc.method.stm import structure_transplant
 
 
 def _images(seed, shape=(2, 3, 16, 20)):

@@ -20,15 +20,15 @@ from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 from rosbags.rosbag2 import Writer
 
-from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint, load_checkpoint,
+from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint, load_checkpoint,
                                 save_checkpoint)
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagError, RecordingWriter,
                               camera_info_msg, image_msg)
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.model_file import export_model
+from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.networks.official import OfficialWeightsError, read_checkpoint, to_model_state
-from monopcc.trainer import TrainConfig, build_nets, build_optimizer, train
+from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer, train
 from monopcc_ros.depth_node import DepthNode
 from training import train as train_cli
 

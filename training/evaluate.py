@@ -15,7 +15,7 @@ previews/ (input | prediction | ground truth) and trajectory.png (ground truth v
 Each frame's constant-depth floor and depth correlation are reported beside the errors.
 
 `--corruption KIND [KIND ...]` (brightness, contrast, darkening, global, global+local, or all) also
-evaluates every model on the test images under each corruption and severity (`monopcc.evaluation.corrupt`)
+evaluates every model on the test images under each corruption and severity (`monopcc.evaluation.scoring.corrupt`)
 and adds corruption.md / corruption.json (Abs Rel and RMSE per severity, the relative degradation against
 the clean score, and with two models the paired t-test of their per-frame degradations) and
 corruption.png (Abs Rel against severity for every model).
@@ -36,11 +36,11 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.evaluation import (CORRUPTION_LEVELS, DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory,
+from monopcc.evaluation.scoring import (CORRUPTION_LEVELS, DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory,
                                 corruption_list, degradation_test, evaluate_corruptions, evaluate_model, paired_test)
-from monopcc.metrics import DEPTH_ERROR_NAMES
-from monopcc.model_file import resolve_model
-from monopcc.visualize import colorize_depth, colorize_error
+from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
+from monopcc.inference.model_file import resolve_model
+from monopcc.evaluation.visualize import colorize_depth, colorize_error
 
 # Ground-truth caps (metres) of the public datasets; bags hold metres.
 DATASET_CAPS = {"scared": 0.150, "simcol3d": 0.200, "servct": 0.180, "hamlyn": 0.300}

@@ -14,8 +14,8 @@ import argparse
 import sys
 from pathlib import Path
 
-from monopcc.inference import BackendUnavailable, bundled_model_path, export_onnx
-from monopcc.model_file import resolve_model
+from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.inference.onnx import export_onnx
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,7 +31,7 @@ def main(argv: list[str] | None = None) -> int:
         depth_path, pose_path = export_onnx(model.depth_net, model.pose_net, args.out,
                                             args.height or model.input_height, args.width or model.input_width,
                                             opset=args.opset)
-    except (BackendUnavailable, FileNotFoundError, ValueError) as error:
+    except (ModuleNotFoundError, FileNotFoundError, ValueError) as error:
         print(f"export_onnx: {error}", file=sys.stderr)
         return 2
     print(f"wrote {depth_path} and {pose_path}")

@@ -20,9 +20,11 @@ import numpy as np
 from tqdm import tqdm
 
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg, stamp_to_ns
-from monopcc.inference import BACKENDS, Engine, NonFiniteOutput, bundled_model_path
-from monopcc.model_file import resolve_model
-from monopcc.visualize import colorize_depth
+from monopcc.inference.backends import BACKENDS
+from monopcc.inference.engine import Engine, NonFiniteOutput
+from monopcc.inference.model_file import bundled_model_path
+from monopcc.inference.model_file import resolve_model
+from monopcc.evaluation.visualize import colorize_depth
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".webm"}

@@ -5,9 +5,9 @@
     monopcc-train --resume runs/x
     torchrun --nproc_per_node=N training/train.py ...      (DistributedDataParallel; --batch-size is per process)
 
-Every setting of `monopcc.trainer.TrainConfig` and of its `LossConfig` is a flag (`--batch-size`,
+Every setting of `monopcc.training.trainer.TrainConfig` and of its `LossConfig` is a flag (`--batch-size`,
 `--warmup-steps`, `--no-stm`, `--source-reduction`, …); the defaults are the paper's, and `--recipe release`
-takes the authors' released follow-up trainer's instead (`monopcc.recipes`). The resolved settings are
+takes the authors' released follow-up trainer's instead (`monopcc.training.recipes`). The resolved settings are
 printed at the start and stored in the run's config.json. `--resume` continues with the checkpoint's
 settings; a setting given beside it that differs is refused unless `--override` is given too. The run directory receives `config.json` (resolved), `log.jsonl`,
 `checkpoints/` and the exported `model.pt`. A dataset YAML looks like
@@ -35,13 +35,13 @@ import torch.distributed as dist
 if __package__ in (None, ""):  # run as a script (torchrun training/train.py): make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.checkpoint import CheckpointError, latest_checkpoint
+from monopcc.training.checkpoint import CheckpointError, latest_checkpoint
 from monopcc.data.spec import DataSpec
 from monopcc.data.synthetic import PERTURBATIONS
-from monopcc.recipes import RECIPES, resolve
-from monopcc.steps import LossConfig
-from monopcc.trainer import TrainConfig, checkpoint_config
-from monopcc.training_run import run_training
+from monopcc.training.recipes import RECIPES, resolve
+from monopcc.method.steps import LossConfig
+from monopcc.training.trainer import TrainConfig, checkpoint_config
+from monopcc.training.run import run_training
 
 HELP = {
     "height": "network input height (multiple of 32)",

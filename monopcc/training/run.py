@@ -1,12 +1,12 @@
 """A training run from a config, the data description and a run folder: what `monopcc-train` and the
-ablation call. Builds the datasets and the networks, loads initial weights, then `monopcc.trainer.train`."""
+ablation call. Builds the datasets and the networks, loads initial weights, then `monopcc.training.trainer.train`."""
 from __future__ import annotations
 
 from pathlib import Path
 
 from monopcc.data.spec import DataSpec, build_dataset, dataset_K_normalised
-from monopcc.init_weights import init_depth_encoder, init_from, init_pose_encoder
-from monopcc.trainer import TrainConfig, TrainResult, build_nets, train
+from monopcc.training.init_weights import init_depth_encoder, init_from, init_pose_encoder
+from monopcc.training.trainer import TrainConfig, TrainResult, build_nets, train
 
 
 def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, init_from_path=None,

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from monopcc.model_file import atomic_torch_save
+from monopcc.inference.model_file import atomic_torch_save
 from monopcc.safe_load import load_weights_only
 
 _NAME = re.compile(r"^step_(\d{8})\.pt$")

@@ -1,18 +1,18 @@
 """Cycle warping t→s→t (paper Eq. 4–5): the target image comes back to its own view, so the
 photometric comparison sees the target's own brightness on both sides. Eq. 4 (with STM) is
 `warp_target_to_source`; Eq. 5, the warp back with (D_t, T_t→s), is the same back-warp as forward
-warping's (`monopcc.geometry.reproject`, run per scale and source by `monopcc.steps.warped_photometric`)."""
+warping's (`monopcc.geometry.reproject`, run per scale and source by `monopcc.method.steps.warped_photometric`)."""
 import torch
 import torch.nn.functional as F
 
 from monopcc.geometry import reproject, sample
-from monopcc.stm import structure_transplant
+from monopcc.method.stm import structure_transplant
 
 
 def warp_target_to_source(target, source, depth_source, T_source_to_target, K, inv_K, stm: bool = True,
                           amplitude_mix: float = 1.0, all_axes: bool = False, zero_out_of_range: bool = False):
     """First half of the cycle: I_t→s = I_t sampled with (D_s, T_s→t), then STM with I_s (its settings as
-    `monopcc.stm.structure_transplant`).
+    `monopcc.method.stm.structure_transplant`).
 
     target, source (B,3,H,W); depth_source (B,1,H,W); T_source_to_target, K, inv_K (B,4,4).
     Returns (target_in_source, transplanted), each (B,3,H,W).

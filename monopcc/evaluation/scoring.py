@@ -2,7 +2,7 @@
 per-frame depth errors (with the constant-depth floor and the correlation that reveal a collapse),
 pose ATE/RE of snippets, trajectory alignment, paired t-tests, summaries, and the brightness and
 contrast corruptions of the robustness benchmark. The trainer's validation, `training/evaluate.py`,
-the demo and the benchmarks call it; the metrics themselves are `monopcc.metrics`.
+the demo and the benchmarks call it; the metrics themselves are `monopcc.evaluation.metrics`.
 
 Depth (per frame, then averaged): the prediction is resized to the ground truth's resolution, the
 mask keeps ground truth in (gt_min_depth, gt_max_depth), the prediction is median-scaled per frame
@@ -24,7 +24,7 @@ from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,
                               image_from_msg, pose_from_odometry)
 from monopcc.data.synthetic import perturb_brightness
 from monopcc.geometry import disp_to_depth
-from monopcc.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
+from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
                              evaluate_pose_snippets)
 
 DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
@@ -211,7 +211,7 @@ class Evaluation:
 
 
 def metres_per_model_unit(model) -> float:
-    """Metres per depth unit of a `monopcc.model_file.LoadedModel` (its calibrated metric scale)."""
+    """Metres per depth unit of a `monopcc.inference.model_file.LoadedModel` (its calibrated metric scale)."""
     return model.metric_scale * (1e-3 if model.depth_unit == "mm" else 1.0)
 
 

@@ -32,9 +32,9 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from monopcc.cycle import warp_features, warp_target_to_source
+from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
-from monopcc.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
+from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
                             smoothness_loss)
 from monopcc.networks.pose import poses_target_to_sources
 
@@ -47,11 +47,11 @@ PCP_FEATURES = ("ema", "imagenet")
 @dataclass(frozen=True)
 class LossConfig:
     """The loss settings of both phases, the method switches of the paper's ablation and the points
-    where the authors' released trainer differs (`monopcc.recipes` names both sets).
+    where the authors' released trainer differs (`monopcc.training.recipes` names both sets).
 
     cycle: follow-up compares I_t with the cycle-warped I_t⇄s (else with the forward-warped I_s→t,
     as in warm-up). stm: transplant the source's phase into I_t→s, with `stm_amplitude_mix`,
-    `stm_all_axes` and `stm_zero_out_of_range` as `monopcc.stm.structure_transplant`. ema: the
+    `stm_all_axes` and `stm_zero_out_of_range` as `monopcc.method.stm.structure_transplant`. ema: the
     first-warp nets are an EMA copy, run without gradient (else the live nets, with gradient).
     source_reduction: the cycle term's per-pixel minimum over sources ("min") or their mean ("mean").
     abt: forward warping matches each warped source's per-channel mean and deviation to the target's

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import math
 import os
+import sys
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -225,3 +226,31 @@ def resolve_model(path: str | os.PathLike, device: str | torch.device = "cpu") -
                                  "MonoPCC weights folder (needs encoder.pth, depth.pth, pose_encoder.pth, pose.pth)")
         path = path / "model.pt"
     return load_model(path, device)
+
+
+def bundled_model_path() -> Path:
+    """The default model shipped with the package, `share/monopcc_ros/models/*.pt`, looked up in order in:
+    the package's share directory from the ament index (a colcon workspace, or any prefix on
+    AMENT_PREFIX_PATH), the install prefix this module was installed under, the interpreter's prefix (a pip
+    install), and `models/` in the source tree."""
+    candidates = []
+    try:
+        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+        try:
+            candidates.append(Path(get_package_share_directory("monopcc_ros")) / "models")
+        except (PackageNotFoundError, ValueError, OSError):  # not in the index, or AMENT_PREFIX_PATH unset
+            pass
+    except ImportError:  # no ament_index_python: a plain pip environment
+        pass
+    here = Path(__file__).resolve()
+    site = here.parents[1]  # …/lib/pythonX.Y/site-packages when installed
+    if site.name in ("site-packages", "dist-packages") and site.parent.parent.name == "lib":
+        candidates.append(site.parents[2] / "share" / "monopcc_ros" / "models")
+    candidates += [Path(sys.prefix) / "share" / "monopcc_ros" / "models", here.parents[1] / "models"]
+    candidates = list(dict.fromkeys(candidates))
+    for folder in candidates:
+        found = sorted(folder.glob("*.pt"))
+        if found:
+            return found[0]
+    raise FileNotFoundError("no bundled model found in " + " or ".join(str(c) for c in candidates)
+                            + "; give a model file or an official weights folder")

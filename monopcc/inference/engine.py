@@ -1,28 +1,20 @@
 """The inference engine: uint8 RGB frames in, metric depth and relative camera motion out.
 
-One `Engine` holds a DepthNet and a PoseNet prepared for one backend and one network input size:
+One `Engine` holds a DepthNet and a PoseNet prepared for one backend (`monopcc.inference.backends`) and
+one network input size:
 
     prepare  (resize with OpenCV into a preallocated buffer, one tensor conversion to [0, 1])
     → DepthNet on the current frame → scale-0 disparity → metric depth at the requested output size
     → PoseNet on (previous, current), where the previous frame's prepared tensor is kept, not redone.
 
-Backends (`BACKENDS`): "fp32" eager (the reference); "channels_last" (Conv+BatchNorm folded, NHWC);
-"bf16" (that, in bf16 weights and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best
-CPU setting under `torch.compile` with frozen weights: the fastest here, minutes at start-up); "cuda"
-(fp32, fp16 or bf16 on an NVIDIA GPU, pinned host buffers and non-blocking copies); "onnx" (onnxruntime,
-when installed). Each is a `Backend` strategy in `STRATEGIES`. "auto" takes cuda on a GPU, else bf16
-where the CPU has it, else channels_last. Every backend but fp32 is checked against fp32 eager when
-built (`Engine.check_parity`), and refused when its depth departs by more than 1 % Abs Rel.
+Every backend but fp32 is checked against fp32 eager when built (`Engine.check_parity`), and refused when
+its depth departs by more than 1 % Abs Rel.
 """
 from __future__ import annotations
 
 import copy
-import hashlib
 import logging
 import math
-import os
-import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,6 +25,8 @@ import torch
 from torch import nn
 
 from monopcc.geometry import disp_to_depth, transformation_from_parameters
+from monopcc.inference.backends import STRATEGIES, BackendRejected, resolve_backend, resolve_device, fold_batch_norm_in_place
+from monopcc.inference.heads import DepthHead, PoseHead
 
 DEPTH_UNIT_METRES = {"m": 1.0, "mm": 1e-3}
 PARITY_MAX_ABS_REL = 0.01
@@ -40,175 +34,8 @@ PARITY_MAX_ABS_REL = 0.01
 log = logging.getLogger(__name__)
 
 
-class BackendUnavailable(RuntimeError):
-    """The requested backend cannot run here (no GPU, no bf16 CPU, onnxruntime not installed)."""
-
-
-class BackendRejected(RuntimeError):
-    """The backend runs but its depth departs from fp32 eager by more than `PARITY_MAX_ABS_REL`."""
-
-
 class NonFiniteOutput(RuntimeError):
     """A network produced NaN or infinite values for this frame."""
-
-
-def cpu_supports_bf16() -> bool:
-    """True when this CPU has native bf16 matrix instructions (avx512_bf16 or AMX), which make bf16 fast."""
-    try:
-        flags = Path("/proc/cpuinfo").read_text().split()
-    except OSError:
-        flags = []
-    if {"avx512_bf16", "amx_bf16"} & set(flags):
-        return True
-    return torch.backends.cpu.get_cpu_capability() == "AVX512_BF16"  # not Linux, or no /proc
-
-
-def resolve_device(device: str) -> str:
-    """"auto" → "cuda" when torch sees a GPU, else "cpu"; any other device name is returned unchanged."""
-    if device == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    return str(device)
-
-
-class Backend:
-    """One backend as a strategy: where it runs, its dtype and memory layout, and how it builds a head.
-
-    Subclasses override what differs. `fold`: Conv+BatchNorm folded first. `layout`: memory format of
-    the weights and the prepared frames. `unavailable()`: why it cannot run here, or None.
-    `dtype(cuda_dtype)`: dtype of weights and frames. `build(head, example, cache_dir)`: the callable
-    that runs a head (already folded, cast and moved) on inputs shaped like `example`.
-    """
-
-    name = ""
-    on_gpu = False
-    fold = True
-    layout = torch.channels_last
-
-    def unavailable(self) -> str | None:
-        return None
-
-    def dtype(self, cuda_dtype: torch.dtype) -> torch.dtype:
-        return torch.float32
-
-    def build(self, head: nn.Module, example: torch.Tensor, cache_dir):
-        return head
-
-
-class _Fp32(Backend):
-    name, fold, layout = "fp32", False, torch.contiguous_format
-
-
-class _ChannelsLast(Backend):
-    name = "channels_last"
-
-
-class _Bf16(Backend):
-    """bf16 weights and activations (CPU autocast would re-cast every op)."""
-
-    name = "bf16"
-
-    def unavailable(self):
-        if not cpu_supports_bf16():
-            return ("backend 'bf16' needs a CPU with avx512_bf16 or AMX; this one has neither "
-                    "(bf16 would be emulated and slower than fp32): use 'channels_last'")
-        return None
-
-    def dtype(self, cuda_dtype):
-        return torch.bfloat16
-
-
-class _Compile(Backend):
-    """The bf16 (else channels_last) setting under `torch.compile`: frozen weights (folded, packed for oneDNN
-    once) and inductor's C++ wrapper (no Python between kernels). Minutes at start-up on 2 cores."""
-
-    name = "compile"
-
-    def dtype(self, cuda_dtype):
-        return torch.bfloat16 if cpu_supports_bf16() else torch.float32
-
-    def build(self, head, example, cache_dir):
-        import torch._inductor.config as inductor_config
-        compiled = torch.compile(head, dynamic=False)
-        with inductor_config.patch(freezing=True, cpp_wrapper=True), torch.inference_mode():
-            compiled(example)  # compiles now, at start-up
-        return compiled
-
-
-class _Cuda(Backend):
-    """`cuda_dtype` weights on an NVIDIA GPU, under autocast when that is fp16 or bf16."""
-
-    name, on_gpu = "cuda", True
-
-    def unavailable(self):
-        return None if torch.cuda.is_available() else "backend 'cuda' asked for, but torch sees no CUDA GPU"
-
-    def dtype(self, cuda_dtype):
-        return cuda_dtype
-
-    def build(self, head, example, cache_dir):
-        if example.dtype == torch.float32:
-            return head
-
-        def run(x):
-            with torch.autocast("cuda", dtype=example.dtype):
-                return head(x)
-        return run
-
-
-class _Onnx(Backend):
-    """onnxruntime's CPU provider on a float32 export of the head (exported once per model and size)."""
-
-    name, fold, layout = "onnx", False, torch.contiguous_format
-
-    def unavailable(self):
-        import importlib.util
-        if importlib.util.find_spec("onnxruntime") is None:
-            return "backend 'onnx' needs onnxruntime, which is not installed: pip install 'monopcc_ros[onnx]'"
-        return None
-
-    def build(self, head, example, cache_dir):
-        return _onnx_runner(head, example, cache_dir)
-
-
-STRATEGIES = {backend.name: backend for backend in (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx())}
-BACKENDS = ("auto",) + tuple(STRATEGIES)
-
-
-def resolve_backend(backend: str, device: str) -> str:
-    """"auto" → cuda | bf16 | channels_last for this device; other names are checked for availability."""
-    if backend not in BACKENDS:
-        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
-    on_gpu = resolve_device(device).startswith("cuda")
-    if backend == "auto":
-        backend = "cuda" if on_gpu else ("bf16" if cpu_supports_bf16() else "channels_last")
-    strategy = STRATEGIES[backend]
-    if strategy.on_gpu != on_gpu:
-        raise BackendUnavailable(f"backend {backend!r} does not run on device {device!r}: "
-                                 "use backend 'cuda' with device 'cuda[:N]' and a CPU backend otherwise")
-    reason = strategy.unavailable()
-    if reason is not None:
-        raise BackendUnavailable(reason)
-    return backend
-
-
-def fold_batch_norm(module: nn.Module) -> nn.Module:
-    """A copy of `module` with each Conv2d→BatchNorm2d folded into one Conv2d (eval-mode arithmetic)."""
-    return _fold_in_place(copy.deepcopy(module))
-
-
-def _fold_in_place(module: nn.Module) -> nn.Module:
-    """Fold `module` as one torch.fx graph where it traces; where it does not (shape-dependent code, as in
-    MonoViT's transformer), fold each child on its own, so that its convolution units are still folded."""
-    from torch.fx.experimental.optimization import fuse
-    if not any(isinstance(m, nn.BatchNorm2d) for m in module.modules()):
-        return module
-    try:
-        return fuse(module, inplace=True)
-    except Exception:  # torch.fx raises TraceError and assorted errors on code it cannot trace
-        for name, child in module.named_children():
-            setattr(module, name, _fold_in_place(child))
-        return module
-
 
 def abs_rel(prediction: np.ndarray, reference: np.ndarray) -> float:
     """Mean |prediction − reference| / reference over pixels where both are finite and reference > 0."""
@@ -279,30 +106,6 @@ class Prediction:
         """Seconds spent outside the two network forwards."""
         return self.timings["prepare"] + self.timings["postprocess"]
 
-
-class _DepthHead(nn.Module):
-    """DepthNet → its full-resolution disparity only: (B,3,H,W) → (B,1,H,W)."""
-
-    def __init__(self, depth_net: nn.Module):
-        super().__init__()
-        self.depth_net = depth_net
-
-    def forward(self, image):
-        return self.depth_net(image)[0]
-
-
-class _PoseHead(nn.Module):
-    """PoseNet → the motion earlier→later of the pair as (axisangle, translation), each (B,1,3)."""
-
-    def __init__(self, pose_net: nn.Module):
-        super().__init__()
-        self.pose_net = pose_net
-
-    def forward(self, pair):
-        axisangle, translation = self.pose_net(pair)
-        return axisangle[:, 0], translation[:, 0]
-
-
 class Engine:
     """DepthNet + PoseNet on one backend at one network input size; see the module docstring.
 
@@ -371,7 +174,7 @@ class Engine:
 
     @classmethod
     def from_model(cls, model, **kwargs) -> "Engine":
-        """An engine for a `monopcc.model_file.LoadedModel` (or anything with the same fields)."""
+        """An engine for a `monopcc.inference.model_file.LoadedModel` (or anything with the same fields)."""
         settings = dict(input_height=model.input_height, input_width=model.input_width,
                         min_depth=model.min_depth, max_depth=model.max_depth, metric_scale=model.metric_scale,
                         depth_unit=model.depth_unit)
@@ -382,10 +185,10 @@ class Engine:
     def _build(self) -> tuple:
         """(depth head, pose head) as the strategy runs them: copied, folded, cast, laid out, built."""
         heads = []
-        for wrap, net, example in zip((_DepthHead, _PoseHead), self._source_nets, (self._frames[0], self._pair)):
+        for wrap, net, example in zip((DepthHead, PoseHead), self._source_nets, (self._frames[0], self._pair)):
             head = wrap(copy.deepcopy(net).float().eval())
             if self.strategy.fold:
-                head = _fold_in_place(head)
+                head = fold_batch_norm_in_place(head)
             head = head.to(self.device, self.dtype).to(memory_format=self.memory_format)
             heads.append(self.strategy.build(head, torch.rand_like(example), self._onnx_dir))
         return tuple(heads)
@@ -480,102 +283,3 @@ class Engine:
         depth = np.empty((out_h, out_w), np.float32)
         np.divide(np.float32(self.metres_per_depth), resized, out=depth)
         return depth
-
-
-# ------------------------------------------------------------------------------------------------ models
-def bundled_model_path() -> Path:
-    """The default model shipped with the package, `share/monopcc_ros/models/*.pt`, looked up in order in:
-    the package's share directory from the ament index (a colcon workspace, or any prefix on
-    AMENT_PREFIX_PATH), the install prefix this module was installed under, the interpreter's prefix (a pip
-    install), and `models/` in the source tree."""
-    candidates = []
-    try:
-        from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-        try:
-            candidates.append(Path(get_package_share_directory("monopcc_ros")) / "models")
-        except (PackageNotFoundError, ValueError, OSError):  # not in the index, or AMENT_PREFIX_PATH unset
-            pass
-    except ImportError:  # no ament_index_python: a plain pip environment
-        pass
-    here = Path(__file__).resolve()
-    site = here.parents[1]  # …/lib/pythonX.Y/site-packages when installed
-    if site.name in ("site-packages", "dist-packages") and site.parent.parent.name == "lib":
-        candidates.append(site.parents[2] / "share" / "monopcc_ros" / "models")
-    candidates += [Path(sys.prefix) / "share" / "monopcc_ros" / "models", here.parents[1] / "models"]
-    candidates = list(dict.fromkeys(candidates))
-    for folder in candidates:
-        found = sorted(folder.glob("*.pt"))
-        if found:
-            return found[0]
-    raise FileNotFoundError("no bundled model found in " + " or ".join(str(c) for c in candidates)
-                            + "; give a model file or an official weights folder")
-
-
-# ------------------------------------------------------------------------------------------------- ONNX
-_ONNX_HEADS = {_DepthHead: ("depth.onnx", ["disp"]), _PoseHead: ("pose.onnx", ["axisangle", "translation"])}
-
-
-def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int) -> None:
-    """One head to ONNX at `path`, dynamic H and W; written beside it first, then renamed into place."""
-    import importlib.util
-    if importlib.util.find_spec("onnx") is None:
-        raise BackendUnavailable("ONNX export needs the 'onnx' package, which is not installed: "
-                                 "pip install 'monopcc_ros[onnx]'")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=path.parent, prefix=".export-") as scratch:
-        partial = Path(scratch) / path.name
-        torch.onnx.export(head, (example,), str(partial), input_names=["image"],
-                          output_names=_ONNX_HEADS[type(head)][1], opset_version=opset, dynamo=False,
-                          dynamic_axes={"image": {2: "height", 3: "width"}})
-        os.replace(partial, path)
-
-
-def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir: str | Path, height: int, width: int,
-                opset: int = 17) -> tuple[Path, Path]:
-    """Write `depth.onnx` ((1,3,H,W) → scale-0 disparity) and `pose.onnx` ((1,6,H,W) → axisangle,
-    translation (1,1,3)) with dynamic H and W; returns their paths."""
-    paths = []
-    for head, channels in ((_DepthHead(copy.deepcopy(depth_net).float().eval()), 3),
-                           (_PoseHead(copy.deepcopy(pose_net).float().eval()), 6)):
-        path = Path(out_dir) / _ONNX_HEADS[type(head)][0]
-        _export_head(head, torch.rand(1, channels, height, width), path, opset)
-        paths.append(path)
-    return paths[0], paths[1]
-
-
-def onnx_cache_key(head: nn.Module, example: torch.Tensor) -> str:
-    """A digest of the head's class, its weights, the input shape and the torch version: the name its
-    export is cached under, so that another model or input size never reuses a stale file."""
-    digest = hashlib.sha256(f"{type(head).__name__} {tuple(example.shape)} {torch.__version__}".encode())
-    for name, value in head.state_dict().items():
-        digest.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
-        digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()[:16]
-
-
-class _OnnxRunner:
-    """An onnxruntime session called like the torch heads: tensors in, tensors out."""
-
-    def __init__(self, session):
-        self.session = session
-        self.input = session.get_inputs()[0].name
-
-    def __call__(self, x: torch.Tensor):
-        outputs = [torch.from_numpy(o) for o in self.session.run(None, {self.input: x.numpy()})]
-        return outputs[0] if len(outputs) == 1 else tuple(outputs)
-
-
-def _onnx_runner(head: nn.Module, example: torch.Tensor, cache_dir) -> _OnnxRunner:
-    """An onnxruntime session of `head`: exported into `cache_dir` under `onnx_cache_key` and reused from
-    there, or, without `cache_dir`, exported into a temporary folder that is removed once loaded."""
-    import onnxruntime
-    options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = torch.get_num_threads()
-    stem, suffix = _ONNX_HEADS[type(head)][0].split(".")
-    with tempfile.TemporaryDirectory(prefix="monopcc-onnx-") as scratch:
-        folder = Path(cache_dir) if cache_dir is not None else Path(scratch)
-        path = folder / f"{stem}-{onnx_cache_key(head, example)}.{suffix}"
-        if not path.is_file():
-            _export_head(head, example, path, opset=17)
-        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    return _OnnxRunner(session)

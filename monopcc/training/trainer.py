@@ -1,6 +1,6 @@
 """The MonoPCC training loop: warm-up, then follow-up with the EMA-driven cycle constraint, resumable exactly.
 
-The loop composes the two step functions of `monopcc.steps`; everything that decides the next update
+The loop composes the two step functions of `monopcc.method.steps`; everything that decides the next update
 (weights, EMA copy, AdamW moments, step, phase, data order and random state) is in the checkpoint, and
 the learning rate is a pure function of the step, so `resume` continues bit for bit on CPU.
 
@@ -26,16 +26,16 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from monopcc.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
+from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
                                 load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
-from monopcc.ema import EMA
-from monopcc.init_weights import init_efficientnet
-from monopcc.evaluation import evaluate_depth
-from monopcc.model_file import export_model
+from monopcc.method.ema import EMA
+from monopcc.training.init_weights import init_efficientnet
+from monopcc.evaluation.scoring import evaluate_depth
+from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.networks.efficientnet import EfficientNetEncoder
-from monopcc.steps import LossConfig, followup_losses, warmup_losses
+from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
 
 WARMUP, FOLLOWUP = "warmup", "followup"
 
@@ -48,7 +48,7 @@ VALIDATION_IMPROVES = ("abs_rel", "sq_rel", "rmse", "rmse_log")
 class TrainConfig:
     """Every setting of a run, each declared once: the network input, the losses (`loss`, a
     `LossConfig`), the schedule and the run's bookkeeping. The defaults are the paper's (SCARED,
-    256×320, batch 12); `monopcc.recipes` names the paper's and the released trainer's settings.
+    256×320, batch 12); `monopcc.training.recipes` names the paper's and the released trainer's settings.
 
     ema_refresh: apply Eq. 9 every `ema_every` steps (the paper), or only after a validation (every
     `validate_every` steps) that improves Abs Rel, Sq Rel, RMSE or RMSE log (the released trainer;

@@ -1,0 +1,182 @@
+"""Engine backends as strategies: where each runs, its dtype and memory layout, and how it builds a head.
+
+"fp32" eager (the reference); "channels_last" (Conv+BatchNorm folded, NHWC); "bf16" (that, in bf16 weights
+and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best CPU setting under `torch.compile`
+with frozen weights: the fastest here, minutes at start-up); "cuda" (fp32, fp16 or bf16 on an NVIDIA GPU);
+"onnx" (onnxruntime, when installed). "auto" takes cuda on a GPU, else bf16 where the CPU has it, else
+channels_last (`resolve_backend`).
+"""
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from monopcc.inference.onnx import missing_package, onnx_runner
+
+
+class BackendUnavailable(RuntimeError):
+    """The requested backend cannot run here (no GPU, no bf16 CPU, onnxruntime not installed)."""
+
+
+class BackendRejected(RuntimeError):
+    """The backend runs but its depth departs from fp32 eager by more than `PARITY_MAX_ABS_REL`."""
+
+
+def cpu_supports_bf16() -> bool:
+    """True when this CPU has native bf16 matrix instructions (avx512_bf16 or AMX), which make bf16 fast."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text().split()
+    except OSError:
+        flags = []
+    if {"avx512_bf16", "amx_bf16"} & set(flags):
+        return True
+    return torch.backends.cpu.get_cpu_capability() == "AVX512_BF16"  # not Linux, or no /proc
+
+
+def resolve_device(device: str) -> str:
+    """"auto" → "cuda" when torch sees a GPU, else "cpu"; any other device name is returned unchanged."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    return str(device)
+
+
+class Backend:
+    """One backend as a strategy: where it runs, its dtype and memory layout, and how it builds a head.
+
+    Subclasses override what differs. `fold`: Conv+BatchNorm folded first. `layout`: memory format of
+    the weights and the prepared frames. `unavailable()`: why it cannot run here, or None.
+    `dtype(cuda_dtype)`: dtype of weights and frames. `build(head, example, cache_dir)`: the callable
+    that runs a head (already folded, cast and moved) on inputs shaped like `example`.
+    """
+
+    name = ""
+    on_gpu = False
+    fold = True
+    layout = torch.channels_last
+
+    def unavailable(self) -> str | None:
+        return None
+
+    def dtype(self, cuda_dtype: torch.dtype) -> torch.dtype:
+        return torch.float32
+
+    def build(self, head: nn.Module, example: torch.Tensor, cache_dir):
+        return head
+
+
+class _Fp32(Backend):
+    name, fold, layout = "fp32", False, torch.contiguous_format
+
+
+class _ChannelsLast(Backend):
+    name = "channels_last"
+
+
+class _Bf16(Backend):
+    """bf16 weights and activations (CPU autocast would re-cast every op)."""
+
+    name = "bf16"
+
+    def unavailable(self):
+        if not cpu_supports_bf16():
+            return ("backend 'bf16' needs a CPU with avx512_bf16 or AMX; this one has neither "
+                    "(bf16 would be emulated and slower than fp32): use 'channels_last'")
+        return None
+
+    def dtype(self, cuda_dtype):
+        return torch.bfloat16
+
+
+class _Compile(Backend):
+    """The bf16 (else channels_last) setting under `torch.compile`: frozen weights (folded, packed for oneDNN
+    once) and inductor's C++ wrapper (no Python between kernels). Minutes at start-up on 2 cores."""
+
+    name = "compile"
+
+    def dtype(self, cuda_dtype):
+        return torch.bfloat16 if cpu_supports_bf16() else torch.float32
+
+    def build(self, head, example, cache_dir):
+        import torch._inductor.config as inductor_config
+        compiled = torch.compile(head, dynamic=False)
+        with inductor_config.patch(freezing=True, cpp_wrapper=True), torch.inference_mode():
+            compiled(example)  # compiles now, at start-up
+        return compiled
+
+
+class _Cuda(Backend):
+    """`cuda_dtype` weights on an NVIDIA GPU, under autocast when that is fp16 or bf16."""
+
+    name, on_gpu = "cuda", True
+
+    def unavailable(self):
+        return None if torch.cuda.is_available() else "backend 'cuda' asked for, but torch sees no CUDA GPU"
+
+    def dtype(self, cuda_dtype):
+        return cuda_dtype
+
+    def build(self, head, example, cache_dir):
+        if example.dtype == torch.float32:
+            return head
+
+        def run(x):
+            with torch.autocast("cuda", dtype=example.dtype):
+                return head(x)
+        return run
+
+
+class _Onnx(Backend):
+    """onnxruntime's CPU provider on a float32 export of the head (exported once per model and size)."""
+
+    name, fold, layout = "onnx", False, torch.contiguous_format
+
+    def unavailable(self):
+        if (package := missing_package()) is not None:
+            return f"backend 'onnx' needs {package}, which is not installed: pip install 'monopcc_ros[onnx]'"
+        return None
+
+    def build(self, head, example, cache_dir):
+        return onnx_runner(head, example, cache_dir)
+
+
+STRATEGIES = {backend.name: backend for backend in (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx())}
+BACKENDS = ("auto",) + tuple(STRATEGIES)
+
+
+def resolve_backend(backend: str, device: str) -> str:
+    """"auto" → cuda | bf16 | channels_last for this device; other names are checked for availability."""
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
+    on_gpu = resolve_device(device).startswith("cuda")
+    if backend == "auto":
+        backend = "cuda" if on_gpu else ("bf16" if cpu_supports_bf16() else "channels_last")
+    strategy = STRATEGIES[backend]
+    if strategy.on_gpu != on_gpu:
+        raise BackendUnavailable(f"backend {backend!r} does not run on device {device!r}: "
+                                 "use backend 'cuda' with device 'cuda[:N]' and a CPU backend otherwise")
+    reason = strategy.unavailable()
+    if reason is not None:
+        raise BackendUnavailable(reason)
+    return backend
+
+
+def fold_batch_norm(module: nn.Module) -> nn.Module:
+    """A copy of `module` with each Conv2d→BatchNorm2d folded into one Conv2d (eval-mode arithmetic)."""
+    return fold_batch_norm_in_place(copy.deepcopy(module))
+
+
+def fold_batch_norm_in_place(module: nn.Module) -> nn.Module:
+    """Fold `module` as one torch.fx graph where it traces; where it does not (shape-dependent code, as in
+    MonoViT's transformer), fold each child on its own, so that its convolution units are still folded."""
+    from torch.fx.experimental.optimization import fuse
+    if not any(isinstance(m, nn.BatchNorm2d) for m in module.modules()):
+        return module
+    try:
+        return fuse(module, inplace=True)
+    except Exception:  # torch.fx raises TraceError and assorted errors on code it cannot trace
+        for name, child in module.named_children():
+            setattr(module, name, fold_batch_norm_in_place(child))
+        return module
