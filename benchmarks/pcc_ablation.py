@@ -40,8 +40,9 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from monopcc.data.spec import DataSpec  # noqa: E402
-from monopcc.evaluation.scoring import (EvalSettings, corruption_list, degradation_test, evaluate_corruptions,  # noqa: E402
-                                evaluate_model, paired_test)
+from monopcc.evaluation.corruption import corruption_list  # noqa: E402
+from monopcc.evaluation.scoring import (EvalSettings, degradation_test, evaluate_corruptions, evaluate_model,  # noqa: E402
+                                        paired_test)
 from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402

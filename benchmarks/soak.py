@@ -33,7 +33,8 @@ from std_msgs.msg import Header
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, BagReader, intrinsics_from_camera_info  # noqa: E402
+from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, BagReader  # noqa: E402
+from monopcc.messages import intrinsics_from_camera_info  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path  # noqa: E402
 from monopcc_ros import conversions as cv  # noqa: E402
 

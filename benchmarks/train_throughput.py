@@ -24,7 +24,7 @@ if __package__ in (None, ""):
 
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
-                             new_ema, train_step)
+                                      new_ema, train_step)
 
 
 

@@ -1,4 +1,6 @@
-"""rclpy messages ↔ NumPy arrays: pure functions, no node, no graph.
+"""rclpy messages ↔ NumPy arrays: pure functions, no node, no graph. The arithmetic lives in
+`monopcc.messages` (stamps, poses, intrinsics) and `monopcc.inference.live` (rays, points); this module
+only fills and reads rclpy messages.
 
 Every array that goes into a message goes in as `bytes` (assigning NumPy arrays to `data` fields is slow
 and copies element by element). Output messages carry the header they are given unchanged: same stamp,
@@ -9,11 +11,12 @@ from __future__ import annotations
 import numpy as np
 from geometry_msgs.msg import Point, Pose, Quaternion, Twist, Vector3
 from nav_msgs.msg import Odometry
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
 
 from monopcc.data.images import decode_compressed, decode_image, encode_depth_32fc1
+from monopcc.inference.live import points_from_depth
+from monopcc.messages import K_pixels, pose_fields, projection_matrix
 
 
 def rgb_from_image(msg: Image) -> np.ndarray:
@@ -41,29 +44,6 @@ def bgr8_image(bgr: np.ndarray, header: Header) -> Image:
                  step=bgr.shape[1] * 3, data=np.ascontiguousarray(bgr).tobytes())
 
 
-def K_normalised_from_camera_info(msg: CameraInfo) -> np.ndarray:
-    """CameraInfo's pixel K → (3, 3) K normalised by the image size (fx/W, fy/H, cx/W, cy/H)."""
-    if msg.width <= 0 or msg.height <= 0:
-        raise ValueError(f"CameraInfo has zero size ({msg.width}×{msg.height})")
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
-    if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"CameraInfo K must be finite with positive fx, fy, got {K.tolist()}")
-    K_normalised = K.copy()
-    K_normalised[0, :] /= msg.width
-    K_normalised[1, :] /= msg.height
-    K_normalised[2, :] = (0.0, 0.0, 1.0)
-    return K_normalised
-
-
-def K_pixels(K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(3, 3) normalised K → (3, 3) pixel K at (height, width)."""
-    K = np.array(K_normalised, dtype=np.float64).reshape(3, 3)
-    K[0, :] *= width
-    K[1, :] *= height
-    K[2, :] = (0.0, 0.0, 1.0)
-    return K
-
-
 def camera_info(K_normalised: np.ndarray, height: int, width: int, header: Header,
                 like: CameraInfo | None = None) -> CameraInfo:
     """CameraInfo at (height, width) from a normalised K.
@@ -73,8 +53,7 @@ def camera_info(K_normalised: np.ndarray, height: int, width: int, header: Heade
     image is described as undistorted (plumb_bob, zero coefficients).
     """
     K = K_pixels(K_normalised, height, width)
-    P = np.zeros((3, 4))
-    P[:, :3] = K
+    P = projection_matrix(K)
     msg = CameraInfo(header=header, height=int(height), width=int(width))
     msg.k = K.reshape(-1).tolist()
     msg.p = P.reshape(-1).tolist()
@@ -89,17 +68,6 @@ def camera_info(K_normalised: np.ndarray, height: int, width: int, header: Heade
     return msg
 
 
-def camera_rays(K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(H, W, 2) float32 (x/z, y/z) of each pixel centre's ray in the optical frame: K⁻¹·(u, v, 1)."""
-    K = K_pixels(K_normalised, height, width)
-    u = (np.arange(width, dtype=np.float64) - K[0, 2]) / K[0, 0]
-    v = (np.arange(height, dtype=np.float64) - K[1, 2]) / K[1, 1]
-    rays = np.empty((height, width, 2), np.float32)
-    rays[..., 0] = u[None, :]
-    rays[..., 1] = v[:, None]
-    return rays
-
-
 _XYZ_FIELDS = [PointField(name=n, offset=4 * i, datatype=PointField.FLOAT32, count=1) for i, n in enumerate("xyz")]
 _RGB_FIELD = PointField(name="rgb", offset=12, datatype=PointField.FLOAT32, count=1)
 
@@ -110,13 +78,8 @@ def point_cloud(depth: np.ndarray, rays: np.ndarray, header: Header, rgb: np.nda
     depth (H, W) metres; rays (H, W, 2) from `camera_rays`; rgb (H, W, 3) uint8 RGB at the same size.
     """
     height, width = depth.shape
-    if rays.shape != (height, width, 2):
-        raise ValueError(f"rays {rays.shape} do not match depth {depth.shape}")
     channels = 4 if rgb is not None else 3
-    cloud = np.empty((height, width, channels), np.float32)
-    cloud[..., 2] = depth
-    np.multiply(rays[..., 0], depth, out=cloud[..., 0])
-    np.multiply(rays[..., 1], depth, out=cloud[..., 1])
+    cloud = points_from_depth(depth, rays, channels)
     fields = list(_XYZ_FIELDS)
     if rgb is not None:
         if rgb.shape != (height, width, 3):
@@ -136,31 +99,14 @@ def odometry(odom_T_cam: np.ndarray, header: Header, odom_frame: str, child_fram
     Both covariances are left all zero, which ROS messages read as "covariance unknown" (the convention
     sensor_msgs/Imu spells out): a monocular network gives no calibrated uncertainty.
     """
-    T = np.asarray(odom_T_cam, dtype=np.float64)
-    qx, qy, qz, qw = Rotation.from_matrix(T[:3, :3]).as_quat()
+    (x, y, z), (qx, qy, qz, qw) = pose_fields(odom_T_cam)
     msg = Odometry(header=Header(stamp=header.stamp, frame_id=odom_frame), child_frame_id=child_frame)
-    msg.pose.pose = Pose(position=Point(x=float(T[0, 3]), y=float(T[1, 3]), z=float(T[2, 3])),
-                         orientation=Quaternion(x=float(qx), y=float(qy), z=float(qz), w=float(qw)))
+    msg.pose.pose = Pose(position=Point(x=x, y=y, z=z), orientation=Quaternion(x=qx, y=qy, z=qz, w=qw))
     linear = np.zeros(3) if twist_linear is None else np.asarray(twist_linear, dtype=np.float64)
     angular = np.zeros(3) if twist_angular is None else np.asarray(twist_angular, dtype=np.float64)
     msg.twist.twist = Twist(linear=Vector3(x=float(linear[0]), y=float(linear[1]), z=float(linear[2])),
                             angular=Vector3(x=float(angular[0]), y=float(angular[1]), z=float(angular[2])))
     return msg
-
-
-def output_size(image_height: int, image_width: int, width: int, height: int) -> tuple[int, int]:
-    """(height, width) of the depth output for an image of (image_height, image_width).
-
-    `width`/`height` 0 mean "from the image": both 0 gives the image's size, one of them 0 keeps the image's
-    aspect ratio for the one given (rounded, at least 1 pixel).
-    """
-    if width > 0 and height > 0:
-        return int(height), int(width)
-    if width > 0:
-        return max(1, round(image_height * width / image_width)), int(width)
-    if height > 0:
-        return int(height), max(1, round(image_width * height / image_height))
-    return int(image_height), int(image_width)
 
 
 def camera_info_topic(image_topic: str) -> str:

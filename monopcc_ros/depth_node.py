@@ -24,7 +24,6 @@ import sys
 import threading
 import time
 
-import cv2
 import numpy as np
 import rclpy
 import torch
@@ -38,17 +37,18 @@ from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
-from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
-from monopcc.data.bag import stamp_to_ns
 from monopcc.data.images import ImageDecodeError
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
+from monopcc.inference.live import (OdometryChain, camera_rays, frame_intrinsics, mask_depth_range, output_size,
+                                    resize_colours, too_soon)
 from monopcc.inference.model_file import bundled_model_path
 from monopcc.inference.model_file import resolve_model
 from monopcc.evaluation.visualize import colorize_depth
+from monopcc.messages import NS_PER_S, K_normalised_from_camera_info, stamp_to_ns
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats
@@ -204,8 +204,7 @@ class DepthNodeCore:
         self._log = self.get_logger()
         self.problems = ProblemLog(self._log, LOG_THROTTLE_S)  # bad input by kind, one log line per kind per interval
         self._camera_info = None  # (CameraInfo, its normalised K), replaced as one
-        self._odom_T_cam = np.eye(4)
-        self._last_stamp_ns = None
+        self.odometry = OdometryChain()
         self._last_processed = -math.inf
         self._reset_requested = False
         self._pending = None
@@ -280,7 +279,8 @@ class DepthNodeCore:
             self.destroy_service(self._reset_service)
             self._reset_service = None
         self.engine = self.model = None
-        self._camera_info, self._last_stamp_ns, self._odom_T_cam = None, None, np.eye(4)
+        self._camera_info = None
+        self.odometry.reset()
         gc.collect()
         if torch.cuda.is_available():
             torch.cuda.empty_cache()
@@ -306,11 +306,8 @@ class DepthNodeCore:
         path = values["model"] or str(bundled_model_path())
         if not values["model"]:
             self._log.info(f"no model given: using the bundled model {path}")
-        device = values["device"]
-        if device == "auto":
-            device = "cuda" if torch.cuda.is_available() else "cpu"
         model = resolve_model(path, device="cpu")
-        settings = dict(device=device, backend=values["backend"])
+        settings = dict(device=values["device"], backend=values["backend"])
         if values["input_width"] and values["input_height"]:
             settings.update(input_width=values["input_width"], input_height=values["input_height"])
         if values["depth_unit"] != "auto":
@@ -357,7 +354,7 @@ class DepthNodeCore:
 
     def _on_camera_info(self, msg: CameraInfo) -> None:
         try:
-            K = cv.K_normalised_from_camera_info(msg)
+            K = K_normalised_from_camera_info(msg)
         except ValueError as error:
             self.problems.report("camera_info", f"ignoring camera_info: {error}")
             return
@@ -394,8 +391,7 @@ class DepthNodeCore:
                     return
                 msg, received = self._pending
                 self._pending = None
-            max_rate = self.param("max_rate")
-            if max_rate > 0 and received - self._last_processed < 1.0 / max_rate:
+            if too_soon(received, self._last_processed, self.param("max_rate")):
                 self.stats.record_rate_skipped()
                 continue
             try:
@@ -408,15 +404,11 @@ class DepthNodeCore:
 
     def _intrinsics(self, height: int, width: int) -> np.ndarray:
         """Normalised K for this frame: camera_info (which must match the image), else the parameter, else the model's."""
+        camera_info = None
         if self.param("use_camera_info") and self._camera_info is not None:
             info, K_normalised = self._camera_info
-            if (info.height, info.width) != (height, width):
-                raise ValueError(f"camera_info is {info.width}×{info.height} but the image is {width}×{height}")
-            return K_normalised
-        k = list(self.param("intrinsics"))
-        if len(k) == 4:
-            return np.array([[k[0], 0.0, k[2]], [0.0, k[1], k[3]], [0.0, 0.0, 1.0]])
-        return self.model.K_normalised
+            camera_info = (K_normalised, info.width, info.height)
+        return frame_intrinsics(height, width, self.model.K_normalised, list(self.param("intrinsics")), camera_info)
 
     def _depth_limits(self) -> tuple[float, float]:
         low, high = self.param("min_depth"), self.param("max_depth")
@@ -431,20 +423,14 @@ class DepthNodeCore:
         rgb = cv.rgb_from_compressed(msg) if isinstance(msg, CompressedImage) else cv.rgb_from_image(msg)
         height, width = rgb.shape[:2]
         K_normalised = self._intrinsics(height, width)
-        out_h, out_w = cv.output_size(height, width, self.param("output_width"), self.param("output_height"))
+        out_h, out_w = output_size(height, width, self.param("output_width"), self.param("output_height"))
         stamp = stamp_to_ns(msg.header.stamp)
-        # a stamp going backwards is a new sequence (a bag played again): start the odometry afresh
-        if self._reset_requested or (self._last_stamp_ns is not None and stamp <= self._last_stamp_ns):
+        if self._reset_requested or self.odometry.restarts_at(stamp):  # e.g. a bag played again
             self._reset_requested = False
             self.engine.reset()
-            self._odom_T_cam = np.eye(4)
+            self.odometry.reset()
         prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom"))
-        depth = prediction.depth
-        low, high = self._depth_limits()
-        if low > 0:
-            depth[depth < low] = np.nan
-        if high > 0:
-            depth[depth > high] = np.nan
+        depth = mask_depth_range(prediction.depth, *self._depth_limits())
         header = msg.header
         if self.param("publish_depth"):
             self.depth_pub.publish(cv.depth_image(depth, header))
@@ -454,42 +440,25 @@ class DepthNodeCore:
             self.colored_pub.publish(cv.bgr8_image(colorize_depth(depth), header))
             self.stats.published[COLORED_TOPIC] += 1
         if self.param("publish_points") and self.points_pub.get_subscription_count() > 0:
-            colors = None
-            if self.param("points_rgb"):
-                colors = rgb if (out_h, out_w) == (height, width) else cv2.resize(rgb, (out_w, out_h))
+            colors = resize_colours(rgb, out_h, out_w) if self.param("points_rgb") else None
             self.points_pub.publish(cv.point_cloud(depth, self._rays(K_normalised, out_h, out_w), header, colors))
             self.stats.published[POINTS_TOPIC] += 1
+        odometry = self.odometry.advance(prediction.T_prev_to_curr, stamp, self.param("pose_scale"))
         if self.param("publish_odom"):
-            self._publish_odom(prediction.T_prev_to_curr, header, stamp)
-        self._last_stamp_ns = stamp
+            child = self.param("camera_frame") or header.frame_id
+            self.odom_pub.publish(cv.odometry(odometry.odom_T_cam, header, self.param("odom_frame"), child,
+                                              odometry.linear, odometry.angular))
         published = time.monotonic()
         self._last_processed = received
         self._sizes = {"input size": f"{width}×{height}", "output size": f"{out_w}×{out_h}"}
-        forward = prediction.timings["depth_forward"] + prediction.timings["pose_forward"]
-        stamp_age = (self.get_clock().now().nanoseconds - stamp) * 1e-9
-        self.stats.record_processed(received, started, published, forward, stamp_age)
+        stamp_age = (self.get_clock().now().nanoseconds - stamp) / NS_PER_S
+        self.stats.record_processed(received, started, published, prediction.forward, stamp_age)
 
     def _rays(self, K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
         key = (K_normalised.tobytes(), height, width)
         if getattr(self, "_rays_key", None) != key:
-            self._rays_key, self._rays_cache = key, cv.camera_rays(K_normalised, height, width)
+            self._rays_key, self._rays_cache = key, camera_rays(K_normalised, height, width)
         return self._rays_cache
-
-    def _publish_odom(self, T_prev_to_curr: np.ndarray | None, header, stamp: int) -> None:
-        """Chain odom_T_curr = odom_T_prev · (T_prev_to_curr)⁻¹, translations × pose_scale."""
-        linear = angular = np.zeros(3)
-        if T_prev_to_curr is not None:
-            step = T_prev_to_curr.copy()
-            step[:3, 3] *= self.param("pose_scale")
-            prev_T_curr = np.linalg.inv(step)
-            self._odom_T_cam = self._odom_T_cam @ prev_T_curr
-            dt = (stamp - self._last_stamp_ns) * 1e-9 if self._last_stamp_ns is not None else 0.0
-            if dt > 0:
-                # the camera's velocity, expressed in the current camera frame (child_frame_id)
-                linear = -step[:3, 3] / dt
-                angular = Rotation.from_matrix(prev_T_curr[:3, :3]).as_rotvec() / dt
-        child = self.param("camera_frame") or header.frame_id
-        self.odom_pub.publish(cv.odometry(self._odom_T_cam, header, self.param("odom_frame"), child, linear, angular))
 
     def summary(self) -> str:
         return f"{self.stats.summary()}; bad input by kind: {self.problems.summary()}"

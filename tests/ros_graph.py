@@ -1,6 +1,8 @@
-"""A real rclpy graph for tests: its own context, an executor spinning in a background thread."""
+"""A real rclpy graph for tests: its own context, an executor spinning in a background thread; and waiting
+for a condition that the graph makes true."""
 import contextlib
 import threading
+import time
 
 import rclpy
 
@@ -29,3 +31,11 @@ def spinning_graph(make_executor):
                 node.stop()
         executor.shutdown()
         rclpy.try_shutdown(context=context)
+
+
+def wait_for(condition, timeout: float, poll: float = 0.01) -> bool:
+    """Poll `condition()` every `poll` seconds until it is true or `timeout` seconds pass; its last value."""
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(poll)
+    return bool(condition())

@@ -3,10 +3,11 @@ import cv2
 import numpy as np
 import pytest
 
-from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
-                              IMAGE_TOPIC, ODOM_GT_TOPIC, BagError, BagReader, MissingTopicError, RecordingWriter,
-                              depth_from_msg, header_stamp_ns, image_from_msg, intrinsics_from_camera_info,
-                              pose_from_odometry)
+from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,
+                              DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagError, BagReader,
+                              MissingTopicError, RecordingWriter, depth_from_msg, header_stamp_ns,
+                              image_from_msg)
+from monopcc.messages import intrinsics_from_camera_info, pose_from_odometry
 
 K = np.array([[100.0, 0, 40], [0, 90.0, 30], [0, 0, 1]])
 STAMP0 = 1_600_000_000_123_456_789

@@ -16,6 +16,7 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, Bag
                               header_stamp_ns)
 from monopcc_ros.bag_play import BagPlayer, main as play_main, parse_remaps
 from monopcc_ros.bag_record import BagRecorder, main as record_main
+from ros_graph import wait_for
 
 FRAMES, PERIOD_NS, T0 = 6, 50_000_000, 1_700_000_000_000_000_000
 
@@ -55,13 +56,6 @@ def _spin(context, node):
     return executor, thread
 
 
-def _wait(condition, timeout):
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return condition()
-
-
 def test_play_into_record_keeps_bytes_stamps_and_timing(context, small_bag, tmp_path):
     player_node = rclpy.create_node("player", context=context)
     recorder_node = rclpy.create_node("recorder", context=context)
@@ -74,7 +68,7 @@ def test_play_into_record_keeps_bytes_stamps_and_timing(context, small_bag, tmp_
     start = time.monotonic()
     stats = player.play()
     elapsed = time.monotonic() - start
-    assert _wait(lambda: sum(recorder.counts.values()) == 3 * FRAMES, 5.0), recorder.counts
+    assert wait_for(lambda: sum(recorder.counts.values()) == 3 * FRAMES, 5.0), recorder.counts
     recorder.close()
     executor.shutdown()
     player.close()
@@ -100,7 +94,7 @@ def test_topic_selection_remap_offset_and_loop(context, small_bag, tmp_path):
     assert list(player.publishers.values())[0].topic_name == "/cam/image"
     assert player.wait_for_subscribers(10.0)
     stats = player.play(should_stop=lambda: len(received) >= 6)
-    assert _wait(lambda: len(received) >= 6, 5.0)
+    assert wait_for(lambda: len(received) >= 6, 5.0)
     executor.shutdown()
     player.close()
     assert stats.passes >= 2
@@ -127,7 +121,7 @@ def test_record_cli_flushes_a_readable_bag_on_sigint(context, small_bag, tmp_pat
                             env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     node = rclpy.create_node("publisher", context=context)
     publisher = node.create_publisher(Image, "/cam/image", 10)
-    assert _wait(lambda: publisher.get_subscription_count() > 0, 20.0), "bag_record never subscribed"
+    assert wait_for(lambda: publisher.get_subscription_count() > 0, 20.0), "bag_record never subscribed"
     for i in range(5):
         publisher.publish(Image(height=1, width=1, encoding="mono8", step=1, data=bytes([i])))
         time.sleep(0.02)
@@ -159,7 +153,7 @@ def test_play_cli_publishes_the_bags_clock_and_exits_0_on_a_signal(context, smal
     node.create_subscription(Image, IMAGE_TOPIC, images.append, 10)
     executor, thread = _spin(context, node)
     try:
-        assert _wait(lambda: len(images) >= 2 * FRAMES and len(ticks) >= 20, 30.0), (len(images), len(ticks))
+        assert wait_for(lambda: len(images) >= 2 * FRAMES and len(ticks) >= 20, 30.0), (len(images), len(ticks))
     finally:
         proc.send_signal(signum)
         output, _ = proc.communicate(timeout=20)

@@ -5,7 +5,6 @@ listens: each appearing subscriber must start receiving, each leaving one must s
 of the churn (including subscribers that vanish at once) may produce an error.
 """
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -18,6 +17,7 @@ from sensor_msgs.msg import Image, PointCloud2
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros.depth_node import DepthNode
+from ros_graph import wait_for
 
 K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 TOPICS = {"depth/colored": Image, "points": PointCloud2}
@@ -29,13 +29,6 @@ def model(tmp_path):
     return export_model(tmp_path / "random_lite.pt", build_depth_net("lite"), PoseNet(), depth_net_name="lite",
                         depth_net_kwargs={}, input_height=64, input_width=64, K_normalised=K_NORM,
                         min_depth=0.1, max_depth=100.0)
-
-
-def _wait(condition, timeout):
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return condition()
 
 
 def test_output_work_follows_subscribers_coming_and_going(ros_domain, model):
@@ -65,23 +58,23 @@ def test_output_work_follows_subscribers_coming_and_going(ros_domain, model):
     stats = node.stats
     publishers = {"depth/colored": node.colored_pub, "points": node.points_pub}
     try:
-        assert _wait(lambda: stats.processed >= 3, 20.0), node.summary()
+        assert wait_for(lambda: stats.processed >= 3, 20.0), node.summary()
         assert sum(stats.published.values()) == 0, stats.published  # nobody listens yet
 
         cycles = [("depth/colored",), ("points",), ("depth/colored", "points"), ("points",), ("depth/colored",)]
         for wanted in cycles:
             received = {topic: [] for topic in wanted}
             subscriptions = [viewer.create_subscription(TOPICS[t], t, received[t].append, 5) for t in wanted]
-            assert _wait(lambda: all(publishers[t].get_subscription_count() == 1 for t in wanted), 10.0)
-            assert _wait(lambda: all(len(r) >= 2 for r in received.values()), 20.0), (wanted, node.summary())
+            assert wait_for(lambda: all(publishers[t].get_subscription_count() == 1 for t in wanted), 10.0)
+            assert wait_for(lambda: all(len(r) >= 2 for r in received.values()), 20.0), (wanted, node.summary())
             for subscription in subscriptions:
                 viewer.destroy_subscription(subscription)
-            assert _wait(lambda: all(p.get_subscription_count() == 0 for p in publishers.values()), 10.0)
+            assert wait_for(lambda: all(p.get_subscription_count() == 0 for p in publishers.values()), 10.0)
             # a frame already past the subscriber check may still publish; after that, none
             settled_at = stats.processed
-            assert _wait(lambda: stats.processed >= settled_at + 1, 10.0)
+            assert wait_for(lambda: stats.processed >= settled_at + 1, 10.0)
             idle = dict(stats.published)
-            assert _wait(lambda: stats.processed >= settled_at + 4, 20.0), node.summary()
+            assert wait_for(lambda: stats.processed >= settled_at + 4, 20.0), node.summary()
             assert stats.published == idle, (wanted, stats.published, idle)
 
         # subscribers that appear and vanish at once, faster than discovery settles
@@ -89,7 +82,7 @@ def test_output_work_follows_subscribers_coming_and_going(ros_domain, model):
             for topic, kind in TOPICS.items():
                 viewer.destroy_subscription(viewer.create_subscription(kind, topic, lambda msg: None, 5))
         processed = stats.processed
-        assert _wait(lambda: stats.processed >= processed + 3, 20.0), node.summary()
+        assert wait_for(lambda: stats.processed >= processed + 3, 20.0), node.summary()
 
         assert stats.errors == 0 and node.problems.total() == 0, node.summary()
         assert node._worker.is_alive()

@@ -6,8 +6,9 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
-from monopcc.data.bag import pose_from_odometry, stamp_to_ns
 from monopcc.data.images import ImageDecodeError, encode_compressed
+from monopcc.inference.live import camera_rays
+from monopcc.messages import K_normalised_from_camera_info, K_pixels, pose_from_odometry, stamp_to_ns
 from monopcc_ros import conversions as cv
 
 HEADER = Header(stamp=Time(sec=12, nanosec=345), frame_id="endoscope_optical")
@@ -67,8 +68,8 @@ def test_bgr8_image_layout():
 def test_camera_info_scaling_round_trips_normalised_K_and_keeps_distortion():
     source = cv.camera_info(K_NORM, 480, 640, HEADER)
     source.distortion_model, source.d = "plumb_bob", [0.1, -0.05, 0.0, 0.0, 0.01]
-    np.testing.assert_allclose(cv.K_normalised_from_camera_info(source), K_NORM)
-    scaled = cv.camera_info(cv.K_normalised_from_camera_info(source), 256, 320, HEADER, like=source)
+    np.testing.assert_allclose(K_normalised_from_camera_info(source), K_NORM)
+    scaled = cv.camera_info(K_normalised_from_camera_info(source), 256, 320, HEADER, like=source)
     K = np.asarray(scaled.k).reshape(3, 3)
     np.testing.assert_allclose(K, [[262.4, 0, 160], [0, 261.12, 128], [0, 0, 1]])
     np.testing.assert_allclose(np.asarray(scaled.p).reshape(3, 4)[:, :3], K)
@@ -78,11 +79,11 @@ def test_camera_info_scaling_round_trips_normalised_K_and_keeps_distortion():
 
 def test_K_normalised_from_camera_info_rejects_empty_info():
     with pytest.raises(ValueError, match="zero size"):
-        cv.K_normalised_from_camera_info(CameraInfo())
+        K_normalised_from_camera_info(CameraInfo())
     bad = cv.camera_info(K_NORM, 4, 4, HEADER)
     bad.k = [0.0] * 9
     with pytest.raises(ValueError, match="positive fx"):
-        cv.K_normalised_from_camera_info(bad)
+        K_normalised_from_camera_info(bad)
 
 
 def test_point_cloud_backprojects_through_K_and_packs_rgb():
@@ -90,18 +91,18 @@ def test_point_cloud_backprojects_through_K_and_packs_rgb():
     depth = np.full((h, w), 2.0, np.float32)
     depth[0, 0] = np.nan
     rgb = _rgb(h, w)
-    msg = cv.point_cloud(depth, cv.camera_rays(K_NORM, h, w), HEADER, rgb=rgb)
+    msg = cv.point_cloud(depth, camera_rays(K_NORM, h, w), HEADER, rgb=rgb)
     assert (msg.height, msg.width, msg.point_step, msg.is_dense) == (h, w, 16, False)
     assert [f.name for f in msg.fields] == ["x", "y", "z", "rgb"]
     cloud = np.frombuffer(bytes(msg.data), np.float32).reshape(h, w, 4)
-    K = cv.K_pixels(K_NORM, h, w)
+    K = K_pixels(K_NORM, h, w)
     v, u = 3, 5
     projected = K @ cloud[v, u, :3]
     np.testing.assert_allclose(projected[:2] / projected[2], [u, v], atol=1e-5)
     assert np.isnan(cloud[0, 0, :3]).all()
     packed = cloud[v, u, 3:].view(np.uint32)[0]
     assert ((packed >> 16) & 255, (packed >> 8) & 255, packed & 255) == tuple(rgb[v, u])
-    assert len(cv.point_cloud(depth, cv.camera_rays(K_NORM, h, w), HEADER).fields) == 3
+    assert len(cv.point_cloud(depth, camera_rays(K_NORM, h, w), HEADER).fields) == 3
 
 
 def test_odometry_round_trip_and_unknown_covariance():

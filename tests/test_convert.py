@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC,
-                              BagReader, depth_from_msg, image_from_msg, intrinsics_from_camera_info,
-                              pose_from_odometry)
+from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC,
+                              ODOM_GT_TOPIC, BagReader, depth_from_msg, image_from_msg)
+from monopcc.messages import intrinsics_from_camera_info, pose_from_odometry
 from training import convert
 
 W, H = 40, 32

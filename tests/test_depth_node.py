@@ -12,8 +12,8 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
-from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader,
-                              pose_from_odometry, stamp_to_ns)
+from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader)
+from monopcc.messages import pose_from_odometry, stamp_to_ns
 from monopcc.data.images import decode_compressed_depth
 from monopcc.inference.model_file import bundled_model_path
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map
@@ -23,7 +23,7 @@ from monopcc_ros import conversions as cv
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
-from ros_graph import spinning_graph
+from ros_graph import spinning_graph, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -52,13 +52,6 @@ def _depth_node(context, model, remap=(), **parameters):
     overrides = [Parameter("model", value=str(model))] + [Parameter(k, value=v) for k, v in parameters.items()]
     args = ["--ros-args"] + [a for old, new in remap for a in ("-r", f"{old}:={new}")]
     return DepthNode(context=context, parameter_overrides=overrides, cli_args=args)
-
-
-def _wait(condition, timeout):
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return condition()
 
 
 def _settled(state, hold, timeout):
@@ -97,7 +90,7 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
     player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, rate=0.25,
                        topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC])
     assert player.wait_for_subscribers(10.0)
-    assert _wait(lambda: node.depth_pub.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
+    assert wait_for(lambda: node.depth_pub.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
     player.play()
     stats = node.stats
     # settled: every frame received is accounted for, all outputs recorded, and no late frame arrives for 1 s
@@ -163,12 +156,12 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
     infos = client.create_publisher(CameraInfo, "camera_info", 10)
     depth = []
     client.create_subscription(Image, "depth/image_rect", depth.append, 10)
-    assert _wait(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
+    assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
 
     def send(msg, expect_error):
         errors, processed = node.stats.errors, node.stats.processed
         images.publish(msg)
-        assert _wait(lambda: node.stats.errors > errors or node.stats.processed > processed, 10.0)
+        assert wait_for(lambda: node.stats.errors > errors or node.stats.processed > processed, 10.0)
         assert (node.stats.errors > errors) == expect_error, node.stats.summary()
 
     unknown = _good_image(stamp_sec=2)
@@ -182,12 +175,12 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
         send(bad, expect_error=True)
     send(_good_image(stamp_sec=5), expect_error=False)
     infos.publish(cv.camera_info(np.array(K_NORM), 480, 640, _good_image().header))  # not the image's size
-    assert _wait(lambda: node._camera_info is not None, 10.0)
+    assert wait_for(lambda: node._camera_info is not None, 10.0)
     send(_good_image(stamp_sec=6), expect_error=True)
     infos.publish(cv.camera_info(np.array(K_NORM), 48, 64, _good_image().header))
-    assert _wait(lambda: node._camera_info[0].width == 64, 10.0)
+    assert wait_for(lambda: node._camera_info[0].width == 64, 10.0)
     send(_good_image(stamp_sec=7), expect_error=False)
-    assert _wait(lambda: [m.header.stamp.sec for m in depth] == [5, 7], 10.0), [m.header.stamp.sec for m in depth]
+    assert wait_for(lambda: [m.header.stamp.sec for m in depth] == [5, 7], 10.0), [m.header.stamp.sec for m in depth]
     assert node._worker.is_alive()
 
 
@@ -202,10 +195,10 @@ def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):
     node = add(_depth_node(context, model))
     client = add(rclpy.create_node("camera", context=context))
     images = client.create_publisher(Image, "image", 10)
-    assert _wait(lambda: images.get_subscription_count() > 0, 10.0)
+    assert wait_for(lambda: images.get_subscription_count() > 0, 10.0)
     for second in (1, 2):
         images.publish(_good_image(stamp_sec=second))
-        assert _wait(lambda: node.stats.errors == second, 10.0), node.stats.summary()
+        assert wait_for(lambda: node.stats.errors == second, 10.0), node.stats.summary()
     assert node.stats.processed == 0 and node._worker.is_alive()
 
 
@@ -221,12 +214,12 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     from nav_msgs.msg import Odometry
     client.create_subscription(Odometry, "odom", got["odom"].append, 10)
     reset = client.create_client(Trigger, "reset_odom")
-    assert _wait(lambda: images.get_subscription_count() and node.points_pub.get_subscription_count()
+    assert wait_for(lambda: images.get_subscription_count() and node.points_pub.get_subscription_count()
                  and node.colored_pub.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
     for second in (1, 2, 3):
         images.publish(_good_image(stamp_sec=second))
-        assert _wait(lambda: len(got["odom"]) == second, 10.0)
-    assert _wait(lambda: len(got["points"]) == 3 and len(got["colored"]) == 3, 5.0)
+        assert wait_for(lambda: len(got["odom"]) == second, 10.0)
+    assert wait_for(lambda: len(got["points"]) == 3 and len(got["colored"]) == 3, 5.0)
     cloud = got["points"][-1]
     assert (cloud.height, cloud.width, [f.name for f in cloud.fields]) == (24, 32, ["x", "y", "z", "rgb"])
     assert (got["colored"][-1].encoding, got["colored"][-1].width) == ("bgr8", 32)
@@ -238,9 +231,9 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
 
     assert reset.wait_for_service(timeout_sec=10.0)
     future = reset.call_async(Trigger.Request())
-    assert _wait(future.done, 10.0) and future.result().success
+    assert wait_for(future.done, 10.0) and future.result().success
     images.publish(_good_image(stamp_sec=4))
-    assert _wait(lambda: len(got["odom"]) == 4, 10.0)
+    assert wait_for(lambda: len(got["odom"]) == 4, 10.0)
     assert pose_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
 
 

@@ -12,8 +12,9 @@ from monopcc.data.synthetic import SCARED_K_NORMALISED, SyntheticConfig, write_s
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
-from monopcc.evaluation.scoring import (CORRUPTION_LEVELS, EvalSettings, Evaluation, align_trajectory, corrupt,
-                                corruption_list, degradation_test, evaluate_model, paired_test)
+from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corrupt, corruption_list
+from monopcc.evaluation.scoring import (EvalSettings, Evaluation, align_trajectory, degradation_test, evaluate_model,
+                                        paired_test)
 from monopcc.inference.model_file import resolve_model
 from training.evaluate import main
 

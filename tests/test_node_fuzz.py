@@ -8,6 +8,7 @@ under a kind of bad input, never an internal error; the log gets at most one lin
 and a valid frame afterwards gives the depth an engine of the same model gives. A short check on a real
 graph closes it.
 """
+import functools
 import math
 import time
 from collections import Counter
@@ -31,7 +32,7 @@ from monopcc.inference.model_file import export_model, load_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros.depth_node import LOG_THROTTLE_S, DepthNode
-from ros_graph import spinning_graph
+from ros_graph import spinning_graph, wait_for
 
 K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 INPUT = dict(input_height=64, input_width=64)  # a small network input: fuzzing is about the handlers
@@ -65,11 +66,7 @@ def _node(context, model, **parameters):
     return DepthNode(context=context, parameter_overrides=overrides)
 
 
-def _wait(condition, timeout):
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.0005)
-    return condition()
+_wait = functools.partial(wait_for, poll=0.0005)  # the fuzzed callbacks are quick
 
 
 # ------------------------------------------------------------------------------------------- strategies

@@ -17,16 +17,17 @@ from lifecycle_msgs.srv import ChangeState, GetState
 from rcl_interfaces.srv import GetParameters, SetParameters
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
-from sensor_msgs.msg import CameraInfo, Image
+from sensor_msgs.msg import Image
 
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
+from monopcc.inference.live import output_size
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.depth_node import DepthNode, ManagedDepthNode
-from ros_graph import spinning_graph
+from ros_graph import spinning_graph, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -55,17 +56,10 @@ def _overrides(model, **parameters):
     return [Parameter(k, value=v) for k, v in parameters.items()]
 
 
-def _wait(condition, timeout):
-    deadline = time.monotonic() + timeout
-    while not condition() and time.monotonic() < deadline:
-        time.sleep(0.01)
-    return condition()
-
-
 def _call(client, request, timeout=20.0):
     assert client.wait_for_service(timeout_sec=timeout), f"no service {client.srv_name}"
     future = client.call_async(request)
-    assert _wait(future.done, timeout), f"{client.srv_name} did not answer"
+    assert wait_for(future.done, timeout), f"{client.srv_name} did not answer"
     return future.result()
 
 
@@ -123,7 +117,7 @@ def test_every_live_parameter_set_one_at_a_time_and_loaded_from_a_file(graph, mo
     images = client.create_publisher(Image, "/image", 10)
     depth = []
     client.create_subscription(Image, "/depth/image_rect", depth.append, 10)
-    assert _wait(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
+    assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
 
     def param_set(name, value):  # what `ros2 param set /depth_node NAME VALUE` sends: one parameter
         request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
@@ -131,7 +125,7 @@ def test_every_live_parameter_set_one_at_a_time_and_loaded_from_a_file(graph, mo
 
     def depth_size(stamp):
         images.publish(_image(stamp))
-        assert _wait(lambda: depth and depth[-1].header.stamp.sec == stamp, 10.0), node.summary()
+        assert wait_for(lambda: depth and depth[-1].header.stamp.sec == stamp, 10.0), node.summary()
         return depth[-1].width, depth[-1].height
 
     assert param_set("output_width", 32).successful
@@ -186,13 +180,13 @@ def test_diagnostics_levels_and_values_on_a_real_graph(graph, model):
 
     def next_status(condition, timeout=15.0):
         seen = len(statuses)
-        assert _wait(lambda: any(condition(s) for s in statuses[seen:]), timeout), \
+        assert wait_for(lambda: any(condition(s) for s in statuses[seen:]), timeout), \
             [(s.level, s.message) for s in statuses[-3:]]
         return next(s for s in statuses[seen:] if condition(s))
 
     status = next_status(lambda s: True)
     assert status.level == DiagnosticStatus.ERROR and "no frames received" in status.message
-    assert _wait(lambda: images.get_subscription_count() > 0, 10.0)
+    assert wait_for(lambda: images.get_subscription_count() > 0, 10.0)
     for second in range(1, 11):
         images.publish(_image(second))
         time.sleep(0.05)
@@ -259,10 +253,10 @@ def test_camera_info_topic_and_output_size_helpers():
     assert cv.camera_info_topic("/a/depth/image_rect") == "/a/depth/camera_info"
     assert cv.camera_info_topic("/depth") == "/camera_info"
     assert cv.camera_info_topic("image_raw") == "camera_info"
-    assert cv.output_size(256, 320, 0, 0) == (256, 320)
-    assert cv.output_size(256, 320, 160, 0) == (128, 160)
-    assert cv.output_size(256, 320, 0, 64) == (64, 80)
-    assert cv.output_size(256, 320, 100, 30) == (30, 100)
+    assert output_size(256, 320, 0, 0) == (256, 320)
+    assert output_size(256, 320, 160, 0) == (128, 160)
+    assert output_size(256, 320, 0, 64) == (64, 80)
+    assert output_size(256, 320, 100, 30) == (30, 100)
 
 
 # -------------------------------------------------------------------------------- odometry covariance (9)
@@ -303,24 +297,24 @@ def test_managed_node_through_its_lifecycle_services(graph, model):
     assert images.get_subscription_count() == 0  # inactive: not listening yet
 
     assert transition(Transition.TRANSITION_ACTIVATE) and state() == State.PRIMARY_STATE_ACTIVE
-    assert _wait(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
+    assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
     images.publish(_image(1))
-    assert _wait(lambda: len(depth) == 1, 10.0), node.summary()
+    assert wait_for(lambda: len(depth) == 1, 10.0), node.summary()
 
     assert transition(Transition.TRANSITION_DEACTIVATE) and state() == State.PRIMARY_STATE_INACTIVE
-    assert _wait(lambda: images.get_subscription_count() == 0, 10.0)
+    assert wait_for(lambda: images.get_subscription_count() == 0, 10.0)
     images.publish(_image(2))
     time.sleep(0.5)
     assert len(depth) == 1 and node.stats.received == 1
 
     assert transition(Transition.TRANSITION_CLEANUP) and state() == State.PRIMARY_STATE_UNCONFIGURED
     assert node.engine is None and node.model is None
-    assert _wait(lambda: client.count_publishers("/depth/image_rect") == 0, 10.0)
+    assert wait_for(lambda: client.count_publishers("/depth/image_rect") == 0, 10.0)
     # and round again, as a lifecycle manager restarting it would
     assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
-    assert _wait(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
+    assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
     images.publish(_image(3))
-    assert _wait(lambda: len(depth) == 2 and depth[-1].header.stamp.sec == 3, 10.0), node.summary()
+    assert wait_for(lambda: len(depth) == 2 and depth[-1].header.stamp.sec == 3, 10.0), node.summary()
     assert transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
     assert state() == State.PRIMARY_STATE_FINALIZED and node.engine is None
 

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
 
-from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
-                              IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg, pose_from_odometry)
+from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,
+                              DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg)
+from monopcc.messages import pose_from_odometry
 from monopcc.data.synthetic import (SyntheticConfig, TubeField, make_scene, make_tube, perturb_global,
                                     perturb_local, render_frame, render_sequence, write_synthetic_bag)
 from training import make_synthetic
@@ -50,7 +51,7 @@ def test_sample_bag_ground_truth_agrees_across_frames():
     """The shipped bag's compressed depth and odometry keep the reprojection consistency."""
     from pathlib import Path
 
-    from monopcc.data.bag import intrinsics_from_camera_info
+    from monopcc.messages import intrinsics_from_camera_info
     from monopcc.data.synthetic import Frame
 
     bag = Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon"

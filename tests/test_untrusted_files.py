@@ -21,7 +21,7 @@ from rclpy.parameter import Parameter
 from rosbags.rosbag2 import Writer
 
 from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint, load_checkpoint,
-                                save_checkpoint)
+                                         save_checkpoint)
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagError, RecordingWriter,
                               camera_info_msg, image_msg)
 from monopcc.data.dataset import BagTripletDataset

@@ -36,9 +36,10 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.evaluation.scoring import (CORRUPTION_LEVELS, DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory,
-                                corruption_list, degradation_test, evaluate_corruptions, evaluate_model, paired_test)
+from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corruption_list
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
+from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory, degradation_test,
+                                        evaluate_corruptions, evaluate_model, paired_test)
 from monopcc.inference.model_file import resolve_model
 from monopcc.evaluation.visualize import colorize_depth, colorize_error
 

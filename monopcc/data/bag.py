@@ -22,7 +22,8 @@ from rosbags.rosbag2 import Reader, Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
-from scipy.spatial.transform import Rotation
+
+from monopcc.messages import pose_fields, projection_matrix, stamp_fields, stamp_to_ns
 
 from .images import (decode_compressed, decode_compressed_depth, decode_depth, decode_image, encode_compressed,
                      encode_compressed_depth, encode_depth_32fc1, encode_rgb8)
@@ -64,14 +65,9 @@ def bag_directory(path: str | Path) -> Path:
 
 
 # ----------------------------------------------------------------------------------------------- stamps
-def stamp_to_ns(stamp) -> int:
-    """builtin_interfaces/Time → integer nanoseconds."""
-    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
-
-
 def header(stamp_ns: int, frame_id: str):
     """A std_msgs/Header at `stamp_ns` nanoseconds."""
-    sec, nanosec = divmod(int(stamp_ns), 1_000_000_000)
+    sec, nanosec = stamp_fields(stamp_ns)
     return _T["std_msgs/msg/Header"](stamp=_T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec),
                                      frame_id=frame_id)
 
@@ -124,7 +120,7 @@ def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int, frame
     """Pixel intrinsics `K (3, 3)` → sensor_msgs/CameraInfo (plumb_bob, R = I, P = [K | 0])."""
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     d = np.zeros(5) if distortion is None else np.asarray(distortion, dtype=np.float64).ravel()
-    P = np.hstack([K, np.zeros((3, 1))])
+    P = projection_matrix(K)
     roi = _T["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0, width=0, do_rectify=False)
     return _T[CAMERA_INFO_TYPE](header=header(stamp_ns, frame_id), height=int(height), width=int(width),
                                 distortion_model="plumb_bob", d=d, k=K.ravel(), r=np.eye(3).ravel(),
@@ -134,12 +130,10 @@ def camera_info_msg(K: np.ndarray, width: int, height: int, stamp_ns: int, frame
 def odometry_msg(odom_T_cam: np.ndarray, stamp_ns: int, frame_id: str = ODOM_FRAME,
                  child_frame_id: str = CAMERA_FRAME):
     """A 4×4 pose of the camera in `odom` → nav_msgs/Odometry (zero twist and covariances)."""
-    odom_T_cam = np.asarray(odom_T_cam, dtype=np.float64)
-    x, y, z, w = Rotation.from_matrix(odom_T_cam[:3, :3]).as_quat()
+    (px, py, pz), (x, y, z, w) = pose_fields(odom_T_cam)
     g = "geometry_msgs/msg/"
-    pose = _T[g + "Pose"](position=_T[g + "Point"](x=float(odom_T_cam[0, 3]), y=float(odom_T_cam[1, 3]),
-                                                   z=float(odom_T_cam[2, 3])),
-                          orientation=_T[g + "Quaternion"](x=float(x), y=float(y), z=float(z), w=float(w)))
+    pose = _T[g + "Pose"](position=_T[g + "Point"](x=px, y=py, z=pz),
+                          orientation=_T[g + "Quaternion"](x=x, y=y, z=z, w=w))
     zero = _T[g + "Vector3"](x=0.0, y=0.0, z=0.0)
     return _T[ODOMETRY_TYPE](header=header(stamp_ns, frame_id), child_frame_id=child_frame_id,
                              pose=_T[g + "PoseWithCovariance"](pose=pose, covariance=np.zeros(36)),
@@ -161,25 +155,6 @@ def depth_from_msg(msg) -> np.ndarray:
     if msg.__msgtype__ == COMPRESSED_IMAGE_TYPE:
         return decode_compressed_depth(msg.format, msg.data)
     return decode_depth(msg.encoding, msg.height, msg.width, msg.step, msg.data, msg.is_bigendian)
-
-
-def intrinsics_from_camera_info(msg) -> tuple[np.ndarray, int, int]:
-    """sensor_msgs/CameraInfo → (pixel K (3, 3), width, height)."""
-    return np.asarray(msg.k, dtype=np.float64).reshape(3, 3), int(msg.width), int(msg.height)
-
-
-def pose_from_odometry(msg) -> np.ndarray:
-    """nav_msgs/Odometry → 4×4 pose of `child_frame_id` in `header.frame_id`."""
-    return pose_matrix(msg.pose.pose)
-
-
-def pose_matrix(pose) -> np.ndarray:
-    """geometry_msgs/Pose → 4×4 matrix."""
-    p, q = pose.position, pose.orientation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix()
-    T[:3, 3] = (p.x, p.y, p.z)
-    return T
 
 
 def deserialize(rawdata, msgtype: str):

@@ -20,9 +20,9 @@ from torch.utils.data import Dataset, default_collate
 from ..geometry import scale_intrinsics
 from .augment import ColourJitter, flip_intrinsics, flip_pose
 from .synthetic import PERTURBATIONS, perturb_brightness
+from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
-                  depth_from_msg, deserialize, header_stamp_ns, image_from_msg, intrinsics_from_camera_info,
-                  pose_matrix)
+                  depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")

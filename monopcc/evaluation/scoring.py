@@ -1,7 +1,7 @@
 """Evaluation of trained networks on recordings with ground truth, in one place: reading a sequence,
 per-frame depth errors (with the constant-depth floor and the correlation that reveal a collapse),
-pose ATE/RE of snippets, trajectory alignment, paired t-tests, summaries, and the brightness and
-contrast corruptions of the robustness benchmark. The trainer's validation, `training/evaluate.py`,
+pose ATE/RE of snippets, trajectory alignment, paired t-tests, summaries, and the scores of the
+robustness benchmark under the corruptions of `monopcc.evaluation.corruption`. The trainer's validation, `training/evaluate.py`,
 the demo and the benchmarks call it; the metrics themselves are `monopcc.evaluation.metrics`.
 
 Depth (per frame, then averaged): the prediction is resized to the ground truth's resolution, the
@@ -21,24 +21,15 @@ from torch import nn
 
 from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC,
                               ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
-                              image_from_msg, pose_from_odometry)
-from monopcc.data.synthetic import perturb_brightness
+                              image_from_msg)
+from monopcc.messages import pose_from_odometry
+from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
-                             evaluate_pose_snippets)
+                                        evaluate_pose_snippets)
 
 DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
 POSE_METRICS = ("ate", "re")
-# Robustness corruptions of the test images, by severity 1..5 (the paper's perturbations have one level).
-# brightness: the SCARED-C recipe (lofrienger/EndoDepthBenchmark), HSV V + c; contrast: (x − mean)·f + mean;
-# darkening (this project's): HSV V × d, an under-exposed endoscope.
-CORRUPTION_LEVELS = {
-    "brightness": (0.1, 0.2, 0.3, 0.4, 0.5),
-    "contrast": (0.4, 0.3, 0.2, 0.1, 0.05),
-    "darkening": (0.7, 0.55, 0.4, 0.3, 0.2),
-    "global": (None,),
-    "global+local": (None,),
-}
 from monopcc.networks import pose_target_to_source
 
 
@@ -99,35 +90,6 @@ def evaluate_depth(depth_net: nn.Module, dataset, min_depth: float, max_depth: f
             errors, ratio = evaluate_depth_image(gt, disp, gt_min_depth, gt_max_depth)
             rows.append({**errors, **collapse_diagnostics(gt, disp, gt_min_depth, gt_max_depth), "ratio": ratio})
     return summarise(rows)
-
-
-# ------------------------------------------------------------------------------------------ corruptions
-def corrupt(image: np.ndarray, kind: str, severity: int, rng: np.random.Generator) -> np.ndarray:
-    """`image` (H,W,3) uint8 RGB under corruption `kind` at `severity` (1..5; 1 for the paper's
-    "global" and "global+local" perturbations, whose draws come from `rng`)."""
-    if kind not in CORRUPTION_LEVELS:
-        raise ValueError(f"unknown corruption {kind!r}; choose one of {', '.join(CORRUPTION_LEVELS)}")
-    levels = CORRUPTION_LEVELS[kind]
-    if not 1 <= severity <= len(levels):
-        raise ValueError(f"corruption {kind} has severities 1..{len(levels)}, got {severity}")
-    if kind in ("global", "global+local"):
-        return perturb_brightness(image, kind, rng)
-    level = levels[severity - 1]
-    if kind == "contrast":
-        x = image.astype(np.float32)
-        return np.clip((x - x.mean()) * level + x.mean(), 0, 255).round().astype(np.uint8)
-    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV).astype(np.float32)
-    hsv[..., 2] = np.clip(hsv[..., 2] + 255 * level if kind == "brightness" else hsv[..., 2] * level, 0, 255)
-    return cv2.cvtColor(hsv.round().astype(np.uint8), cv2.COLOR_HSV2RGB)
-
-
-def corruption_list(names) -> list[tuple[str, int]]:
-    """(kind, severity) for every severity of each named corruption ("all": every kind)."""
-    kinds = list(CORRUPTION_LEVELS) if "all" in names else list(names)
-    for kind in kinds:
-        if kind not in CORRUPTION_LEVELS:
-            raise ValueError(f"unknown corruption {kind!r}; choose from all, {', '.join(CORRUPTION_LEVELS)}")
-    return [(kind, s) for kind in kinds for s in range(1, len(CORRUPTION_LEVELS[kind]) + 1)]
 
 
 # -------------------------------------------------------------------------------------------- sequences

@@ -106,6 +106,12 @@ class Prediction:
         """Seconds spent outside the two network forwards."""
         return self.timings["prepare"] + self.timings["postprocess"]
 
+    @property
+    def forward(self) -> float:
+        """Seconds in the two network forwards, depth and pose."""
+        return self.timings["depth_forward"] + self.timings["pose_forward"]
+
+
 class Engine:
     """DepthNet + PoseNet on one backend at one network input size; see the module docstring.
 

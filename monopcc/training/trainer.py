@@ -27,7 +27,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
 from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
-                                load_checkpoint, restore_rng_state, save_checkpoint)
+                                         load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
 from monopcc.method.ema import EMA
 from monopcc.training.init_weights import init_efficientnet

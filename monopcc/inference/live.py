@@ -1,0 +1,131 @@
+"""The arithmetic of a live stream around the engine: which intrinsics a frame gets, the output size, the
+depth range, rays and points, and the odometry chained from frame-to-frame motion. Pure NumPy; the ROS
+node only decodes, calls these and publishes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from monopcc.messages import NS_PER_S, K_pixels
+
+
+def too_soon(now: float, last: float, max_rate: float) -> bool:
+    """True when a frame at `now` (seconds) would exceed `max_rate` frames per second after the last one
+    processed at `last`; a `max_rate` of 0 is no limit."""
+    return max_rate > 0 and now - last < 1.0 / max_rate
+
+
+def frame_intrinsics(height: int, width: int, model_K: np.ndarray, parameter: list[float] | None = None,
+                     camera_info: tuple[np.ndarray, int, int] | None = None) -> np.ndarray:
+    """The (3, 3) normalised K of a (height, width) frame: the camera's `camera_info` (normalised K, width,
+    height), which must describe an image of that size (ValueError otherwise); else `parameter`
+    [fx/W, fy/H, cx/W, cy/H]; else the model's `model_K`."""
+    if camera_info is not None:
+        K_normalised, info_width, info_height = camera_info
+        if (info_height, info_width) != (height, width):
+            raise ValueError(f"camera_info is {info_width}×{info_height} but the image is {width}×{height}")
+        return K_normalised
+    if parameter is not None and len(parameter) == 4:
+        fx, fy, cx, cy = parameter
+        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return np.asarray(model_K, dtype=np.float64)
+
+
+def output_size(image_height: int, image_width: int, width: int, height: int) -> tuple[int, int]:
+    """(height, width) of the depth output for an image of (image_height, image_width).
+
+    `width`/`height` 0 mean "from the image": both 0 gives the image's size, one of them 0 keeps the image's
+    aspect ratio for the one given (rounded, at least 1 pixel).
+    """
+    if width > 0 and height > 0:
+        return int(height), int(width)
+    if width > 0:
+        return max(1, round(image_height * width / image_width)), int(width)
+    if height > 0:
+        return int(height), max(1, round(image_width * height / image_height))
+    return int(image_height), int(image_width)
+
+
+def mask_depth_range(depth: np.ndarray, min_depth: float, max_depth: float) -> np.ndarray:
+    """`depth` (H, W) with values below `min_depth` or above `max_depth` set to NaN, in place (a limit of
+    0 is none); returns it."""
+    if min_depth > 0:
+        depth[depth < min_depth] = np.nan
+    if max_depth > 0:
+        depth[depth > max_depth] = np.nan
+    return depth
+
+
+def camera_rays(K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W, 2) float32 (x/z, y/z) of each pixel centre's ray in the optical frame: K⁻¹·(u, v, 1)."""
+    K = K_pixels(K_normalised, height, width)
+    u = (np.arange(width, dtype=np.float64) - K[0, 2]) / K[0, 0]
+    v = (np.arange(height, dtype=np.float64) - K[1, 2]) / K[1, 1]
+    rays = np.empty((height, width, 2), np.float32)
+    rays[..., 0] = u[None, :]
+    rays[..., 1] = v[:, None]
+    return rays
+
+
+def points_from_depth(depth: np.ndarray, rays: np.ndarray, channels: int = 3) -> np.ndarray:
+    """(H, W, channels) float32 whose first three channels are x, y, z in the optical frame (NaN where the
+    depth is); `depth` (H, W), `rays` (H, W, 2) from `camera_rays`. Extra channels are left unset."""
+    if rays.shape != depth.shape + (2,):
+        raise ValueError(f"rays {rays.shape} do not match depth {depth.shape}")
+    points = np.empty(depth.shape + (channels,), np.float32)
+    points[..., 2] = depth
+    np.multiply(rays[..., 0], depth, out=points[..., 0])
+    np.multiply(rays[..., 1], depth, out=points[..., 1])
+    return points
+
+
+def resize_colours(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB at (height, width), for colouring points of a depth map of that size."""
+    return rgb if rgb.shape[:2] == (height, width) else cv2.resize(rgb, (width, height))
+
+
+@dataclass
+class OdometryStep:
+    """odom_T_cam (4, 4): the camera's pose in the odometry frame; linear (3,) m/s and angular (3,) rad/s:
+    its velocity in the current camera frame (zero on the first frame or without a time step)."""
+
+    odom_T_cam: np.ndarray
+    linear: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    angular: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+class OdometryChain:
+    """Camera odometry chained from frame-to-frame motion: odom_T_curr = odom_T_prev · (T_prev_to_curr)⁻¹,
+    translations × `pose_scale`. It restarts at the identity on `reset()` and when a stamp does not move
+    forward (a bag played again)."""
+
+    def __init__(self):
+        self.reset()
+
+    def reset(self) -> None:
+        self.odom_T_cam = np.eye(4)
+        self.last_stamp_ns: int | None = None
+
+    def restarts_at(self, stamp_ns: int) -> bool:
+        """True when `stamp_ns` does not follow the last frame's: a new sequence starts there."""
+        return self.last_stamp_ns is not None and stamp_ns <= self.last_stamp_ns
+
+    def advance(self, T_prev_to_curr: np.ndarray | None, stamp_ns: int, pose_scale: float = 1.0) -> OdometryStep:
+        """Take one frame's motion (None: no motion known, e.g. the first frame) at `stamp_ns`."""
+        step = OdometryStep(self.odom_T_cam)
+        if T_prev_to_curr is not None:
+            motion = np.array(T_prev_to_curr, dtype=np.float64)
+            motion[:3, 3] *= pose_scale
+            prev_T_curr = np.linalg.inv(motion)
+            self.odom_T_cam = self.odom_T_cam @ prev_T_curr
+            step.odom_T_cam = self.odom_T_cam
+            dt = (stamp_ns - self.last_stamp_ns) / NS_PER_S if self.last_stamp_ns is not None else 0.0
+            if dt > 0:
+                step.linear = -motion[:3, 3] / dt
+                step.angular = Rotation.from_matrix(prev_T_curr[:3, :3]).as_rotvec() / dt
+        self.last_stamp_ns = stamp_ns
+        return step
