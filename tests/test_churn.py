@@ -9,26 +9,20 @@ import threading
 import numpy as np
 import pytest
 import rclpy
-import torch
 from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, PointCloud2
 
-from monopcc.inference.model_file import export_model
-from monopcc.networks import PoseNet, build_depth_net
 from monopcc_ros.depth_node import DepthNode
 from ros_graph import wait_for
+from random_model import random_model_file
 
-K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 TOPICS = {"depth/colored": Image, "points": PointCloud2}
 
 
 @pytest.fixture
 def model(tmp_path):
-    torch.manual_seed(0)
-    return export_model(tmp_path / "random_lite.pt", build_depth_net("lite"), PoseNet(), depth_net_name="lite",
-                        depth_net_kwargs={}, input_height=64, input_width=64, K_normalised=K_NORM,
-                        min_depth=0.1, max_depth=100.0)
+    return random_model_file(tmp_path / "random_lite.pt", input_width=64)
 
 
 def test_output_work_follows_subscribers_coming_and_going(ros_domain, model):

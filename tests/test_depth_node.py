@@ -17,27 +17,23 @@ from monopcc.messages import pose_from_odometry, stamp_to_ns
 from monopcc.data.images import decode_compressed_depth
 from monopcc.inference.model_file import bundled_model_path
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map
-from monopcc.inference.model_file import export_model
-from monopcc.networks import PoseNet, build_depth_net
+from monopcc.networks import build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
 from ros_graph import spinning_graph, wait_for
+from random_model import K_NORM, random_model_file
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
 GT_DEPTH_TOPIC = "/ground_truth/depth/compressedDepth"
-K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 
 
 @pytest.fixture(scope="module")
 def random_model(tmp_path_factory):
     """A model file of randomly initialised lite networks, small input: for the tests that are not about accuracy."""
-    torch.manual_seed(0)
-    return export_model(tmp_path_factory.mktemp("model") / "random_lite.pt", build_depth_net("lite"), PoseNet(),
-                        depth_net_name="lite", depth_net_kwargs={}, input_height=64, input_width=96,
-                        K_normalised=K_NORM, min_depth=0.1, max_depth=100.0, weights_dtype=torch.float16)
+    return random_model_file(tmp_path_factory.mktemp("model") / "random_lite.pt", weights_dtype=torch.float16)
 
 
 @pytest.fixture
@@ -189,9 +185,7 @@ def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):
     depth_net = build_depth_net("lite")
     with torch.no_grad():
         next(m for m in depth_net.modules() if isinstance(m, torch.nn.Conv2d)).weight.mul_(3e38)
-    model = export_model(tmp_path / "overflowing.pt", depth_net, PoseNet(), depth_net_name="lite",
-                         depth_net_kwargs={}, input_height=64, input_width=96, K_normalised=K_NORM,
-                         min_depth=0.1, max_depth=100.0)
+    model = random_model_file(tmp_path / "overflowing.pt", depth_net=depth_net)
     node = add(_depth_node(context, model))
     client = add(rclpy.create_node("camera", context=context))
     images = client.create_publisher(Image, "image", 10)
@@ -304,10 +298,7 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
 def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recording(ros_domain, tmp_path, capsys):
     import json
     from monopcc_ros.demo import main as demo
-    torch.manual_seed(0)
-    model = export_model(tmp_path / "random_lite16.pt", build_depth_net("lite", width=16), PoseNet(width=16),
-                         depth_net_name="lite", depth_net_kwargs={"width": 16}, pose_net_kwargs={"width": 16},
-                         input_height=64, input_width=96, K_normalised=K_NORM, min_depth=0.1, max_depth=100.0)
+    model = random_model_file(tmp_path / "random_lite16.pt", width=16)
     out = tmp_path / "demo"
     assert demo(["--out", str(out), "--model", str(model), "--rate", "1.0", "--backend", "fp32"]) == 0
     summary = json.loads((out / "summary.json").read_text())

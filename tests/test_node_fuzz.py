@@ -17,7 +17,6 @@ import cv2
 import numpy as np
 import pytest
 import rclpy
-import torch
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.executors import SingleThreadedExecutor
@@ -28,13 +27,12 @@ from std_msgs.msg import Header
 
 from monopcc.data.images import SUPPORTED_ENCODINGS
 from monopcc.inference.engine import Engine
-from monopcc.inference.model_file import export_model, load_model
-from monopcc.networks import PoseNet, build_depth_net
+from monopcc.inference.model_file import load_model
 from monopcc_ros import conversions as cv
 from monopcc_ros.depth_node import LOG_THROTTLE_S, DepthNode
 from ros_graph import spinning_graph, wait_for
+from random_model import K_NORM, random_model_file
 
-K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 INPUT = dict(input_height=64, input_width=64)  # a small network input: fuzzing is about the handlers
 MESSAGES_WANTED = 10_000
 # bytes per pixel of each supported encoding, for the oracle below
@@ -47,10 +45,7 @@ UINT32_MAX = 2 ** 32 - 1
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    torch.manual_seed(0)
-    return export_model(tmp_path_factory.mktemp("model") / "random_lite.pt", build_depth_net("lite"), PoseNet(),
-                        depth_net_name="lite", depth_net_kwargs={}, K_normalised=K_NORM, min_depth=0.1,
-                        max_depth=100.0, **INPUT)
+    return random_model_file(tmp_path_factory.mktemp("model") / "random_lite.pt", **INPUT)
 
 
 @pytest.fixture

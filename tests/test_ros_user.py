@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import rclpy
-import torch
 import yaml
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from lifecycle_msgs.msg import State, Transition
@@ -20,29 +19,23 @@ from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image
 
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC
-from monopcc.inference.model_file import export_model
-from monopcc.networks import PoseNet, build_depth_net
 from monopcc.inference.live import output_size
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.depth_node import DepthNode, ManagedDepthNode
 from ros_graph import spinning_graph, wait_for
+from random_model import random_model_file
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
 SHIPPED_PARAMS = REPO / "config" / "depth_node.yaml"
-K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
 
 
 @pytest.fixture(scope="module")
 def model(tmp_path_factory):
-    torch.manual_seed(0)
     # narrow networks: these tests are about the node, and such a model loads and warms up in a moment
-    return export_model(tmp_path_factory.mktemp("model") / "random_lite16.pt", build_depth_net("lite", width=16),
-                        PoseNet(width=16), depth_net_name="lite", depth_net_kwargs={"width": 16},
-                        pose_net_kwargs={"width": 16}, input_height=64, input_width=96,
-                        K_normalised=K_NORM, min_depth=0.1, max_depth=100.0)
+    return random_model_file(tmp_path_factory.mktemp("model") / "random_lite16.pt", width=16)
 
 
 @pytest.fixture

@@ -25,12 +25,12 @@ from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, che
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagError, RecordingWriter,
                               camera_info_msg, image_msg)
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.inference.model_file import export_model
-from monopcc.networks import PoseNet, build_depth_net
+from monopcc.networks import PoseNet
 from monopcc.networks.official import OfficialWeightsError, read_checkpoint, to_model_state
 from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer, train
 from monopcc_ros.depth_node import DepthNode
 from training import train as train_cli
+from random_model import random_model_file
 
 H = W = 64
 K_PIXELS = np.array([[52.0, 0, 32], [0, 65, 32], [0, 0, 1]])
@@ -290,9 +290,7 @@ def test_unwritable_or_full_run_dir_is_reported_before_training(tmp_path):
 
 @pytest.fixture
 def node_model(tmp_path):
-    return export_model(tmp_path / "m.pt", build_depth_net("lite"), PoseNet(), depth_net_name="lite",
-                        depth_net_kwargs={}, input_height=64, input_width=64,
-                        K_normalised=[[0.8, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]], min_depth=0.1, max_depth=100.0)
+    return random_model_file(tmp_path / "m.pt", input_width=64, K_normalised=[[0.8, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
 
 
 @pytest.mark.parametrize("name, value, error, words", [
