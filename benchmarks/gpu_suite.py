@@ -154,18 +154,16 @@ def main(argv: list[str] | None = None) -> int:
         print("gpu_suite: torch sees no CUDA GPU; use --device cpu", file=sys.stderr)
         return 2
     torch.set_num_threads(args.threads)
-    size, repeats, rates, seconds, batch, steps, slow_nets = (256, 320), 50, [60.0, 120.0], 8.0, 12, (2, 5), NETS
-    if args.smoke:  # MonoViT only through the engine: its node start-up and training steps take minutes on a CPU
-        size, repeats, rates, seconds, batch, steps, slow_nets = (64, 96), 2, [60.0], 1.0, 1, (0, 1), NETS[:1]
+    size, repeats, rates, seconds, batch, steps, nets = (256, 320), 50, [60.0, 120.0], 8.0, 12, (2, 5), NETS
+    if args.smoke:  # the lite nets only: MonoViT's engine, node and training paths take minutes on a CPU
+        size, repeats, rates, seconds, batch, steps, nets = (64, 96), 2, [60.0], 1.0, 1, (0, 1), NETS[:1]
     frames = sample_frames(SAMPLE_BAG, 8)
     report = {"machine": machine(), "platform": platform.platform(), "device": args.device,
               "size": f"{size[0]}x{size[1]}", "smoke": args.smoke, "engine": [], "node": [], "training": []}
     started = time.perf_counter()
-    for net in NETS:
+    for net in nets:
         report["engine"] += bench_engines(net, args.device, size, frames, repeats)
-    for net in slow_nets:
         report["node"] += bench_node(net, args.device, size, rates, seconds, frames)
-    for net in slow_nets:
         report["training"] += bench_training(net, args.device, size, batch, *steps)
     report["seconds"] = time.perf_counter() - started
     args.out.mkdir(parents=True, exist_ok=True)

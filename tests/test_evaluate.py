@@ -4,18 +4,16 @@ import json
 import cv2
 import numpy as np
 import pytest
-import torch
 from scipy.spatial.transform import Rotation
 from scipy.stats import ttest_rel
 
 from monopcc.data.synthetic import SCARED_K_NORMALISED, SyntheticConfig, write_synthetic_bag
-from monopcc.inference.model_file import export_model
-from monopcc.networks import PoseNet, build_depth_net
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corrupt, corruption_list
 from monopcc.evaluation.scoring import (EvalSettings, Evaluation, align_trajectory, degradation_test, evaluate_model,
                                         paired_test)
 from monopcc.inference.model_file import resolve_model
+from random_model import random_model_file
 from training.evaluate import main
 
 FRAMES = 6
@@ -29,11 +27,9 @@ def bag(tmp_path_factory):
 
 
 def _export(path, seed, metric_scale=1.0):
-    torch.manual_seed(seed)
-    export_model(path, build_depth_net("lite"), PoseNet(), depth_net_name="lite", depth_net_kwargs={},
-                 input_height=64, input_width=64, K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0,
-                 depth_unit="m", metric_scale=metric_scale)
-    return path
+    """Narrow random networks: these tests are about the scoring, and such a model evaluates in a moment."""
+    return random_model_file(path, width=16, input_width=64, seed=seed, K_normalised=SCARED_K_NORMALISED,
+                             metric_scale=metric_scale)
 
 
 @pytest.fixture(scope="module")

@@ -1,11 +1,21 @@
 """The PCC ablation end to end at toy size: every arm branches from one warm-up with its own settings."""
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
 
-from benchmarks import pcc_ablation
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def ablation(argv: list[str]) -> subprocess.CompletedProcess:
+    """benchmarks/pcc_ablation.py run as a user runs it."""
+    return subprocess.run([sys.executable, "-m", "benchmarks.pcc_ablation", *argv], cwd=REPO, capture_output=True,
+                          text=True, timeout=900)
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +36,8 @@ def test_arms_branch_from_one_warmup_and_are_compared_with_the_baseline(bags, tm
             "--batch-size", "2", "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}',
             "--pose-net-kwargs", '{"width": 8}', "--corruptions", "brightness", "--frame-step", "1",
             "--arms", "abt", "release", "release_pcp", "--threads", "1", "--no-bf16"]
-    assert pcc_ablation.main(argv) == 0
+    run = ablation(argv)
+    assert run.returncode == 0, run.stderr[-3000:]
     report = json.loads((out / "ablation.json").read_text())
     assert list(report["arms"]) == ["baseline", "abt", "release", "release_pcp"]
     assert report["arms"]["release"]["test_vs_baseline"]["n"] == 2 * 6  # both seeds' test frames, pooled
@@ -49,7 +60,6 @@ def test_arms_branch_from_one_warmup_and_are_compared_with_the_baseline(bags, tm
     assert "| release |" in (out / "ablation.md").read_text()
 
 
-def test_unknown_arm_is_refused(capsys, bags):
-    with pytest.raises(SystemExit):
-        pcc_ablation.main(["--data", str(bags / "data.yaml"), "--test", str(bags / "test"), "--arms", "no_everything"])
-    assert "unknown arm 'no_everything'" in capsys.readouterr().err
+def test_unknown_arm_is_refused(bags):
+    run = ablation(["--data", str(bags / "data.yaml"), "--test", str(bags / "test"), "--arms", "no_everything"])
+    assert run.returncode == 2 and "unknown arm 'no_everything'" in run.stderr
