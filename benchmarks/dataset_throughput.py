@@ -27,8 +27,8 @@ if __package__ in (None, ""):
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, BagReader, RecordingWriter,
                               image_from_msg)
-from monopcc.messages import intrinsics_from_camera_info
 from monopcc.data.dataset import BagTripletDataset, collate_triplets
+from monopcc.messages import intrinsics_from_camera_info
 
 SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon"
 

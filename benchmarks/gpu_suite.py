@@ -30,12 +30,13 @@ import torch
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "benchmarks"))
 
-from inference import SAMPLE_BAG, machine, sample_frames  # noqa: E402
+from benchmarks.common import (SAMPLE_BAG, bf16_supported, machine, make_batch, random_model, run_rate,  # noqa: E402
+                               sample_frames, time_steps)
 from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
 from monopcc.inference.engine import Engine  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
+from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig  # noqa: E402
 
 NETS = ("lite", "monovit")
 
@@ -88,7 +89,6 @@ def bench_engines(net_name: str, device: str, size: tuple, frames: list, repeats
 
 
 def bench_node(net_name: str, device: str, size: tuple, rates: list, seconds: float, frames: list) -> list:
-    from node_latency import random_model, run_rate
     model = random_model(*size, depth_net=net_name)
     options = types.SimpleNamespace(backend="auto", device=device, input_size=f"{size[0]}x{size[1]}")
     rows = []
@@ -101,8 +101,6 @@ def bench_node(net_name: str, device: str, size: tuple, rates: list, seconds: fl
 
 
 def bench_training(net_name: str, device: str, size: tuple, batch_size: int, warmup: int, repeats: int) -> list:
-    from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig
-    from train_throughput import bf16_supported, make_batch, time_steps
     config = TrainConfig(height=size[0], width=size[1], batch_size=batch_size, device=device, depth_net=net_name)
     batch = make_batch(batch_size, *size, torch.device(device))
     precisions = [False] + ([True] if bf16_supported(torch.device(device)) else [])

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -26,33 +25,11 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg  # noqa: E402
-from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
+from benchmarks.common import SAMPLE_BAG, machine, sample_frames  # noqa: E402
+from monopcc.inference.backends import BackendRejected, BackendUnavailable  # noqa: E402
 from monopcc.inference.engine import Engine, abs_rel  # noqa: E402
 from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
-
-SAMPLE_BAG = Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon"
-
-
-def sample_frames(bag: Path, count: int) -> list[np.ndarray]:
-    with BagReader(bag) as reader:
-        topic = IMAGE_TOPIC if IMAGE_TOPIC in reader.topics else COMPRESSED_IMAGE_TOPIC
-        frames = []
-        for _, _, msg in reader.messages([topic]):
-            frames.append(image_from_msg(msg))
-            if len(frames) == count:
-                return frames
-    return frames
-
-
-def machine() -> str:
-    cpu = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
-                if line.startswith("model name")), platform.processor())
-    gpu = f", GPU {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ""
-    return (f"{cpu}, {os.cpu_count()} cores visible, torch threads {torch.get_num_threads()}, "
-            f"bf16 CPU {'yes' if cpu_supports_bf16() else 'no'}{gpu}, torch {torch.__version__}")
-
 
 def percentiles(values) -> str:
     """median, p95 and minimum in ms: on a shared machine the minimum is the closest to the uncontended time."""

@@ -21,9 +21,9 @@ import argparse
 import numpy as np
 import torch
 
-from monopcc.method.cycle import warp_target_to_source
 from monopcc.data.synthetic import PERTURBATIONS, SyntheticConfig, make_scene, render_frame
 from monopcc.geometry import reproject, scale_intrinsics
+from monopcc.method.cycle import warp_target_to_source
 from monopcc.method.losses import photometric_error
 
 

@@ -22,26 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.networks.monovit import MonoViTDepthNet
 from monopcc.networks.official import load_official_folder
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_REFERENCE = REPO.parent / "shared" / "reference" / "official_monopcc"
 OFFICIAL_FP32_SECONDS = 0.85  # official definition, fp32, 2 threads: the reference README's fastest run, on a loaded machine
-
-
-def cpu_flags() -> set:
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return set()
-    line = next((line for line in text.splitlines() if line.startswith("flags")), "")
-    return set(line.split(":", 1)[-1].split())
-
-
-def cpu_bf16_supported() -> bool:
-    """bf16 autocast pays off only with native bf16 instructions (AVX512-BF16 or AMX)."""
-    return bool({"avx512_bf16", "amx_bf16"} & cpu_flags()) and torch.backends.mkldnn.is_available()
 
 
 def reference_network(reference: Path) -> MonoViTDepthNet:
@@ -64,7 +51,7 @@ def make_modes(net: MonoViTDepthNet, image: torch.Tensor) -> dict:
     channels_last = copy.deepcopy(net).to(memory_format=torch.channels_last)
     modes = {"cpu fp32 eager": (net, image),
              "cpu fp32 channels_last": (channels_last, image.contiguous(memory_format=torch.channels_last))}
-    if cpu_bf16_supported():
+    if cpu_supports_bf16():
         modes["cpu bf16 autocast"] = (autocast(net, "cpu", torch.bfloat16), image)
         modes["cpu bf16 autocast channels_last"] = (autocast(channels_last, "cpu", torch.bfloat16),
                                                     image.contiguous(memory_format=torch.channels_last))
@@ -146,7 +133,7 @@ def main() -> None:
           f"{args.threads} CPU threads ({torch.backends.cpu.get_cpu_capability()}), "
           f"GPU: {torch.cuda.get_device_name() if torch.cuda.is_available() else 'none'}")
     print(f"weights: {source}; warm-up {args.warmup}, repeats {args.repeats}, modes interleaved")
-    print(f"cpu bf16 autocast: {'yes' if cpu_bf16_supported() else 'no (no avx512_bf16/amx_bf16)'}")
+    print(f"cpu bf16 autocast: {'yes' if cpu_supports_bf16() else 'no (no avx512_bf16/amx_bf16)'}")
 
     times = {name: [] for name in modes}
     outputs = {}

@@ -45,8 +45,8 @@ from monopcc.evaluation.scoring import (EvalSettings, degradation_test, evaluate
                                         paired_test)
 from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
-from monopcc.training.trainer import TrainConfig  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
+from monopcc.training.trainer import TrainConfig  # noqa: E402
 
 ARMS = {  # arm → (recipe, loss settings)
     "baseline": ("paper", {"cycle": False}),

@@ -34,13 +34,11 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, BagReader  # noqa: E402
-from monopcc.messages import intrinsics_from_camera_info  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path  # noqa: E402
+from monopcc.messages import intrinsics_from_camera_info  # noqa: E402
 from monopcc_ros import conversions as cv  # noqa: E402
 
-sys.path.insert(0, str(REPO / "benchmarks"))
-from inference import SAMPLE_BAG, machine  # noqa: E402
-from node_latency import SUMMARY  # noqa: E402
+from benchmarks.common import SAMPLE_BAG, SUMMARY, machine  # noqa: E402
 
 NS = 1_000_000_000
 

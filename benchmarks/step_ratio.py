@@ -16,10 +16,10 @@ import time
 
 import torch
 
-from monopcc.method.ema import EMA
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
-from monopcc.networks import PoseNet, build_depth_net
+from monopcc.method.ema import EMA
 from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
+from monopcc.networks import PoseNet, build_depth_net
 
 
 def make_batch(batch_size: int, height: int, width: int, offsets) -> dict:

@@ -12,9 +12,7 @@ sampling and losses stay float32. Fp32 and bf16 are timed alternately in one run
 from __future__ import annotations
 
 import argparse
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import torch
@@ -22,47 +20,9 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
-from monopcc.training.trainer import (FOLLOWUP, WARMUP, TrainConfig, autocast_networks, build_nets, build_optimizer,
-                                      new_ema, train_step)
+from benchmarks.common import bf16_supported, make_batch, time_steps  # noqa: E402
+from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig  # noqa: E402
 
-
-
-def bf16_supported(device: torch.device) -> bool:
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
-
-
-def make_batch(batch_size: int, height: int, width: int, device) -> dict:
-    frames = torch.rand(batch_size, 3, 3, height, width, generator=torch.Generator().manual_seed(0))
-    K = scale_intrinsics(torch.tensor(SCARED_K_NORMALISED), height, width).expand(batch_size, 4, 4).contiguous()
-    return {k: v.to(device) for k, v in
-            {"frames": frames, "frames_aug": frames, "K": K, "inv_K": torch.linalg.inv(K)}.items()}
-
-
-def time_steps(config: TrainConfig, batch: dict, phase: str, bf16: bool, warmup: int, repeats: int) -> float:
-    nets = build_nets(config).to(config.device)
-    modules = [nets.depth.encoder, nets.depth.decoder, nets.pose]
-    handles = autocast_networks(modules, torch.device(config.device).type) if bf16 else []
-    optimizer = build_optimizer(nets, config)
-    ema = new_ema(nets, config) if phase == FOLLOWUP else None
-    rates = (config.lr_followup,) * 2 if phase == FOLLOWUP else (config.lr_depth_encoder, config.lr_rest)
-    times = []
-    for i in range(warmup + repeats):
-        if config.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        start = time.perf_counter()
-        train_step(nets, nets, optimizer, batch, phase, ema, rates)
-        if ema is not None:
-            ema.update(nets, i + 1)
-        if config.device.startswith("cuda"):
-            torch.cuda.synchronize()
-        if i >= warmup:
-            times.append(time.perf_counter() - start)
-    for handle in handles:
-        handle.remove()
-    return statistics.median(times)
 
 
 def main(argv=None) -> int:

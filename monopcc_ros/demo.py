@@ -35,10 +35,10 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
                               image_from_msg)
-from monopcc.messages import pose_from_odometry, stamp_to_ns  # noqa: E402
-from monopcc.evaluation.scoring import aligned_trajectory  # noqa: E402
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map  # noqa: E402
+from monopcc.evaluation.scoring import aligned_trajectory  # noqa: E402
 from monopcc.evaluation.visualize import colorize_depth, colorize_error  # noqa: E402
+from monopcc.messages import pose_from_odometry, stamp_to_ns  # noqa: E402
 from monopcc_ros.diagnostics import status_values  # noqa: E402
 
 SAMPLE_BAGS = Path(__file__).resolve().parents[1] / "bags"

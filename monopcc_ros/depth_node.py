@@ -44,11 +44,10 @@ from monopcc.data.images import ImageDecodeError
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
 from monopcc.inference.live import (OdometryChain, camera_rays, frame_intrinsics, mask_depth_range, output_size,
-                                    resize_colours, too_soon)
-from monopcc.inference.model_file import bundled_model_path
-from monopcc.inference.model_file import resolve_model
+                                    resize_colours, stamp_age, too_soon)
 from monopcc.evaluation.visualize import colorize_depth
-from monopcc.messages import NS_PER_S, K_normalised_from_camera_info, stamp_to_ns
+from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.messages import K_normalised_from_camera_info, stamp_to_ns
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats
@@ -451,8 +450,8 @@ class DepthNodeCore:
         published = time.monotonic()
         self._last_processed = received
         self._sizes = {"input size": f"{width}×{height}", "output size": f"{out_w}×{out_h}"}
-        stamp_age = (self.get_clock().now().nanoseconds - stamp) / NS_PER_S
-        self.stats.record_processed(received, started, published, prediction.forward, stamp_age)
+        age = stamp_age(self.get_clock().now().nanoseconds, stamp)
+        self.stats.record_processed(received, started, published, prediction.forward, age)
 
     def _rays(self, K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
         key = (K_normalised.tobytes(), height, width)

@@ -3,10 +3,11 @@ from pathlib import Path
 
 import torch
 
+from monopcc.geometry import SCARED_K_NORMALISED
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 
-K_NORM = [[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]]
+K_NORM = [list(row) for row in SCARED_K_NORMALISED]
 
 
 def random_model_file(path: Path, width: int = 64, input_height: int = 64, input_width: int = 96, seed: int = 0,

@@ -7,12 +7,13 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
 
 from monopcc.data.images import ImageDecodeError, encode_compressed
+from monopcc.geometry import SCARED_K_NORMALISED
 from monopcc.inference.live import camera_rays
 from monopcc.messages import K_normalised_from_camera_info, K_pixels, pose_from_odometry, stamp_to_ns
 from monopcc_ros import conversions as cv
 
 HEADER = Header(stamp=Time(sec=12, nanosec=345), frame_id="endoscope_optical")
-K_NORM = np.array([[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]])
+K_NORM = np.array(SCARED_K_NORMALISED)
 
 
 def _rgb(h=6, w=8):

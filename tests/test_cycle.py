@@ -5,8 +5,8 @@ import torch
 
 from typing import NamedTuple
 
-from monopcc.method.cycle import grid_at_resolution, warp_features, warp_target_to_source
 from monopcc.geometry import backproject, project, reproject, sample, valid_projection
+from monopcc.method.cycle import grid_at_resolution, warp_features, warp_target_to_source
 from monopcc.method.losses import photometric_error
 from plane_scene import HEIGHT, WIDTH, make_plane_scene
 

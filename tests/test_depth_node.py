@@ -13,10 +13,10 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader)
-from monopcc.messages import pose_from_odometry, stamp_to_ns
 from monopcc.data.images import decode_compressed_depth
-from monopcc.inference.model_file import bundled_model_path
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map
+from monopcc.inference.model_file import bundled_model_path
+from monopcc.messages import pose_from_odometry, stamp_to_ns
 from monopcc.networks import build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros.bag_play import BagPlayer

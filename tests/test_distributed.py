@@ -15,9 +15,9 @@ import torch
 
 from torch.utils.data import default_collate
 
-from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
+from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
 from monopcc.training.trainer import WARMUP, ResumableSampler, SeededItems, TrainConfig, build_nets, build_optimizer
 
 REPO = Path(__file__).resolve().parents[1]

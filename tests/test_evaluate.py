@@ -8,8 +8,8 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import ttest_rel
 
 from monopcc.data.synthetic import SCARED_K_NORMALISED, SyntheticConfig, write_synthetic_bag
-from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corrupt, corruption_list
+from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.scoring import (EvalSettings, Evaluation, align_trajectory, degradation_test, evaluate_model,
                                         paired_test)
 from monopcc.inference.model_file import resolve_model

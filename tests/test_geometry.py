@@ -27,7 +27,7 @@ def test_warp_coordinates_match_reference(reference_dir, name):
 @pytest.mark.parametrize("scale", [0, 3])
 def test_scale_intrinsics_matches_reference_loader(reference_dir, scale):
     ref = _load(reference_dir, "ref_warp_256x320.npz" if scale == 0 else "ref_warp_32x40_scale3.npz")
-    K_normalised = torch.tensor([[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]])
+    K_normalised = torch.tensor(geometry.SCARED_K_NORMALISED)
     K = geometry.scale_intrinsics(K_normalised, 256 // 2 ** scale, 320 // 2 ** scale)
     torch.testing.assert_close(K, ref["K"])
     torch.testing.assert_close(torch.linalg.inv(K), ref["inv_K"], atol=1e-6, rtol=1e-5)

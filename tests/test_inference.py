@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from monopcc.geometry import disp_to_depth
+from monopcc.geometry import SCARED_K_NORMALISED, disp_to_depth
 from monopcc.inference.backends import BackendUnavailable, cpu_supports_bf16, resolve_backend
 from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity, warmup_frames
 from monopcc.networks import PoseNet, build_depth_net, pose_target_to_source
@@ -145,7 +145,7 @@ def model_file(nets, tmp_path_factory):
     from monopcc.inference.model_file import export_model
     return export_model(tmp_path_factory.mktemp("model") / "lite.pt", *nets, depth_net_name="lite",
                         depth_net_kwargs={}, input_height=H, input_width=W,
-                        K_normalised=[[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]], min_depth=0.1, max_depth=100.0)
+                        K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
 
 
 def test_predict_writes_mm_png_metre_npy_and_previews_for_folder_video_and_bag(model_file, tmp_path):

@@ -74,7 +74,10 @@ def test_no_command_line_module_is_imported_as_a_library(folder):
     tools = command_line_modules()
     assert {"training.train", "training.evaluate", "benchmarks.pcc_ablation"} <= tools
     for path in _sources(folder):
+        siblings = {p.stem for p in path.parent.glob("*.py")}  # a tool's folder put on sys.path makes them importable
         for name in imports(path):
+            if name.split(".")[0] in siblings and path.parent.name in ENTRY_FOLDERS:
+                name = f"{path.parent.name}.{name}"
             assert name not in tools, f"{path.relative_to(REPO)} imports the command-line module {name}"
 
 

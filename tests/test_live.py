@@ -9,7 +9,7 @@ from sensor_msgs.msg import CameraInfo
 
 from monopcc.data.bag import camera_info_msg, odometry_msg
 from monopcc.inference.live import (OdometryChain, frame_intrinsics, mask_depth_range, points_from_depth,
-                                    camera_rays, too_soon)
+                                    camera_rays, stamp_age, too_soon)
 from monopcc.messages import (K_normalised_from_camera_info, K_pixels, intrinsics_from_camera_info, pose_fields,
                               pose_from_odometry, stamp_fields, stamp_to_ns)
 
@@ -67,6 +67,7 @@ def test_depth_range_masking_rate_limit_and_points():
     masked = mask_depth_range(depth.copy(), 0.01, 0.1)
     np.testing.assert_array_equal(np.isnan(masked), [[True, False], [False, True]])
     np.testing.assert_array_equal(mask_depth_range(depth.copy(), 0.0, 0.0), depth)
+    assert stamp_age(3_250_000_000, 3_000_000_000) == 0.25 and stamp_age(0, 500_000_000) == -0.5
     assert too_soon(1.05, 1.0, 10.0) and not too_soon(1.11, 1.0, 10.0) and not too_soon(1.0, 1.0, 0.0)
     points = points_from_depth(depth, camera_rays(MODEL_K, 2, 2))
     K = K_pixels(MODEL_K, 2, 2)

@@ -1,6 +1,7 @@
 """Narrow lite networks (the bundled model's) keep the official parameter names and survive export."""
 import torch
 
+from monopcc.geometry import SCARED_K_NORMALISED
 from monopcc.inference.model_file import export_model, load_model
 from monopcc.networks import PoseNet, build_depth_net
 
@@ -22,7 +23,7 @@ def test_export_records_the_widths_of_both_networks(tmp_path):
     depth, pose = build_depth_net("lite", width=16), PoseNet(width=16)
     path = export_model(tmp_path / "m.pt", depth, pose, depth_net_name="lite", depth_net_kwargs={"width": 16},
                         pose_net_kwargs={"width": 16}, input_height=64, input_width=96,
-                        K_normalised=[[0.82, 0, 0.5], [0, 1.02, 0.5], [0, 0, 1]], min_depth=0.1, max_depth=100.0)
+                        K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
     model = load_model(path)
     assert model.pose_net_kwargs == {"width": 16}
     pair = torch.rand(1, 6, 64, 96)

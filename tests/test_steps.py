@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from monopcc.method.ema import EMA
-from monopcc.networks import build_depth_net
 from monopcc.method.steps import LossConfig, followup_losses, multiscale_smoothness, warmup_losses
+from monopcc.networks import build_depth_net
 from step_fixtures import BATCH, HEIGHT, WIDTH, make_batch, make_nets
 
 CONFIG = LossConfig()

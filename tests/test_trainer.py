@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 import torch
 
-from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from monopcc.data.bag import DEPTH_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.inference.model_file import load_model
+from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from monopcc.training.trainer import FOLLOWUP, WARMUP, Schedule, TrainConfig, build_nets, build_optimizer, learning_rates, train
 
 REPO = Path(__file__).resolve().parents[1]

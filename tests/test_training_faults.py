@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.inference.model_file import read_model_file
+from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, list_checkpoints, load_checkpoint
 
 REPO = Path(__file__).resolve().parents[1]
 H = W = 64

@@ -40,8 +40,8 @@ from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corruption_list
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory, degradation_test,
                                         evaluate_corruptions, evaluate_model, paired_test)
-from monopcc.inference.model_file import resolve_model
 from monopcc.evaluation.visualize import colorize_depth, colorize_error
+from monopcc.inference.model_file import resolve_model
 
 # Ground-truth caps (metres) of the public datasets; bags hold metres.
 DATASET_CAPS = {"scared": 0.150, "simcol3d": 0.200, "servct": 0.180, "hamlyn": 0.300}

@@ -20,12 +20,11 @@ import numpy as np
 from tqdm import tqdm
 
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg
-from monopcc.messages import stamp_to_ns
+from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
-from monopcc.inference.model_file import bundled_model_path
-from monopcc.inference.model_file import resolve_model
-from monopcc.evaluation.visualize import colorize_depth
+from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.messages import stamp_to_ns
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".webm"}

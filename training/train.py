@@ -35,13 +35,13 @@ import torch.distributed as dist
 if __package__ in (None, ""):  # run as a script (torchrun training/train.py): make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.training.checkpoint import CheckpointError, latest_checkpoint
 from monopcc.data.spec import DataSpec
 from monopcc.data.synthetic import PERTURBATIONS
-from monopcc.training.recipes import RECIPES, resolve
 from monopcc.method.steps import LossConfig
-from monopcc.training.trainer import TrainConfig, checkpoint_config
+from monopcc.training.checkpoint import CheckpointError, latest_checkpoint
+from monopcc.training.recipes import RECIPES, resolve
 from monopcc.training.run import run_training
+from monopcc.training.trainer import TrainConfig, checkpoint_config
 
 HELP = {
     "height": "network input height (multiple of 32)",

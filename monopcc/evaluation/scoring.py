@@ -22,9 +22,9 @@ from torch import nn
 from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC,
                               ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
-from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
+from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
                                         evaluate_pose_snippets)
 

@@ -19,6 +19,11 @@ def too_soon(now: float, last: float, max_rate: float) -> bool:
     return max_rate > 0 and now - last < 1.0 / max_rate
 
 
+def stamp_age(now_ns: int, stamp_ns: int) -> float:
+    """Seconds from a header stamp to `now_ns` on the same clock (negative for a stamp in the future)."""
+    return (now_ns - stamp_ns) / NS_PER_S
+
+
 def frame_intrinsics(height: int, width: int, model_K: np.ndarray, parameter: list[float] | None = None,
                      camera_info: tuple[np.ndarray, int, int] | None = None) -> np.ndarray:
     """The (3, 3) normalised K of a (height, width) frame: the camera's `camera_info` (normalised K, width,

@@ -32,8 +32,8 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
+from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
                                    smoothness_loss)
 from monopcc.networks.pose import poses_target_to_sources

@@ -29,13 +29,13 @@ from tqdm import tqdm
 from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
                                          load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
-from monopcc.method.ema import EMA
-from monopcc.training.init_weights import init_efficientnet
 from monopcc.evaluation.scoring import evaluate_depth
 from monopcc.inference.model_file import export_model
+from monopcc.method.ema import EMA
+from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.networks.efficientnet import EfficientNetEncoder
-from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
+from monopcc.training.init_weights import init_efficientnet
 
 WARMUP, FOLLOWUP = "warmup", "followup"
 
