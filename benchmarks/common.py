@@ -3,6 +3,7 @@ file, one depth_node process fed a live stream (`run_rate`, which reads the node
 `monopcc_ros.diagnostics.Stats.summary`), and timed training steps (`time_steps`). A library, not a tool."""
 from __future__ import annotations
 
+import contextlib
 import os
 import platform
 import re
@@ -62,6 +63,35 @@ SUMMARY = re.compile(
     r"network ([\d.]+)/([\d.]+) ms, node overhead ([-\d.]+)/([-\d.]+) ms")
 
 
+@contextlib.contextmanager
+def client_node(name: str):
+    """A node of this process on its own context, spun by a background executor; shut down on exit."""
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node(name, context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    try:
+        yield node
+    finally:
+        executor.shutdown()
+        spinner.join(timeout=5.0)
+        node.destroy_node()
+        rclpy.try_shutdown(context=context)
+
+
+def wait_until_up(node_process: subprocess.Popen, ready, timeout: float) -> None:
+    """Poll `ready()` until true; RuntimeError with the node's output if it exits or `timeout` s pass."""
+    deadline = time.monotonic() + timeout
+    while not ready():
+        if time.monotonic() > deadline or node_process.poll() is not None:
+            output = node_process.stdout.read() if node_process.poll() is not None else ""
+            raise RuntimeError("depth_node did not come up:\n" + output)
+        time.sleep(0.05)
+
+
 def random_model(height: int, width: int, depth_net: str = "lite") -> Path:
     """Randomly initialised networks (`depth_net` DepthNet, ResNet18 PoseNet) as a model file: speed does
     not depend on the weights."""
@@ -81,54 +111,43 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args) -> dict:
         height, width = args.input_size.split("x")
         command += ["-p", f"input_height:={height}", "-p", f"input_width:={width}"]
     node_process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("node_latency", context=context)
-    publisher = node.create_publisher(Image, "/bench/image", qos_profile_sensor_data)
-    arrivals = {"depth": [], "odom": []}
-    node.create_subscription(Image, "/bench/depth", lambda m: arrivals["depth"].append((time.time(), m.header.stamp)), 10)
-    node.create_subscription(Odometry, "/bench/odom", lambda m: arrivals["odom"].append(time.time()), 10)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
     messages = []
     for rgb in frames:
         encoding, step, data = encode_rgb8(rgb)
         messages.append(Image(height=rgb.shape[0], width=rgb.shape[1], encoding=encoding, step=step, data=data))
-    deadline = time.monotonic() + 600.0  # backend compile builds its kernels at start-up
-    while publisher.get_subscription_count() == 0 or node.count_publishers("/bench/depth") == 0:
-        if time.monotonic() > deadline or node_process.poll() is not None:
-            raise RuntimeError("depth_node did not come up:\n" + (node_process.stdout.read() if node_process.poll() is not None else ""))
-        time.sleep(0.05)
-    period = 1.0 / rate
-    start = time.monotonic() + 1.0  # pre-roll second, not counted below
-    sent, i = 0, 0
-    measure_from = None
-    while True:
-        due = start - 1.0 + i * period
-        now = time.monotonic()
-        if due > now:
-            time.sleep(due - now)
-        if measure_from is None and time.monotonic() >= start:
-            measure_from = time.time()
-        if time.monotonic() >= start + seconds:
-            break
-        msg = messages[i % len(messages)]
-        stamp = time.time_ns()
-        msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
-        msg.header.frame_id = "endoscope_optical_frame"
-        publisher.publish(msg)
-        sent += measure_from is not None
-        i += 1
-    measure_to = time.time()
-    time.sleep(0.5)
-    node_process.send_signal(signal.SIGINT)
-    output, _ = node_process.communicate(timeout=30)
-    executor.shutdown()
-    spinner.join(timeout=5.0)
-    node.destroy_node()
-    rclpy.try_shutdown(context=context)
+    arrivals = {"depth": [], "odom": []}
+    with client_node("node_latency") as node:
+        publisher = node.create_publisher(Image, "/bench/image", qos_profile_sensor_data)
+        node.create_subscription(Image, "/bench/depth", lambda m: arrivals["depth"].append((time.time(), m.header.stamp)),
+                                 10)
+        node.create_subscription(Odometry, "/bench/odom", lambda m: arrivals["odom"].append(time.time()), 10)
+        # backend compile builds its kernels at start-up
+        wait_until_up(node_process, lambda: publisher.get_subscription_count() and node.count_publishers("/bench/depth"),
+                      600.0)
+        period = 1.0 / rate
+        start = time.monotonic() + 1.0  # pre-roll second, not counted below
+        sent, i = 0, 0
+        measure_from = None
+        while True:
+            due = start - 1.0 + i * period
+            now = time.monotonic()
+            if due > now:
+                time.sleep(due - now)
+            if measure_from is None and time.monotonic() >= start:
+                measure_from = time.time()
+            if time.monotonic() >= start + seconds:
+                break
+            msg = messages[i % len(messages)]
+            stamp = time.time_ns()
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
+            msg.header.frame_id = "endoscope_optical_frame"
+            publisher.publish(msg)
+            sent += measure_from is not None
+            i += 1
+        measure_to = time.time()
+        time.sleep(0.5)
+        node_process.send_signal(signal.SIGINT)
+        output, _ = node_process.communicate(timeout=30)
     match = None
     for match in SUMMARY.finditer(output):
         pass
@@ -152,8 +171,9 @@ def bf16_supported(device: torch.device) -> bool:
     return torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
 
 
-def make_batch(batch_size: int, height: int, width: int, device) -> dict:
-    frames = torch.rand(batch_size, 3, 3, height, width, generator=torch.Generator().manual_seed(0))
+def make_batch(batch_size: int, height: int, width: int, device="cpu", sources: int = 2) -> dict:
+    """A collated training batch of seeded random frames (target + `sources`) with the SCARED K, on `device`."""
+    frames = torch.rand(batch_size, 1 + sources, 3, height, width, generator=torch.Generator().manual_seed(0))
     K = scale_intrinsics(torch.tensor(SCARED_K_NORMALISED), height, width).expand(batch_size, 4, 4).contiguous()
     return {k: v.to(device) for k, v in
             {"frames": frames, "frames_aug": frames, "K": K, "inv_K": torch.linalg.inv(K)}.items()}

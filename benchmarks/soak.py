@@ -24,8 +24,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-import rclpy
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image
 from std_msgs.msg import Header
@@ -38,7 +36,7 @@ from monopcc.inference.model_file import bundled_model_path  # noqa: E402
 from monopcc.messages import intrinsics_from_camera_info  # noqa: E402
 from monopcc_ros import conversions as cv  # noqa: E402
 
-from benchmarks.common import SAMPLE_BAG, SUMMARY, machine  # noqa: E402
+from benchmarks.common import SAMPLE_BAG, SUMMARY, client_node, machine, wait_until_up  # noqa: E402
 
 NS = 1_000_000_000
 
@@ -106,67 +104,55 @@ def main(argv: list[str] | None = None) -> int:
     images, (K_normalised, height, width) = bag_stream(SAMPLE_BAG)
 
     node_process = start_node(model, args.backend)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = rclpy.create_node("soak", context=context)
-    image_pub = node.create_publisher(CompressedImage, "/soak/image/compressed", qos_profile_sensor_data)
-    info_pub = node.create_publisher(CameraInfo, "/soak/camera_info", qos_profile_sensor_data)
-    listener = Listener()
-    node.create_subscription(Image, "/soak/depth", listener.on_depth, 10)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
-    deadline = time.monotonic() + 180.0
-    while image_pub.get_subscription_count() == 0 or node.count_publishers("/soak/depth") == 0:
-        if time.monotonic() > deadline or node_process.poll() is not None:
-            raise RuntimeError("depth_node did not come up:\n" + (node_process.stdout.read() if node_process.poll() is not None else ""))
-        time.sleep(0.05)
+    with client_node("soak") as node:
+        image_pub = node.create_publisher(CompressedImage, "/soak/image/compressed", qos_profile_sensor_data)
+        info_pub = node.create_publisher(CameraInfo, "/soak/camera_info", qos_profile_sensor_data)
+        listener = Listener()
+        node.create_subscription(Image, "/soak/depth", listener.on_depth, 10)
+        wait_until_up(node_process, lambda: image_pub.get_subscription_count() and node.count_publishers("/soak/depth"), 180.0)
 
-    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
-    print(f"model {model}, backend {args.backend}; {len(images)} frames of {SAMPLE_BAG.name} ({width}×{height} "
-          f"jpeg) looped at {args.rate:.0f} Hz for {args.seconds:.0f} s; warm-up {warmup:.0f} s")
-    print(f"{'t s':>6s} {'sent':>6s} {'out':>5s} {'out Hz':>7s} {'no output':>10s} "
-          f"{'latency median/p95 ms':>22s} {'node RSS MiB':>13s} {'load':>5s}", flush=True)
-    rows = []
-    rss_start = rss_mib(node_process.pid)
-    period = 1.0 / args.rate
-    started = time.monotonic()
-    next_row, sent_in_row, i = started + interval, 0, 0
-    while True:
-        due = started + i * period
-        now = time.monotonic()
-        if due > now:
-            time.sleep(due - now)
-        if time.monotonic() >= next_row:
-            time.sleep(0.2)  # let the frames in flight arrive before the row is read out
-            latencies = np.asarray(listener.take()) * 1e3
-            row = dict(t=next_row - started, sent=sent_in_row, out=len(latencies), rss=rss_mib(node_process.pid),
-                       load=os.getloadavg()[0],
-                       latency=tuple(np.percentile(latencies, (50, 95))) if len(latencies) else (np.nan, np.nan))
-            rows.append(row)
-            print(f"{row['t']:6.0f} {row['sent']:6d} {row['out']:5d} {row['out'] / interval:7.1f} "
-                  f"{row['sent'] - row['out']:10d} {row['latency'][0]:10.1f}/{row['latency'][1]:<11.1f} "
-                  f"{row['rss']:13.1f} {row['load']:5.2f}", flush=True)
-            sent_in_row = 0
-            next_row += interval
-            if row["t"] >= args.seconds - 1e-6:
-                break
-        header = Header(frame_id="endoscope_optical_frame")
-        header.stamp.sec, header.stamp.nanosec = divmod(time.time_ns(), NS)
-        msg = images[i % len(images)]
-        msg.header = header
-        info_pub.publish(cv.camera_info(K_normalised, height, width, header))
-        image_pub.publish(msg)
-        sent_in_row += 1
-        i += 1
+        print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
+        print(f"model {model}, backend {args.backend}; {len(images)} frames of {SAMPLE_BAG.name} ({width}×{height} "
+              f"jpeg) looped at {args.rate:.0f} Hz for {args.seconds:.0f} s; warm-up {warmup:.0f} s")
+        print(f"{'t s':>6s} {'sent':>6s} {'out':>5s} {'out Hz':>7s} {'no output':>10s} "
+              f"{'latency median/p95 ms':>22s} {'node RSS MiB':>13s} {'load':>5s}", flush=True)
+        rows = []
+        rss_start = rss_mib(node_process.pid)
+        period = 1.0 / args.rate
+        started = time.monotonic()
+        next_row, sent_in_row, i = started + interval, 0, 0
+        while True:
+            due = started + i * period
+            now = time.monotonic()
+            if due > now:
+                time.sleep(due - now)
+            if time.monotonic() >= next_row:
+                time.sleep(0.2)  # let the frames in flight arrive before the row is read out
+                latencies = np.asarray(listener.take()) * 1e3
+                row = dict(t=next_row - started, sent=sent_in_row, out=len(latencies), rss=rss_mib(node_process.pid),
+                           load=os.getloadavg()[0],
+                           latency=tuple(np.percentile(latencies, (50, 95))) if len(latencies) else (np.nan, np.nan))
+                rows.append(row)
+                print(f"{row['t']:6.0f} {row['sent']:6d} {row['out']:5d} {row['out'] / interval:7.1f} "
+                      f"{row['sent'] - row['out']:10d} {row['latency'][0]:10.1f}/{row['latency'][1]:<11.1f} "
+                      f"{row['rss']:13.1f} {row['load']:5.2f}", flush=True)
+                sent_in_row = 0
+                next_row += interval
+                if row["t"] >= args.seconds - 1e-6:
+                    break
+            header = Header(frame_id="endoscope_optical_frame")
+            header.stamp.sec, header.stamp.nanosec = divmod(time.time_ns(), NS)
+            msg = images[i % len(images)]
+            msg.header = header
+            info_pub.publish(cv.camera_info(K_normalised, height, width, header))
+            image_pub.publish(msg)
+            sent_in_row += 1
+            i += 1
 
-    signalled = time.monotonic()
-    node_process.send_signal(signal.SIGINT)
-    output, _ = node_process.communicate(timeout=30)
-    stopped_in = time.monotonic() - signalled
-    executor.shutdown()
-    rclpy.try_shutdown(context=context)
+        signalled = time.monotonic()
+        node_process.send_signal(signal.SIGINT)
+        output, _ = node_process.communicate(timeout=30)
+        stopped_in = time.monotonic() - signalled
     summaries = [line for line in output.splitlines() if SUMMARY.search(line)]
     if not summaries:
         print("depth_node gave no summary:\n" + output[-3000:])

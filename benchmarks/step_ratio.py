@@ -12,22 +12,19 @@ barriers, which inflates both clocks; `--threads 1` then gives the cleanest figu
 """
 import argparse
 import statistics
+import sys
 import time
+from pathlib import Path
 
 import torch
 
-from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
-from monopcc.method.ema import EMA
-from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
-from monopcc.networks import PoseNet, build_depth_net
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-
-def make_batch(batch_size: int, height: int, width: int, offsets) -> dict:
-    g = torch.Generator().manual_seed(0)
-    frames = torch.rand(batch_size, 1 + len(offsets), 3, height, width, generator=g)
-    K = scale_intrinsics(torch.tensor(SCARED_K_NORMALISED), height, width)
-    K = K.expand(batch_size, 4, 4).contiguous()
-    return {"frames": frames, "frames_aug": frames, "K": K, "inv_K": torch.linalg.inv(K)}
+from benchmarks.common import make_batch  # noqa: E402
+from monopcc.method.ema import EMA  # noqa: E402
+from monopcc.method.steps import LossConfig, followup_losses, warmup_losses  # noqa: E402
+from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
 
 
 def main() -> None:
@@ -45,7 +42,7 @@ def main() -> None:
     nets = torch.nn.ModuleDict({"depth": build_depth_net("lite"), "pose": PoseNet()}).train()
     ema = EMA(nets)
     optimizer = torch.optim.AdamW(nets.parameters(), lr=1e-5)
-    batch = make_batch(args.batch_size, args.height, args.width, config.frame_offsets)
+    batch = make_batch(args.batch_size, args.height, args.width, sources=len(config.frame_offsets))
 
     def warmup_step():
         losses = warmup_losses(nets["depth"], nets["pose"], batch, config)

@@ -38,3 +38,13 @@ def ros_domain(monkeypatch):
     monkeypatch.setenv("ROS_DOMAIN_ID", str(_next_domain[0]))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     return _next_domain[0]
+
+
+@pytest.fixture
+def graph(ros_domain):
+    """A context and a multi-threaded executor spinning in the background, on this test's ROS domain; nodes
+    are added with `add` (see ros_graph.spinning_graph)."""
+    from rclpy.executors import MultiThreadedExecutor
+    from ros_graph import spinning_graph
+    with spinning_graph(lambda context: MultiThreadedExecutor(num_threads=3, context=context)) as graph:
+        yield graph

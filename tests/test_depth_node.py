@@ -7,7 +7,6 @@ import numpy as np
 import pytest
 import rclpy
 import torch
-from rclpy.executors import MultiThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -22,8 +21,8 @@ from monopcc_ros import conversions as cv
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
-from ros_graph import spinning_graph, wait_for
 from random_model import K_NORM, random_model_file
+from ros_graph import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -34,13 +33,6 @@ GT_DEPTH_TOPIC = "/ground_truth/depth/compressedDepth"
 def random_model(tmp_path_factory):
     """A model file of randomly initialised lite networks, small input: for the tests that are not about accuracy."""
     return random_model_file(tmp_path_factory.mktemp("model") / "random_lite.pt", weights_dtype=torch.float16)
-
-
-@pytest.fixture
-def graph(ros_domain):
-    """A context and a multi-threaded executor spinning in the background; nodes are added with `add`."""
-    with spinning_graph(lambda context: MultiThreadedExecutor(num_threads=3, context=context)) as graph:
-        yield graph
 
 
 def _depth_node(context, model, remap=(), **parameters):

@@ -38,12 +38,6 @@ def model(tmp_path_factory):
     return random_model_file(tmp_path_factory.mktemp("model") / "random_lite16.pt", width=16)
 
 
-@pytest.fixture
-def graph(ros_domain):
-    with spinning_graph(lambda context: MultiThreadedExecutor(num_threads=3, context=context)) as graph:
-        yield graph
-
-
 def _overrides(model, **parameters):
     parameters = {"model": str(model), "backend": "fp32", "summary_period": 0.0, **parameters}
     return [Parameter(k, value=v) for k, v in parameters.items()]

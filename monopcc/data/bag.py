@@ -165,7 +165,17 @@ def deserialize(rawdata, msgtype: str):
         raise ValueError(str(error)) from error
 
 
-class BagReader:
+class _Closing:
+    """`with` support: `close()` on leaving the block, whatever happened in it."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class BagReader(_Closing):
     """An open rosbag2 bag; every failure is a `BagError` naming the bag.
 
     `topics` maps topic → message type. Use as a context manager, or call `close()`.
@@ -179,12 +189,6 @@ class BagReader:
         except Exception as error:  # rosbags raises ReaderError, FileNotFoundError, sqlite3 and struct errors
             raise BagError(f"cannot open bag {self.path}: {error}") from error
         self.topics = {topic: info.msgtype for topic, info in self._reader.topics.items()}
-
-    def __enter__(self) -> "BagReader":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def close(self) -> None:
         """Release the storage handles."""
@@ -223,7 +227,7 @@ class BagReader:
 
 
 # ---------------------------------------------------------------------------------------------- writers
-class BagWriter:
+class BagWriter(_Closing):
     """A new rosbag2 bag (`storage` "mcap" or "sqlite3"); topics are added on first write.
 
     `compress=True` zstd-compresses mcap chunks, or each message in sqlite3.
@@ -241,12 +245,6 @@ class BagWriter:
             self._writer.set_compression(mode, CompressionFormat.ZSTD)
         self._writer.open()
         self._connections = {}
-
-    def __enter__(self) -> "BagWriter":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
 
     def close(self) -> None:
         """Write the index and metadata.yaml."""
