@@ -567,7 +567,8 @@ def render_frame(scene: Scene, index: int) -> Frame:
 def render_sequence(config: SyntheticConfig, workers: int = 1) -> Iterator[Frame]:
     """Frames 0 … config.frames − 1 in order, deterministic for `config.seed` whatever `workers` is.
 
-    `workers > 1` renders frames in forked processes that share the scene (POSIX only).
+    `workers > 1` renders frames in worker processes, started fresh ("spawn": safe in a process that already
+    runs threads, as torch, OpenMP and DDS do) and each handed the scene once.
     """
     scene = make_scene(config)
     if workers <= 1:
@@ -575,7 +576,7 @@ def render_sequence(config: SyntheticConfig, workers: int = 1) -> Iterator[Frame
         return
     import multiprocessing
 
-    with multiprocessing.get_context("fork").Pool(workers, initializer=_adopt_scene, initargs=(scene,)) as pool:
+    with multiprocessing.get_context("spawn").Pool(workers, initializer=_adopt_scene, initargs=(scene,)) as pool:
         yield from pool.imap(_render_adopted, range(config.frames), chunksize=2)
 
 
