@@ -1,10 +1,12 @@
-"""A real rclpy graph for tests: its own context, an executor spinning in a background thread; and waiting
-for a condition that the graph makes true."""
+"""A real rclpy graph for tests: its own context, an executor spinning in a background thread; waiting for a
+condition that the graph makes true; and a small valid image message to publish into it."""
 import contextlib
 import threading
 import time
 
+import numpy as np
 import rclpy
+from sensor_msgs.msg import Image
 
 
 @contextlib.contextmanager
@@ -39,3 +41,11 @@ def wait_for(condition, timeout: float, poll: float = 0.01) -> bool:
     while not condition() and time.monotonic() < deadline:
         time.sleep(poll)
     return bool(condition())
+
+
+def rgb8_image(stamp_sec: int = 1, height: int = 48, width: int = 64) -> Image:
+    """A sensor_msgs/Image rgb8 of seeded noise (the seed is the stamp), frame "cam", stamped `stamp_sec` s."""
+    rgb = np.random.default_rng(stamp_sec).integers(0, 256, (height, width, 3), dtype=np.uint8)
+    msg = Image(height=height, width=width, encoding="rgb8", step=width * 3, data=rgb.tobytes())
+    msg.header.stamp.sec, msg.header.frame_id = stamp_sec, "cam"
+    return msg

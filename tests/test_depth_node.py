@@ -22,7 +22,7 @@ from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
 from random_model import K_NORM, random_model_file
-from ros_graph import wait_for
+from ros_graph import rgb8_image, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -129,13 +129,6 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
     assert ate < 0.5 * standing_still
 
 
-def _good_image(height=48, width=64, stamp_sec=1):
-    rgb = np.random.default_rng(stamp_sec).integers(0, 256, (height, width, 3), dtype=np.uint8)
-    msg = Image(height=height, width=width, encoding="rgb8", step=width * 3, data=rgb.tobytes())
-    msg.header.stamp.sec, msg.header.frame_id = stamp_sec, "cam"
-    return msg
-
-
 def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, random_model):
     context, add = graph
     node = add(_depth_node(context, random_model))
@@ -152,22 +145,22 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
         assert wait_for(lambda: node.stats.errors > errors or node.stats.processed > processed, 10.0)
         assert (node.stats.errors > errors) == expect_error, node.stats.summary()
 
-    unknown = _good_image(stamp_sec=2)
+    unknown = rgb8_image(stamp_sec=2)
     unknown.encoding = "xyz"
     zero = Image(height=0, width=0, encoding="rgb8", step=0, data=b"")
-    short = _good_image(stamp_sec=3)
+    short = rgb8_image(stamp_sec=3)
     short.data = bytes(short.step * short.height - 1)
-    wrong = _good_image(stamp_sec=4)
+    wrong = rgb8_image(stamp_sec=4)
     wrong.encoding = "32FC1"
     for bad in (unknown, zero, short, wrong):
         send(bad, expect_error=True)
-    send(_good_image(stamp_sec=5), expect_error=False)
-    infos.publish(cv.camera_info(np.array(K_NORM), 480, 640, _good_image().header))  # not the image's size
+    send(rgb8_image(stamp_sec=5), expect_error=False)
+    infos.publish(cv.camera_info(np.array(K_NORM), 480, 640, rgb8_image().header))  # not the image's size
     assert wait_for(lambda: node._camera_info is not None, 10.0)
-    send(_good_image(stamp_sec=6), expect_error=True)
-    infos.publish(cv.camera_info(np.array(K_NORM), 48, 64, _good_image().header))
+    send(rgb8_image(stamp_sec=6), expect_error=True)
+    infos.publish(cv.camera_info(np.array(K_NORM), 48, 64, rgb8_image().header))
     assert wait_for(lambda: node._camera_info[0].width == 64, 10.0)
-    send(_good_image(stamp_sec=7), expect_error=False)
+    send(rgb8_image(stamp_sec=7), expect_error=False)
     assert wait_for(lambda: [m.header.stamp.sec for m in depth] == [5, 7], 10.0), [m.header.stamp.sec for m in depth]
     assert node._worker.is_alive()
 
@@ -183,7 +176,7 @@ def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):
     images = client.create_publisher(Image, "image", 10)
     assert wait_for(lambda: images.get_subscription_count() > 0, 10.0)
     for second in (1, 2):
-        images.publish(_good_image(stamp_sec=second))
+        images.publish(rgb8_image(stamp_sec=second))
         assert wait_for(lambda: node.stats.errors == second, 10.0), node.stats.summary()
     assert node.stats.processed == 0 and node._worker.is_alive()
 
@@ -203,7 +196,7 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     assert wait_for(lambda: images.get_subscription_count() and node.points_pub.get_subscription_count()
                  and node.colored_pub.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
     for second in (1, 2, 3):
-        images.publish(_good_image(stamp_sec=second))
+        images.publish(rgb8_image(stamp_sec=second))
         assert wait_for(lambda: len(got["odom"]) == second, 10.0)
     assert wait_for(lambda: len(got["points"]) == 3 and len(got["colored"]) == 3, 5.0)
     cloud = got["points"][-1]
@@ -218,7 +211,7 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     assert reset.wait_for_service(timeout_sec=10.0)
     future = reset.call_async(Trigger.Request())
     assert wait_for(future.done, 10.0) and future.result().success
-    images.publish(_good_image(stamp_sec=4))
+    images.publish(rgb8_image(stamp_sec=4))
     assert wait_for(lambda: len(got["odom"]) == 4, 10.0)
     assert pose_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
 

@@ -24,7 +24,7 @@ from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.depth_node import DepthNode, ManagedDepthNode
-from ros_graph import spinning_graph, wait_for
+from ros_graph import rgb8_image, spinning_graph, wait_for
 from random_model import random_model_file
 
 REPO = Path(__file__).resolve().parents[1]
@@ -48,13 +48,6 @@ def _call(client, request, timeout=20.0):
     future = client.call_async(request)
     assert wait_for(future.done, timeout), f"{client.srv_name} did not answer"
     return future.result()
-
-
-def _image(stamp_sec, height=48, width=64):
-    rgb = np.random.default_rng(stamp_sec).integers(0, 256, (height, width, 3), dtype=np.uint8)
-    msg = Image(height=height, width=width, encoding="rgb8", step=width * 3, data=rgb.tobytes())
-    msg.header.stamp.sec, msg.header.frame_id = stamp_sec, "cam"
-    return msg
 
 
 # ------------------------------------------------------------------------------------ a fresh clone (10)
@@ -111,7 +104,7 @@ def test_every_live_parameter_set_one_at_a_time_and_loaded_from_a_file(graph, mo
         return _call(set_parameters, request).results[0]
 
     def depth_size(stamp):
-        images.publish(_image(stamp))
+        images.publish(rgb8_image(stamp))
         assert wait_for(lambda: depth and depth[-1].header.stamp.sec == stamp, 10.0), node.summary()
         return depth[-1].width, depth[-1].height
 
@@ -175,7 +168,7 @@ def test_diagnostics_levels_and_values_on_a_real_graph(graph, model):
     assert status.level == DiagnosticStatus.ERROR and "no frames received" in status.message
     assert wait_for(lambda: images.get_subscription_count() > 0, 10.0)
     for second in range(1, 11):
-        images.publish(_image(second))
+        images.publish(rgb8_image(second))
         time.sleep(0.05)
     status = next_status(lambda s: s.level == DiagnosticStatus.WARN)
     assert "below expected_rate 200 Hz" in status.message
@@ -184,7 +177,7 @@ def test_diagnostics_levels_and_values_on_a_real_graph(graph, model):
     assert values["network input"] == "96×64" and values["input size"] == "64×48" and values["output size"] == "64×48"
     assert int(values["frames in"]) >= 1 and float(values["receive→publish p95 (ms)"]) > 0
     node.set_parameters([Parameter("expected_rate", value=0.0)])
-    images.publish(_image(11))
+    images.publish(rgb8_image(11))
     status = next_status(lambda s: s.level == DiagnosticStatus.OK)
     assert status.message.startswith("publishing at")
 
@@ -285,12 +278,12 @@ def test_managed_node_through_its_lifecycle_services(graph, model):
 
     assert transition(Transition.TRANSITION_ACTIVATE) and state() == State.PRIMARY_STATE_ACTIVE
     assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
-    images.publish(_image(1))
+    images.publish(rgb8_image(1))
     assert wait_for(lambda: len(depth) == 1, 10.0), node.summary()
 
     assert transition(Transition.TRANSITION_DEACTIVATE) and state() == State.PRIMARY_STATE_INACTIVE
     assert wait_for(lambda: images.get_subscription_count() == 0, 10.0)
-    images.publish(_image(2))
+    images.publish(rgb8_image(2))
     time.sleep(0.5)
     assert len(depth) == 1 and node.stats.received == 1
 
@@ -300,7 +293,7 @@ def test_managed_node_through_its_lifecycle_services(graph, model):
     # and round again, as a lifecycle manager restarting it would
     assert transition(Transition.TRANSITION_CONFIGURE) and transition(Transition.TRANSITION_ACTIVATE)
     assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
-    images.publish(_image(3))
+    images.publish(rgb8_image(3))
     assert wait_for(lambda: len(depth) == 2 and depth[-1].header.stamp.sec == 3, 10.0), node.summary()
     assert transition(Transition.TRANSITION_ACTIVE_SHUTDOWN)
     assert state() == State.PRIMARY_STATE_FINALIZED and node.engine is None
