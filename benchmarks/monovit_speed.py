@@ -2,7 +2,9 @@
 
 Every mode runs the same weights on the same image; modes alternate repeat by repeat so that load
 on the machine hits them alike. For each mode it prints the median and minimum latency, frames per
-second, the ratio to fp32 eager and the largest disparity difference to fp32 eager (all four scales).
+second, the ratio to fp32 eager, the largest disparity difference to fp32 eager (all four scales) and the
+depth's Abs Rel against fp32 eager (the engine's parity measure, refused above 1 %). The int8 mode is
+dynamic quantisation of the Linear layers after Conv+BatchNorm folding.
 
 Weights: an official folder (`--weights`, e.g. the released MonoPCC models), else the deterministic
 reference weights rebuilt from the key TSVs beside the checkout, whose official outputs are known:
@@ -22,7 +24,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from monopcc.inference.backends import cpu_supports_bf16
+from monopcc.geometry import disp_to_depth
+from monopcc.inference.backends import cpu_supports_bf16, fold_batch_norm
+from monopcc.inference.engine import abs_rel
 from monopcc.networks.monovit import MonoViTDepthNet
 from monopcc.networks.official import load_official_folder
 
@@ -49,8 +53,10 @@ def reference_network(reference: Path) -> MonoViTDepthNet:
 def make_modes(net: MonoViTDepthNet, image: torch.Tensor) -> dict:
     """{mode name: (callable, input)} for the modes this machine supports."""
     channels_last = copy.deepcopy(net).to(memory_format=torch.channels_last)
+    quantised = torch.ao.quantization.quantize_dynamic(fold_batch_norm(net), {torch.nn.Linear}, dtype=torch.qint8)
     modes = {"cpu fp32 eager": (net, image),
-             "cpu fp32 channels_last": (channels_last, image.contiguous(memory_format=torch.channels_last))}
+             "cpu fp32 channels_last": (channels_last, image.contiguous(memory_format=torch.channels_last)),
+             "cpu int8 dynamic linear": (quantised, image)}
     if cpu_supports_bf16():
         modes["cpu bf16 autocast"] = (autocast(net, "cpu", torch.bfloat16), image)
         modes["cpu bf16 autocast channels_last"] = (autocast(channels_last, "cpu", torch.bfloat16),
@@ -96,6 +102,12 @@ def synchronize(x: torch.Tensor) -> None:
 
 def max_difference(outputs: list, baseline: list) -> float:
     return max((a.float().cpu() - b.float().cpu()).abs().max().item() for a, b in zip(outputs, baseline))
+
+
+def depth_abs_rel(outputs: list, baseline: list) -> float:
+    """Abs Rel of the scale-0 depth (the official 0.1–150 range) against the baseline's: the engine's parity."""
+    depth = [disp_to_depth(o[0].float().cpu(), 0.1, 150.0)[1].numpy() for o in (outputs, baseline)]
+    return abs_rel(*depth)
 
 
 def main() -> None:
@@ -150,12 +162,14 @@ def main() -> None:
                 times[name].append(time.perf_counter() - start)
 
     baseline_median = statistics.median(times["cpu fp32 eager"])
-    header = f"{'mode':34s} {'median ms':>10s} {'min ms':>9s} {'fps':>7s} {'x fp32':>7s} {'max|d| fp32':>12s}"
+    header = (f"{'mode':34s} {'median ms':>10s} {'min ms':>9s} {'fps':>7s} {'x fp32':>7s} {'max|d| fp32':>12s} "
+              f"{'AbsRel fp32':>12s}")
     print(header + (f" {'max|d| official':>16s}" if official_outputs else ""))
     for name, samples in times.items():
         median = statistics.median(samples)
         line = (f"{name:34s} {1e3 * median:10.1f} {1e3 * min(samples):9.1f} {1 / median:7.1f} "
-                f"{baseline_median / median:7.2f} {max_difference(outputs[name], outputs['cpu fp32 eager']):12.2e}")
+                f"{baseline_median / median:7.2f} {max_difference(outputs[name], outputs['cpu fp32 eager']):12.2e} "
+                f"{depth_abs_rel(outputs[name], outputs['cpu fp32 eager']):12.2e}")
         if official_outputs:
             line += f" {max_difference(outputs[name], official_outputs):16.2e}"
         print(line)
