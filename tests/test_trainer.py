@@ -15,7 +15,9 @@ from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.inference.model_file import load_model
 from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
-from monopcc.training.trainer import FOLLOWUP, WARMUP, Schedule, TrainConfig, build_nets, build_optimizer, learning_rates, train
+from monopcc.inference.backends import cpu_supports_bf16
+from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, bf16_autocast_warning, build_nets,
+                                      build_optimizer, learning_rates, train)
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64
@@ -174,3 +176,13 @@ def test_release_recipe_from_the_command_line_is_printed_stored_and_refreshes_em
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     refreshes = [row["step"] for row in log if row["phase"] == "ema_refresh"]
     assert refreshes and refreshes[0] == 2  # the first follow-up validation always improves on none
+
+
+def test_bf16_autocast_warns_exactly_on_cpus_that_emulate_bf16():
+    """On this machine's CPU: a warning naming the missing instructions where bf16 is emulated, none where
+    it is native; a GPU is never warned about."""
+    warning = bf16_autocast_warning("cpu")
+    assert (warning is None) == cpu_supports_bf16()
+    if warning is not None:
+        assert "avx512_bf16 or AMX" in warning and "--autocast-bf16" in warning
+    assert bf16_autocast_warning("cuda") is None

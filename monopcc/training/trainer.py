@@ -30,6 +30,7 @@ from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, che
                                          load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
 from monopcc.evaluation.scoring import evaluate_depth
+from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.method.ema import EMA
 from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
@@ -267,6 +268,15 @@ def _to_float32(value):
     if isinstance(value, (list, tuple)):
         return type(value)(_to_float32(v) for v in value)
     return value
+
+
+def bf16_autocast_warning(device_type: str) -> str | None:
+    """Why bf16 autocast does not pay on this device (a CPU without native bf16 emulates it, several times
+    slower than float32), or None."""
+    if device_type == "cpu" and not cpu_supports_bf16():
+        return ("warning: this CPU has no native bf16 (avx512_bf16 or AMX), so bf16 autocast is emulated and "
+                "several times slower than float32 here; train without --autocast-bf16")
+    return None
 
 
 def autocast_networks(modules: list, device_type: str, dtype=torch.bfloat16) -> list:
@@ -561,6 +571,8 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
     interrupted = None
     hooks = autocast_networks([nets.depth.encoder, nets.depth.decoder, nets.pose], device.type) \
         if config.autocast_bf16 else []
+    if config.autocast_bf16 and info.is_main and (warning := bf16_autocast_warning(device.type)):
+        bar.write(warning)
     try:
         with _StopSignal() as stop:
             while step < schedule.total_steps and interrupted is None:
