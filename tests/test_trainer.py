@@ -16,6 +16,8 @@ from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.inference.model_file import load_model
 from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
 from monopcc.inference.backends import cpu_supports_bf16
+from monopcc.geometry import disp_to_depth
+from monopcc.method.steps import LossConfig
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, bf16_autocast_warning, build_nets,
                                       build_optimizer, learning_rates, train)
 
@@ -186,3 +188,20 @@ def test_bf16_autocast_warns_exactly_on_cpus_that_emulate_bf16():
     if warning is not None:
         assert "avx512_bf16 or AMX" in warning and "--autocast-bf16" in warning
     assert bf16_autocast_warning("cuda") is None
+
+
+@pytest.mark.parametrize("depth_net", ["lite", "efficientnet_lite0", "monovit"])
+def test_initial_depth_sets_the_untrained_depth_net_s_prediction(depth_net):
+    loss = LossConfig(min_depth=0.01, max_depth=100.0)
+    default = build_nets(TrainConfig(depth_net=depth_net, loss=loss, height=64, width=64)).depth.eval()
+    nets = build_nets(TrainConfig(depth_net=depth_net, loss=loss, height=64, width=64, initial_depth=0.2)).depth.eval()
+    image = torch.rand(1, 3, 64, 64, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        depths = [disp_to_depth(net(image)[0], 0.01, 100.0)[1].median().item() for net in (default, nets)]
+    assert depths[0] < 0.03  # sigmoid 0.5: about 2 × min_depth
+    assert depths[1] == pytest.approx(0.2, rel=0.1)
+
+
+def test_initial_depth_outside_the_depth_range_is_refused():
+    with pytest.raises(ValueError, match="initial_depth must lie between loss.min_depth"):
+        TrainConfig(initial_depth=200.0)

@@ -55,6 +55,7 @@ HELP = {
     "warmup_steps": "warm-up length in steps (overrides --warmup-epochs)",
     "followup_steps": "follow-up length in steps (overrides --followup-epochs)",
     "max_steps": "stop after this many steps in total",
+    "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
     "ema_refresh": "every (Eq. 9 every --ema-every steps) or validation (after a validation that improves)",
     "cycle": "follow-up: compare I_t with the cycle-warped I_t⇄s",
     "stm": "follow-up: structure transplant (source phase into I_t→s)",
@@ -78,6 +79,7 @@ HELP = {
     "device": "cpu, cuda or cuda:N (under torchrun: cuda uses the local rank)",
 }
 _OPTIONAL_INTS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps")
+_OPTIONAL_FLOATS = ("initial_depth",)
 
 
 def _setting_fields() -> list:
@@ -103,6 +105,8 @@ def _add_config_flags(parser: argparse.ArgumentParser) -> None:
             group.add_argument(flag, type=json.loads, default=None, help=help_text)
         elif f.name in _OPTIONAL_INTS:
             group.add_argument(flag, type=int, default=None, help=help_text)
+        elif f.name in _OPTIONAL_FLOATS:
+            group.add_argument(flag, type=float, default=None, help=help_text)
         else:
             group.add_argument(flag, type=type(default), default=None, help=help_text)
     group.add_argument("--no-pcp", dest="pcp_weight", action="store_const", const=0.0,

@@ -63,6 +63,10 @@ class TrainConfig:
     depth_net: str = "lite"
     depth_net_kwargs: dict = field(default_factory=dict)
     pose_net_kwargs: dict = field(default_factory=dict)
+    # The depth (model units) that the DepthNet predicts everywhere before training, set through the bias of
+    # its disparity layers; None keeps sigmoid 0.5, i.e. about 2 × loss.min_depth. With a lower min_depth it
+    # keeps the starting scale and leaves the scale room to drift down without the sigmoid saturating.
+    initial_depth: float | None = None
     recipe: str = "paper"
     loss: LossConfig = field(default_factory=LossConfig)
     # Schedule: epochs of `epoch_steps` steps (default: one pass over the training set per rank).
@@ -109,6 +113,9 @@ class TrainConfig:
                 raise ValueError(f"training setting {name} must be {must_be}, got {value!r}")
         if self.ema_refresh not in EMA_REFRESHES:
             raise ValueError(f"training setting ema_refresh must be one of {EMA_REFRESHES}, got {self.ema_refresh!r}")
+        if self.initial_depth is not None and not self.loss.min_depth < self.initial_depth < self.loss.max_depth:
+            raise ValueError(f"training setting initial_depth must lie between loss.min_depth ({self.loss.min_depth}) "
+                             f"and loss.max_depth ({self.loss.max_depth}), got {self.initial_depth!r}")
         if self.ema_refresh == "validation" and not self.validate_every:
             raise ValueError("ema_refresh 'validation' refreshes the EMA copy after validations: "
                              "validate_every must be positive")
@@ -181,13 +188,14 @@ _SETTING_LIMITS = {
                     "log_every", "epoch_steps", "max_steps")},
     **{name: (lambda v: isinstance(v, int) and v >= 0, "a non-negative integer")
        for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints")},
-    **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_followup", "gt_max_depth")},
+    **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_followup", "gt_max_depth",
+                                                    "initial_depth")},
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",
                                                           "gt_min_depth")},
     "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "ema_alpha": (lambda v: 0 <= v <= 1, "in [0, 1]"),
 }
-_OPTIONAL_SETTINGS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps")
+_OPTIONAL_SETTINGS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps", "initial_depth")
 
 
 @dataclass(frozen=True)
@@ -300,8 +308,23 @@ def autocast_networks(modules: list, device_type: str, dtype=torch.bfloat16) -> 
 
 
 def build_nets(config: TrainConfig) -> TrainNets:
-    return TrainNets(build_depth_net(config.depth_net, **config.depth_net_kwargs), PoseNet(**config.pose_net_kwargs),
-                     config.loss)
+    depth_net = build_depth_net(config.depth_net, **config.depth_net_kwargs)
+    if config.initial_depth is not None:
+        set_initial_depth(depth_net, config.initial_depth, config.loss.min_depth, config.loss.max_depth)
+    return TrainNets(depth_net, PoseNet(**config.pose_net_kwargs), config.loss)
+
+
+def set_initial_depth(depth_net: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
+    """Set the bias of each disparity layer (the decoder's `dispconv…`) so that, with zero input to it, the
+    sigmoid disparity maps to `depth` through `disp_to_depth(·, min_depth, max_depth)`."""
+    sigmoid = (1 / depth - 1 / max_depth) / (1 / min_depth - 1 / max_depth)
+    layers = [module for name, module in depth_net.decoder.named_modules()
+              if "dispconv" in name and isinstance(getattr(module, "conv", None), nn.Conv2d)]
+    if not layers:
+        raise ValueError(f"initial_depth: no disparity layers found in {type(depth_net).__name__}")
+    with torch.no_grad():
+        for layer in layers:
+            layer.conv.bias.fill_(math.log(sigmoid / (1 - sigmoid)))
 
 
 def build_optimizer(nets: TrainNets, config: TrainConfig) -> torch.optim.AdamW:
