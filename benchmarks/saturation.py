@@ -25,6 +25,7 @@ if __package__ in (None, ""):
 
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image  # noqa: E402
 from monopcc.evaluation.scoring import EvalSettings, read_sequence  # noqa: E402
+from monopcc.geometry import disp_to_depth  # noqa: E402
 from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
 from monopcc.training.trainer import TrainConfig, build_nets  # noqa: E402
 
@@ -49,7 +50,7 @@ def probe(checkpoint: Path, sequences: list, frames: int) -> dict:
             _, translation = nets.pose(torch.cat([images[:-1], images[1:]], 1))
         sigmoids.append(sigmoid.ravel())
         for frame, s in zip(sequence, sigmoid):
-            disparity = 1 / high + (1 / low - 1 / high) * s
+            disparity = disp_to_depth(torch.from_numpy(s), low, high)[0].numpy()
             disparity = cv2.resize(disparity, frame.depth.shape[::-1])
             errors, _ = evaluate_depth_image(frame.depth, disparity, 1e-3, np.inf)
             rows.append({**errors, **collapse_diagnostics(frame.depth, disparity, 1e-3, np.inf),
