@@ -41,11 +41,11 @@ from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from monopcc.data.images import ImageDecodeError
+from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
 from monopcc.inference.live import (OdometryChain, camera_rays, frame_intrinsics, mask_depth_range, output_size,
                                     resize_colours, stamp_age, too_soon)
-from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_normalised_from_camera_info, stamp_to_ns
 from monopcc_ros import conversions as cv
