@@ -203,10 +203,13 @@ def test_stamp_age_follows_the_bags_clock_under_use_sim_time(graph, model):
     remap = ["--ros-args", "-r", "image:=/endoscope/image_raw", "-r", f"camera_info:={CAMERA_INFO_TOPIC}"]
     node = add(DepthNode(context=context, cli_args=remap, parameter_overrides=_overrides(
         model, use_sim_time=True, image_transport="compressed")))
-    player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, clock_hz=40.0,
+    # looped, with a deadline: a stall of the shared cores can drop frames (best-effort input), and one pass
+    # of the bag must not decide whether 15 get through
+    player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, clock_hz=40.0, loop=True,
                        topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC])
     assert player.wait_for_subscribers(10.0)
-    stats = player.play(should_stop=lambda: node.stats.processed >= 15)
+    deadline = time.monotonic() + 60.0
+    stats = player.play(should_stop=lambda: node.stats.processed >= 15 or time.monotonic() > deadline)
     player.close()
     assert stats.clock_ticks > 0 and node.stats.processed >= 15, node.summary()
     ages = np.asarray(node.stats.stamp_age)
