@@ -30,8 +30,8 @@ from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
-from monopcc.training.trainer import (FOLLOWUP, TrainConfig, autocast_networks, build_nets, build_optimizer, new_ema,
-                                      train_step)
+from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, autocast_networks, build_nets,
+                                      build_optimizer, learning_rates, new_ema, train_step)
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -185,7 +185,8 @@ def time_steps(config: TrainConfig, batch: dict, phase: str, bf16: bool, warmup:
     handles = autocast_networks(modules, torch.device(config.device).type) if bf16 else []
     optimizer = build_optimizer(nets, config)
     ema = new_ema(nets, config) if phase == FOLLOWUP else None
-    rates = (config.lr_followup,) * 2 if phase == FOLLOWUP else (config.lr_depth_encoder, config.lr_rest)
+    schedule = Schedule.from_config(config, 1)
+    rates = learning_rates(config, schedule, 0 if phase == WARMUP else schedule.warmup_steps)
     times = []
     for i in range(warmup + repeats):
         if config.device.startswith("cuda"):

@@ -1,4 +1,5 @@
 """The training loop on a tiny real bag: schedule, optimizer groups, a short run, signals, exact resume."""
+import dataclasses
 import json
 import os
 import signal
@@ -43,22 +44,26 @@ def test_schedule_phases_and_learning_rates():
     schedule = Schedule.from_config(config, batches_per_epoch=5)
     assert (schedule.warmup_steps, schedule.followup_steps, schedule.total_steps) == (10, 5, 15)
     assert [schedule.phase(s) for s in (0, 9, 10, 14)] == [WARMUP, WARMUP, FOLLOWUP, FOLLOWUP]
-    assert learning_rates(config, schedule, 0) == (1e-4, 5e-5)
-    assert learning_rates(config, schedule, 5) == pytest.approx((0.9e-4, 0.9 * 5e-5))
-    assert learning_rates(config, schedule, 10) == (5e-5, 5e-5)  # follow-up restarts at its own rate
+    assert learning_rates(config, schedule, 0) == (1e-4, 5e-5, 5e-5)
+    assert learning_rates(config, schedule, 5) == pytest.approx((0.9e-4, 0.9 * 5e-5, 0.9 * 5e-5))
+    assert learning_rates(config, schedule, 10) == (5e-5, 5e-5, 5e-5)  # follow-up restarts at its own rate
+    own_pose_rate = dataclasses.replace(config, lr_pose=3e-4)
+    assert learning_rates(own_pose_rate, schedule, 5) == pytest.approx((0.9e-4, 0.9 * 5e-5, 0.9 * 3e-4))
+    assert learning_rates(own_pose_rate, schedule, 10) == (5e-5, 5e-5, 5e-5)
     capped = Schedule.from_config(TrainConfig(warmup_steps=10, followup_steps=10, max_steps=12), 5)
     assert (capped.warmup_steps, capped.followup_steps) == (10, 2)
 
 
 def test_optimizer_groups_cover_every_trainable_parameter_once():
     nets = build_nets(TrainConfig())
-    optimizer = build_optimizer(nets, TrainConfig())
-    encoder, rest = (group["params"] for group in optimizer.param_groups)
+    optimizer = build_optimizer(nets, TrainConfig(lr_pose=3e-4))
+    encoder, decoder, pose = (group["params"] for group in optimizer.param_groups)
     assert {id(p) for p in encoder} == {id(p) for p in nets.depth.encoder.parameters() if p.requires_grad}
+    assert {id(p) for p in pose} == {id(p) for p in nets.pose.parameters() if p.requires_grad}
     trainable = {id(p) for p in nets.parameters() if p.requires_grad}
-    assert {id(p) for p in encoder} | {id(p) for p in rest} == trainable
-    assert len(encoder) + len(rest) == len(trainable)
-    assert [g["lr"] for g in optimizer.param_groups] == [1e-4, 5e-5]
+    assert {id(p) for p in encoder} | {id(p) for p in decoder} | {id(p) for p in pose} == trainable
+    assert len(encoder) + len(decoder) + len(pose) == len(trainable)
+    assert [g["lr"] for g in optimizer.param_groups] == [1e-4, 5e-5, 3e-4]
 
 
 def test_short_run_trains_both_phases_and_exports_a_loadable_model(tiny_bag, tmp_path):

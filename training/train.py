@@ -56,6 +56,7 @@ HELP = {
     "followup_steps": "follow-up length in steps (overrides --followup-epochs)",
     "max_steps": "stop after this many steps in total",
     "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
+    "lr_pose": "warm-up learning rate of the PoseNet (None: --lr-rest)",
     "ema_refresh": "every (Eq. 9 every --ema-every steps) or validation (after a validation that improves)",
     "cycle": "follow-up: compare I_t with the cycle-warped I_t⇄s",
     "stm": "follow-up: structure transplant (source phase into I_t→s)",
@@ -79,7 +80,7 @@ HELP = {
     "device": "cpu, cuda or cuda:N (under torchrun: cuda uses the local rank)",
 }
 _OPTIONAL_INTS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps")
-_OPTIONAL_FLOATS = ("initial_depth",)
+_OPTIONAL_FLOATS = ("initial_depth", "lr_pose")
 
 
 def _setting_fields() -> list:

@@ -78,6 +78,7 @@ class TrainConfig:
     max_steps: int | None = None
     lr_depth_encoder: float = 1e-4
     lr_rest: float = 5e-5
+    lr_pose: float | None = None  # the PoseNet's warm-up rate; None: lr_rest (the paper's two groups)
     lr_followup: float = 5e-5
     lr_decay: float = 0.9
     weight_decay: float = 1e-2
@@ -188,14 +189,14 @@ _SETTING_LIMITS = {
                     "log_every", "epoch_steps", "max_steps")},
     **{name: (lambda v: isinstance(v, int) and v >= 0, "a non-negative integer")
        for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints")},
-    **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_followup", "gt_max_depth",
-                                                    "initial_depth")},
+    **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_pose", "lr_followup",
+                                                    "gt_max_depth", "initial_depth")},
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",
                                                           "gt_min_depth")},
     "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "ema_alpha": (lambda v: 0 <= v <= 1, "in [0, 1]"),
 }
-_OPTIONAL_SETTINGS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps", "initial_depth")
+_OPTIONAL_SETTINGS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps", "initial_depth", "lr_pose")
 
 
 @dataclass(frozen=True)
@@ -229,12 +230,13 @@ class Schedule:
         return (step - start) // self.steps_per_epoch
 
 
-def learning_rates(config: TrainConfig, schedule: Schedule, step: int) -> tuple[float, float]:
-    """(depth encoder, everything else): the phase's base rates times lr_decay per epoch of the phase."""
+def learning_rates(config: TrainConfig, schedule: Schedule, step: int) -> tuple[float, float, float]:
+    """(depth encoder, depth decoder, PoseNet): the phase's base rates times lr_decay per epoch of the phase."""
     decay = config.lr_decay ** schedule.epoch_in_phase(step)
     if schedule.phase(step) == WARMUP:
-        return config.lr_depth_encoder * decay, config.lr_rest * decay
-    return config.lr_followup * decay, config.lr_followup * decay
+        pose = config.lr_rest if config.lr_pose is None else config.lr_pose
+        return config.lr_depth_encoder * decay, config.lr_rest * decay, pose * decay
+    return (config.lr_followup * decay,) * 3
 
 
 class TrainNets(nn.Module):
@@ -328,12 +330,15 @@ def set_initial_depth(depth_net: nn.Module, depth: float, min_depth: float, max_
 
 
 def build_optimizer(nets: TrainNets, config: TrainConfig) -> torch.optim.AdamW:
-    """AdamW with the paper's two groups: the depth encoder, and the depth decoder with all of PoseNet."""
+    """AdamW with a group per rate of `learning_rates`: the depth encoder, the rest of the DepthNet, and
+    the PoseNet (the paper's second group is the last two at one rate, `lr_rest`)."""
     encoder = [p for p in nets.depth.encoder.parameters() if p.requires_grad]
     encoder_ids = {id(p) for p in encoder}
-    rest = [p for p in nets.parameters() if id(p) not in encoder_ids and p.requires_grad]
-    return torch.optim.AdamW([{"params": encoder, "lr": config.lr_depth_encoder},
-                              {"params": rest, "lr": config.lr_rest}], weight_decay=config.weight_decay)
+    decoder = [p for p in nets.depth.parameters() if id(p) not in encoder_ids and p.requires_grad]
+    pose = [p for p in nets.pose.parameters() if p.requires_grad]
+    rates = learning_rates(config, Schedule.from_config(config, 1), 0)
+    return torch.optim.AdamW([{"params": params, "lr": lr} for params, lr in zip((encoder, decoder, pose), rates)],
+                             weight_decay=config.weight_decay)
 
 
 class ResumableSampler(DistributedSampler):
@@ -621,7 +626,7 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
                     if step % config.log_every == 0 or step == schedule.total_steps:
                         values = _mean_over_ranks(losses, info, device)
                         log.write(step=step, phase=phase, epoch=schedule.epoch_in_phase(step - 1),
-                                  lr_depth_encoder=lrs[0], lr_rest=lrs[1], frames_per_s=round(frames_per_s, 3),
+                                  lr_depth_encoder=lrs[0], lr_rest=lrs[1], lr_pose=lrs[2], frames_per_s=round(frames_per_s, 3),
                                   **values)
                     bar.update(1)
                     bar.set_postfix(phase=phase, loss=f"{float(losses['loss'].detach()):.4f}", fps=f"{frames_per_s:.1f}")
