@@ -111,7 +111,9 @@ def _number(value) -> bool:
 
 
 @dataclass
-class _Views:
+class Views:
+    """One batch of triplets as the losses see it."""
+
     target: torch.Tensor       # (B,3,H,W), for the losses
     sources: list              # [(B,3,H,W)] in frame_offsets order
     target_aug: torch.Tensor   # the same, colour-augmented, for the networks
@@ -120,12 +122,13 @@ class _Views:
     inv_K: torch.Tensor
 
 
-def _views(batch: dict, config: LossConfig) -> _Views:
+def views_from_batch(batch: dict, config: LossConfig) -> Views:
+    """Split a collated batch ("frames"/"frames_aug" (B,1+S,3,H,W), "K"/"inv_K" (B,4,4)) into target and sources."""
     frames, frames_aug = batch["frames"], batch["frames_aug"]
     if frames.dim() != 5 or frames.shape[1] != 1 + len(config.frame_offsets):
         raise ValueError(f"batch['frames'] must be (B, {1 + len(config.frame_offsets)}, 3, H, W) for frame "
                          f"offsets {config.frame_offsets}, got {tuple(frames.shape)}")
-    return _Views(frames[:, 0], list(frames[:, 1:].unbind(1)), frames_aug[:, 0], list(frames_aug[:, 1:].unbind(1)),
+    return Views(frames[:, 0], list(frames[:, 1:].unbind(1)), frames_aug[:, 0], list(frames_aug[:, 1:].unbind(1)),
                   batch["K"], batch["inv_K"])
 
 
@@ -142,7 +145,7 @@ def multiscale_smoothness(disparities: list, target: torch.Tensor) -> torch.Tens
     return torch.stack(terms).mean()
 
 
-def warped_photometric(views: _Views, images: list, depths: list, T_target_to_sources: list, identity_errors=None,
+def warped_photometric(views: Views, images: list, depths: list, T_target_to_sources: list, identity_errors=None,
                        reduction: str = "min", match_brightness: bool = False):
     """Per scale: each image (in its source's view) brought into the target view with (D_t, T_t→s),
     L_pht against I_t, per-pixel minimum (or mean, `reduction`) over sources, auto-masked when
@@ -170,7 +173,7 @@ def warped_photometric(views: _Views, images: list, depths: list, T_target_to_so
     return torch.stack(losses).mean(), kept, finest
 
 
-def forward_photometric(views: _Views, depths: list, T_target_to_sources: list, config: LossConfig):
+def forward_photometric(views: Views, depths: list, T_target_to_sources: list, config: LossConfig):
     """Monodepth2's term min_s L_pht(I_t, I_s→t), auto-masked (`config.automask`), with ABT when
     `config.abt`. Returns (loss, auto-mask kept fraction)."""
     count = len(views.sources)
@@ -193,7 +196,7 @@ def _step_result(loss: torch.Tensor, **terms) -> dict:
 
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     """One warm-up step's losses: {"loss": scalar tensor to back-propagate, plus float logs}."""
-    views = _views(batch, config)
+    views = views_from_batch(batch, config)
     height, width = views.target.shape[-2:]
     disparities = depth_net(views.target_aug)
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
@@ -211,7 +214,7 @@ class _FirstWarp:
     target_features: list      # encoder features of I_t (None unless asked)
 
 
-def first_warp_predictions(depth_net, pose_net, views: _Views, config: LossConfig, with_target_features: bool):
+def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig, with_target_features: bool):
     """D_s, T_s→t and encoder features from the first-warp nets, one batched encoder call.
 
     T_s→t is the inverse of the T_t→s these nets predict for the same (earlier, later) pair.
@@ -238,7 +241,7 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     under no_grad), or the live nets themselves. `perceptual_net` (an encoder: images (B,3,H,W) ->
     5 features) is the frozen network of `pcp_features = "imagenet"`.
     """
-    views = _views(batch, config)
+    views = views_from_batch(batch, config)
     height, width = views.target.shape[-2:]
     target_features = depth_net.encoder(views.target_aug)
     disparities = depth_net.decoder(target_features)
@@ -274,7 +277,7 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     return _step_result(loss, **terms)
 
 
-def _perceptual_features(views: _Views, first: _FirstWarp, target_features: list, config: LossConfig,
+def _perceptual_features(views: Views, first: _FirstWarp, target_features: list, config: LossConfig,
                          perceptual_net) -> tuple[list, list]:
     """(F_t, [F_s per source]) for L_pcp, all without gradient: the first-warp encoder's (the EMA copy's,
     computed with the first warp; the live encoder's detached without EMA), or a frozen network's."""
