@@ -1,9 +1,11 @@
 """What several benchmarks share: the sample bag and its frames, a line naming the machine, a random model
 file, one depth_node process fed a live stream (`run_rate`, which reads the node's summary line,
-`monopcc_ros.diagnostics.Stats.summary`), and timed training steps (`time_steps`). A library, not a tool."""
+`monopcc_ros.diagnostics.Stats.summary`), timed training steps (`time_steps`), and training triplets with
+their true motion (`true_motion_triplets`). A library, not a tool."""
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import os
 import platform
 import re
@@ -22,10 +24,13 @@ import torch
 from nav_msgs.msg import Odometry
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
+from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Image
+from torch.utils.data import ConcatDataset
 
-from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg
+from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, image_from_msg
 from monopcc.data.images import encode_rgb8
+from monopcc.data.spec import DataSpec, build_dataset
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
@@ -202,3 +207,37 @@ def time_steps(config: TrainConfig, batch: dict, phase: str, bf16: bool, warmup:
     for handle in handles:
         handle.remove()
     return statistics.median(times)
+
+
+def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
+    """`count` evenly spaced training triplets in batches: the collated tensors plus "T" (one (B,4,4) true
+    T_target→source per source) and "depth_gt" (B,1,H,W) metres."""
+    spec = DataSpec.from_yaml(data)
+    spec = dataclasses.replace(spec, train=[dataclasses.replace(s, topics={**s.topics, "pose": ODOM_GT_TOPIC})
+                                            for s in spec.train])
+    dataset = build_dataset(spec.train, config, augment=False, ground_truth=True)
+    parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
+    items = []
+    for index in np.linspace(0, len(dataset) - 1, count).astype(int):
+        for part in parts:
+            if index < len(part):
+                break
+            index -= len(part)
+        bag, target = (int(v) for v in part.samples[index])
+        odom_T_cam = part.bags[bag].poses
+        item = part[index]
+        item["T"] = [torch.as_tensor(np.linalg.inv(odom_T_cam[target + o]) @ odom_T_cam[target], dtype=torch.float32)
+                     for o in part.frame_offsets]
+        items.append(item)
+    batches = []
+    for start in range(0, count, batch_size):
+        chunk = items[start:start + batch_size]
+        batch = {k: torch.stack([it[k] for it in chunk]) for k in ("frames", "frames_aug", "K", "inv_K", "depth_gt")}
+        batch["T"] = [torch.stack([it["T"][s] for it in chunk]) for s in range(len(chunk[0]["T"]))]
+        batches.append(batch)
+    return batches
+
+
+def rotation_vectors(T: torch.Tensor) -> np.ndarray:
+    """(B,3) axis-angle vectors (radians) of the rotations of T (B,4,4)."""
+    return Rotation.from_matrix(T[:, :3, :3].double().numpy()).as_rotvec()

@@ -16,53 +16,20 @@ near it when one part is swapped for the truth names the part the networks have 
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.spatial.transform import Rotation
-from torch.utils.data import ConcatDataset
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from monopcc.data.bag import ODOM_GT_TOPIC  # noqa: E402
-from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
+from benchmarks.common import rotation_vectors, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
 from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
 from monopcc.training.trainer import TrainConfig, build_nets  # noqa: E402
-
-
-def triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
-    """`count` evenly spaced training triplets in batches: the collated tensors plus "T" (one (B,4,4) true
-    T_target→source per source) and "depth_gt" (B,1,H,W) metres."""
-    spec = DataSpec.from_yaml(data)
-    spec = dataclasses.replace(spec, train=[dataclasses.replace(s, topics={**s.topics, "pose": ODOM_GT_TOPIC})
-                                            for s in spec.train])
-    dataset = build_dataset(spec.train, config, augment=False, ground_truth=True)
-    parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
-    items = []
-    for index in np.linspace(0, len(dataset) - 1, count).astype(int):
-        for part in parts:
-            if index < len(part):
-                break
-            index -= len(part)
-        bag, target = (int(v) for v in part.samples[index])
-        odom_T_cam = part.bags[bag].poses
-        item = part[index]
-        item["T"] = [torch.as_tensor(np.linalg.inv(odom_T_cam[target + o]) @ odom_T_cam[target], dtype=torch.float32)
-                     for o in part.frame_offsets]
-        items.append(item)
-    batches = []
-    for start in range(0, count, batch_size):
-        chunk = items[start:start + batch_size]
-        batch = {k: torch.stack([it[k] for it in chunk]) for k in ("frames", "frames_aug", "K", "inv_K", "depth_gt")}
-        batch["T"] = [torch.stack([it["T"][s] for it in chunk]) for s in range(len(chunk[0]["T"]))]
-        batches.append(batch)
-    return batches
 
 
 def with_parts(T: torch.Tensor, rotation_from: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
@@ -71,10 +38,6 @@ def with_parts(T: torch.Tensor, rotation_from: torch.Tensor, translation: torch.
     out[:, :3, :3] = rotation_from[:, :3, :3]
     out[:, :3, 3] = translation
     return out
-
-
-def rotation_vectors(T: torch.Tensor) -> np.ndarray:
-    return Rotation.from_matrix(T[:, :3, :3].double().numpy()).as_rotvec()
 
 
 def probe(batches: list, nets, config: TrainConfig) -> dict:
@@ -131,7 +94,7 @@ def main(argv: list[str] | None = None) -> int:
         nets = build_nets(config)
         nets.load_state_dict(state["nets"])
         nets.eval()
-        batches = batches or triplets(args.data, config, args.triplets)
+        batches = batches or true_motion_triplets(args.data, config, args.triplets)
         rows.append((step, probe(batches, nets, config)))
     print(f"{args.run_dir}: {args.triplets} training triplets at {config.height}x{config.width}, auto-mask "
           f"{config.loss.automask}; finest-scale photometric term")
