@@ -59,6 +59,8 @@ class LossConfig:
     `pcp_distance` (cosine, or Eq. 8's mean absolute difference), `pcp_features` (the first-warp
     EMA encoder, or a frozen ImageNet EfficientNet-Lite0) and `pcp_levels` (feature levels, 0 = stride 2).
     stm, ema and pcp act on the cycle only; with cycle off, follow-up is the warm-up objective.
+    normalise_depth: every warp uses D / mean(D) per image (Wang et al., CVPR 2018, "DDVO"), so the depth
+    scale cannot drift and the PoseNet's translation carries the scale.
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -78,6 +80,7 @@ class LossConfig:
     pcp_distance: str = "cosine"
     pcp_features: str = "ema"
     pcp_levels: tuple = (0, 1, 2, 3, 4)
+    normalise_depth: bool = False
 
     def __post_init__(self):
         checks = {
@@ -94,7 +97,8 @@ class LossConfig:
             "pcp_levels": (bool(self.pcp_levels) and all(isinstance(v, int) and 0 <= v <= 4 for v in self.pcp_levels)
                            and len(set(self.pcp_levels)) == len(self.pcp_levels), "distinct levels in 0..4"),
         }
-        for name in ("automask", "cycle", "stm", "ema", "stm_all_axes", "stm_zero_out_of_range", "abt"):
+        for name in ("automask", "cycle", "stm", "ema", "stm_all_axes", "stm_zero_out_of_range", "abt",
+                     "normalise_depth"):
             checks[name] = (isinstance(getattr(self, name), bool), "true or false")
         for name, (valid, must_be) in checks.items():
             if not valid:
@@ -132,10 +136,17 @@ def views_from_batch(batch: dict, config: LossConfig) -> Views:
                   batch["K"], batch["inv_K"])
 
 
+def warp_depth(disparity: torch.Tensor, config: LossConfig) -> torch.Tensor:
+    """The depth (B,1,h,w) a warp uses for a sigmoid disparity (B,1,h,w): `disp_to_depth`'s, divided by its
+    mean per image when `config.normalise_depth`."""
+    depth = disp_to_depth(disparity, config.min_depth, config.max_depth)[1]
+    return depth / depth.mean(dim=(1, 2, 3), keepdim=True) if config.normalise_depth else depth
+
+
 def full_resolution_depths(disparities: list, height: int, width: int, config: LossConfig) -> list:
-    """Each scale's disparity (B,1,H/2^s,W/2^s) upsampled to (H,W) and mapped to depth (B,1,H,W)."""
-    return [disp_to_depth(F.interpolate(disp, (height, width), mode="bilinear", align_corners=False),
-                          config.min_depth, config.max_depth)[1] for disp in disparities]
+    """Each scale's disparity (B,1,H/2^s,W/2^s) upsampled to (H,W) and mapped to its warp depth (B,1,H,W)."""
+    return [warp_depth(F.interpolate(disp, (height, width), mode="bilinear", align_corners=False), config)
+            for disp in disparities]
 
 
 def multiscale_smoothness(disparities: list, target: torch.Tensor) -> torch.Tensor:
@@ -225,7 +236,7 @@ def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig
     features = depth_net.encoder(images)
     sources_features = [feature[first_source:] for feature in features]
     disparities = depth_net.decoder(sources_features)
-    depths = disp_to_depth(disparities[0], config.min_depth, config.max_depth)[1].split(batch)
+    depths = warp_depth(disparities[0], config).split(batch)
     per_source = [[feature[i:i + batch] for feature in sources_features]
                   for i in range(0, len(views.sources) * batch, batch)]
     target_features = [feature[:batch] for feature in features] if with_target_features else None
