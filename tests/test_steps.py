@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from monopcc.method.ema import EMA
+from monopcc.geometry import disp_to_depth
 from monopcc.method.steps import LossConfig, followup_losses, multiscale_smoothness, warmup_losses
 from monopcc.networks import build_depth_net
 from step_fixtures import BATCH, HEIGHT, WIDTH, make_batch, make_nets
@@ -168,9 +169,24 @@ def test_abt_makes_forward_warping_blind_to_a_source_gain(nets, batch):
     assert abs(matched[1] - matched[0]) < abs(plain[1] - plain[0]) / 5
 
 
+def test_normalised_depth_makes_the_warps_blind_to_the_depth_scale(nets, batch):
+    from monopcc.method.steps import warp_depth
+    sigmoid = torch.rand(2, 1, 8, 10) * 0.5 + 0.1
+    depth = disp_to_depth(sigmoid, CONFIG.min_depth, CONFIG.max_depth)[1]
+    min_disp, max_disp = 1 / CONFIG.max_depth, 1 / CONFIG.min_depth
+    twice_as_far = (1 / (2 * depth) - min_disp) / (max_disp - min_disp)  # the sigmoid of 2·D
+    torch.testing.assert_close(warp_depth(sigmoid, CONFIG), depth)
+    normalised = dataclasses.replace(CONFIG, normalise_depth=True)
+    torch.testing.assert_close(warp_depth(twice_as_far, normalised), warp_depth(sigmoid, normalised))
+    torch.testing.assert_close(warp_depth(sigmoid, normalised).mean(dim=(1, 2, 3)), torch.ones(2))
+    plain, scale_free = (warmup_losses(nets["depth"], nets["pose"], batch, c)["photometric"] for c in (CONFIG, normalised))
+    assert scale_free != plain
+
+
 @pytest.mark.parametrize("setting, value", [("source_reduction", "max"), ("stm_amplitude_mix", 1.5),
                                             ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
-                                            ("pcp_weight", -1.0), ("abt", 1)])
+                                            ("pcp_weight", -1.0), ("abt", 1),
+                                            ("normalise_depth", "yes")])
 def test_invalid_loss_settings_are_refused_by_name(setting, value):
     with pytest.raises(ValueError, match=setting):
         LossConfig(**{setting: value})
