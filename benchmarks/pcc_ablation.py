@@ -64,6 +64,7 @@ def arm_config(arm: str, args) -> TrainConfig:
     recipe, loss = ARMS[arm]
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
+    loss = {**loss, "automask": args.automask}
     shared = dict(height=args.height, width=args.width, batch_size=args.batch_size, depth_net=args.depth_net,
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
@@ -99,6 +100,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--pose-net-kwargs", default='{"width": 16}')
     parser.add_argument("--frame-step", type=int, default=2, help="evaluate every N-th test and validation frame")
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True)
+    parser.add_argument("--automask", action=argparse.BooleanOptionalAction, default=True,
+                        help="the auto-mask of forward warping (baseline, abt), as in the warm-up")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--train-only", action="store_true",
                         help="train the arms (e.g. several processes, each some arms) and stop; a later run "
