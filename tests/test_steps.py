@@ -95,7 +95,8 @@ def test_followup_without_cycle_is_the_warmup_objective(followup, warmup):
 def test_followup_full_method_logs_every_term(followup):
     out = followup()
     assert set(out) == {"loss", "photometric", "smoothness", "pcp"}
-    assert out["loss"].item() == pytest.approx(out["photometric"] + out["smoothness"] + out["pcp"], rel=1e-5)
+    assert out["loss"].item() == pytest.approx(out["photometric"] + out["smoothness"] + CONFIG.pcp_weight * out["pcp"],
+                                               rel=1e-5)
     assert out["pcp"] > 0
 
 

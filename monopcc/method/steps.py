@@ -76,7 +76,7 @@ class LossConfig:
     stm_zero_out_of_range: bool = False
     source_reduction: str = "min"
     abt: bool = False
-    pcp_weight: float = 1.0
+    pcp_weight: float = 1e-3  # the authors' named weight; 1 inverted the depth here (benchmarks/RESULTS.md)
     pcp_distance: str = "cosine"
     pcp_features: str = "ema"
     pcp_levels: tuple = (0, 1, 2, 3, 4)

@@ -11,8 +11,9 @@ import dataclasses
 from monopcc.training.trainer import TrainConfig
 
 RECIPES = {
-    # Wang, Zhou et al.: cycle + STM (amplitude of I_t→s, per image) + EMA every 200 steps + L_pcp,
-    # per-pixel minimum over sources; follow-up at 5e-5. These are TrainConfig's and LossConfig's defaults.
+    # Wang, Zhou et al.: cycle + STM (amplitude of I_t→s, per image) + EMA every 200 steps + L_pcp (at 1e-3,
+    # the weight the authors' runs named), per-pixel minimum over sources; follow-up at 5e-5. These are
+    # TrainConfig's and LossConfig's defaults.
     "paper": {},
     # the released follow-up trainer (see tests/reference/official_monopcc/README.md)
     "release": {
