@@ -238,6 +238,12 @@ def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size
     return batches
 
 
-def rotation_vectors(T: torch.Tensor) -> np.ndarray:
-    """(B,3) axis-angle vectors (radians) of the rotations of T (B,4,4)."""
-    return Rotation.from_matrix(T[:, :3, :3].double().numpy()).as_rotvec()
+def rotation_agreement(true: list, predicted: list) -> dict:
+    """How rotations predicted for `true_motion_triplets` agree with the truth: lists of (B,4,4) T each, paired.
+    The mean angle of each (degrees) and the per-axis correlation of the axis-angle vectors."""
+    true, predicted = ([Rotation.from_matrix(T[:, :3, :3].double().numpy()).as_rotvec() for T in group]
+                       for group in (true, predicted))
+    true, predicted = np.concatenate(true), np.concatenate(predicted)
+    return {"rotation_deg": float(np.degrees(np.linalg.norm(predicted, axis=1)).mean()),
+            "true_rotation_deg": float(np.degrees(np.linalg.norm(true, axis=1)).mean()),
+            "axis_correlation": [float(np.corrcoef(true[:, i], predicted[:, i])[0, 1]) for i in range(3)]}

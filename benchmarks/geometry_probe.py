@@ -25,7 +25,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import rotation_vectors, true_motion_triplets  # noqa: E402
+from benchmarks.common import rotation_agreement, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
 from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
@@ -43,7 +43,7 @@ def with_parts(T: torch.Tensor, rotation_from: torch.Tensor, translation: torch.
 def probe(batches: list, nets, config: TrainConfig) -> dict:
     """The photometric terms of one checkpoint's nets and its PoseNet's agreement with the truth."""
     terms: dict = {}
-    true_r, net_r, cosines = [], [], []
+    true_T, net_T, cosines = [], [], []
 
     def add(name, views, depth, T):
         loss, _ = forward_photometric(views, [depth], T, config.loss)
@@ -65,15 +65,11 @@ def probe(batches: list, nets, config: TrainConfig) -> dict:
                 [with_parts(n, t, n[:, :3, 3]) for n, t in zip(T_net, batch["T"])])
             add("their rotation, true translation", views, depth,
                 [with_parts(n, n, t[:, :3, 3] / ratio[:, None]) for n, t in zip(T_net, batch["T"])])
+            true_T += batch["T"]
+            net_T += T_net
             for t, n in zip(batch["T"], T_net):
-                true_r.append(rotation_vectors(t))
-                net_r.append(rotation_vectors(n))
                 cosines.append(torch.nn.functional.cosine_similarity(t[:, :3, 3], n[:, :3, 3], dim=1).numpy())
-    true_r, net_r = np.concatenate(true_r), np.concatenate(net_r)
-    return {"terms": {k: float(np.mean(v)) for k, v in terms.items()},
-            "rotation_deg": float(np.degrees(np.linalg.norm(net_r, axis=1)).mean()),
-            "true_rotation_deg": float(np.degrees(np.linalg.norm(true_r, axis=1)).mean()),
-            "rotation_axis_correlation": [float(np.corrcoef(true_r[:, i], net_r[:, i])[0, 1]) for i in range(3)],
+    return {"terms": {k: float(np.mean(v)) for k, v in terms.items()}, **rotation_agreement(true_T, net_T),
             "translation_cosine": float(np.mean(np.concatenate(cosines)))}
 
 
@@ -105,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{'rotation, predicted / true (deg)':34s}" + "".join(f"{r['rotation_deg']:6.3f}/{r['true_rotation_deg']:.3f}"
                                                               for _, r in rows))
     print(f"{'rotation vector correlation x,y,z':34s}" + "".join(
-        "  " + ",".join(f"{c:.2f}" for c in r["rotation_axis_correlation"]) for _, r in rows))
+        "  " + ",".join(f"{c:.2f}" for c in r["axis_correlation"]) for _, r in rows))
     print(f"{'translation direction cosine':34s}" + "".join(f"{r['translation_cosine']:12.3f}" for _, r in rows))
     return 0
 

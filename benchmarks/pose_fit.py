@@ -18,14 +18,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import rotation_vectors, true_motion_triplets  # noqa: E402
+from benchmarks.common import rotation_agreement, true_motion_triplets  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
@@ -33,19 +32,15 @@ from monopcc.networks.pose import PoseNet, poses_target_to_sources  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402
 
 
-def rotation_agreement(pose_net: PoseNet, batches: list, config: TrainConfig) -> dict:
-    """Mean predicted / true rotation (degrees) and per-axis correlation on `true_motion_triplets` batches."""
+def pose_agreement(pose_net: PoseNet, batches: list, config: TrainConfig) -> dict:
+    """`rotation_agreement` of the PoseNet's motion on `true_motion_triplets` batches."""
     true, predicted = [], []
     with torch.no_grad():
         for batch in batches:
             views = views_from_batch(batch, config.loss)
-            T = poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
-            true += [rotation_vectors(t) for t in batch["T"]]
-            predicted += [rotation_vectors(t) for t in T]
-    true, predicted = np.concatenate(true), np.concatenate(predicted)
-    return {"rotation_deg": float(np.degrees(np.linalg.norm(predicted, axis=1)).mean()),
-            "true_rotation_deg": float(np.degrees(np.linalg.norm(true, axis=1)).mean()),
-            "axis_correlation": [round(float(np.corrcoef(true[:, i], predicted[:, i])[0, 1]), 3) for i in range(3)]}
+            true += batch["T"]
+            predicted += poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
+    return rotation_agreement(true, predicted)
 
 
 def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed: int, probe: list) -> list:
@@ -70,7 +65,7 @@ def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed
             step += 1
             if step % every == 0:
                 rows.append({"step": step, "loss": float(loss.detach()), "seconds": time.perf_counter() - start,
-                             **rotation_agreement(pose_net, probe, config)})
+                             **pose_agreement(pose_net, probe, config)})
                 print(json.dumps({"lr": lr, **rows[-1]}), file=sys.stderr, flush=True)
             if step == steps:
                 break
