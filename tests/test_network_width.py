@@ -1,4 +1,5 @@
 """Narrow lite networks (the bundled model's) keep the official parameter names and survive export."""
+import pytest
 import torch
 
 from monopcc.geometry import SCARED_K_NORMALISED
@@ -20,13 +21,26 @@ def test_narrow_networks_keep_the_official_names_and_scale_their_channels():
 
 def test_export_records_the_widths_of_both_networks(tmp_path):
     torch.manual_seed(0)
-    depth, pose = build_depth_net("lite", width=16), PoseNet(width=16)
+    depth, pose = build_depth_net("lite", width=16), PoseNet(width=16, rotation_scale=0.05)
     path = export_model(tmp_path / "m.pt", depth, pose, depth_net_name="lite", depth_net_kwargs={"width": 16},
-                        pose_net_kwargs={"width": 16}, input_height=64, input_width=96,
+                        pose_net_kwargs={"width": 16, "rotation_scale": 0.05}, input_height=64, input_width=96,
                         K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
     model = load_model(path)
-    assert model.pose_net_kwargs == {"width": 16}
+    assert model.pose_net_kwargs == {"width": 16, "rotation_scale": 0.05}
     pair = torch.rand(1, 6, 64, 96)
     for mine, loaded, x in ((pose.eval(), model.pose_net, pair), (depth.eval(), model.depth_net, pair[:, :3])):
         with torch.no_grad():
             torch.testing.assert_close(loaded(x), mine(x))
+
+
+def test_rotation_scale_scales_the_axis_angle_alone():
+    torch.manual_seed(0)
+    default, scaled = PoseNet(width=16), PoseNet(width=16, rotation_scale=0.05)
+    scaled.load_state_dict(default.state_dict())
+    pair = torch.rand(2, 6, 64, 96)
+    with torch.no_grad():
+        (axisangle, translation), (axisangle_5x, translation_5x) = default.eval()(pair), scaled.eval()(pair)
+    torch.testing.assert_close(axisangle_5x, 5 * axisangle)
+    torch.testing.assert_close(translation_5x, translation)
+    with pytest.raises(ValueError, match="rotation_scale"):
+        PoseNet(width=16, rotation_scale=0.0)
