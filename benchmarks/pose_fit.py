@@ -1,13 +1,17 @@
 """How fast a PoseNet learns rotation when the depth is not in question: a fresh PoseNet trained alone on
 the warm-up's photometric term with the true depth in place of a DepthNet's.
 
-Batches of training triplets (no augmentation, shuffled with `--seed`) with ground-truth depth; the depth is
-divided by its median over the batch (the units a DepthNet starts near), the PoseNet is trained with AdamW at
-`--lr`, and every `--every` steps its rotation is compared with the truth on fixed triplets: the mean
-predicted and true rotation angle and the per-axis correlation of the rotation vectors. A rotation that stays
-near zero with the depth exact is the PoseNet's own difficulty, not the DepthNet's.
+Batches of training triplets (no augmentation unless `--augment`, shuffled with `--seed`) with ground-truth
+depth; the depth is divided by its median over the batch (the units a DepthNet starts near), the PoseNet is
+trained with AdamW at `--lr`, and every `--every` steps its rotation is compared with the truth on fixed
+triplets: the mean predicted and true rotation angle and the per-axis correlation of the rotation vectors. A
+rotation that stays near zero with the depth exact is the PoseNet's own difficulty, not the DepthNet's.
+`--depth constant` gives it a flat depth instead (1 everywhere, the same units), the depth a collapsed
+DepthNet offers.
 
     .venv/bin/python -m benchmarks.pose_fit --data data/varied/data.yaml --lr 5e-5 5e-4 --steps 200
+    .venv/bin/python -m benchmarks.pose_fit --data data/varied/data.yaml --lr 1e-3 --steps 200 --no-automask \
+        --depth true constant
 """
 from __future__ import annotations
 
@@ -43,10 +47,12 @@ def pose_agreement(pose_net: PoseNet, batches: list, config: TrainConfig) -> dic
     return rotation_agreement(true, predicted)
 
 
-def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed: int, probe: list) -> list:
-    """Train a fresh PoseNet (`config.pose_net_kwargs`) for `steps`; its rotation agreement every `every`."""
+def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed: int, probe: list,
+        depth_kind: str = "true", augment: bool = False) -> list:
+    """Train a fresh PoseNet (`config.pose_net_kwargs`) for `steps` on the true depth ("true") or a flat one
+    ("constant"); its rotation agreement every `every`."""
     torch.manual_seed(seed)
-    dataset = build_dataset(DataSpec.from_yaml(data).train, config, augment=False, ground_truth=True)
+    dataset = build_dataset(DataSpec.from_yaml(data).train, config, augment=augment, ground_truth=True)
     loader = DataLoader(dataset, batch_size=config.batch_size, shuffle=True, collate_fn=collate_triplets,
                         generator=torch.Generator().manual_seed(seed))
     pose_net = PoseNet(**config.pose_net_kwargs)
@@ -56,7 +62,7 @@ def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed
         for batch in loader:
             views = views_from_batch(batch, config.loss)
             depth = batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
-            depth = depth / depth.median()
+            depth = depth / depth.median() if depth_kind == "true" else torch.ones_like(depth)
             T = poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
             loss, _ = forward_photometric(views, [depth], T, config.loss)
             optimizer.zero_grad(set_to_none=True)
@@ -66,7 +72,7 @@ def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed
             if step % every == 0:
                 rows.append({"step": step, "loss": float(loss.detach()), "seconds": time.perf_counter() - start,
                              **pose_agreement(pose_net, probe, config)})
-                print(json.dumps({"lr": lr, **rows[-1]}), file=sys.stderr, flush=True)
+                print(json.dumps({"depth": depth_kind, "lr": lr, **rows[-1]}), file=sys.stderr, flush=True)
             if step == steps:
                 break
     return rows
@@ -83,6 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--pose-net-kwargs", type=json.loads, default={"width": 16})
     parser.add_argument("--no-automask", dest="automask", action="store_false")
+    parser.add_argument("--depth", nargs="+", default=["true"], choices=("true", "constant"),
+                        help="the depth the PoseNet is trained with: the truth (median 1) or 1 everywhere")
+    parser.add_argument("--augment", action="store_true", help="the trainer's colour jitter and flips")
     parser.add_argument("--triplets", type=int, default=48, help="fixed triplets the rotation is compared on")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
@@ -92,14 +101,18 @@ def main(argv: list[str] | None = None) -> int:
                          pose_net_kwargs=args.pose_net_kwargs)
     config = dataclasses.replace(config, loss=dataclasses.replace(config.loss, automask=args.automask))
     probe = true_motion_triplets(args.data, config, args.triplets)
-    print(f"PoseNet {args.pose_net_kwargs} alone on the true depth, {args.height}x{args.width}, batch "
-          f"{args.batch_size}, auto-mask {args.automask}; rotation on {args.triplets} fixed triplets")
-    print(f"{'lr':>8s} {'step':>5s} {'loss':>7s} {'rotation deg (true)':>20s} {'axis correlation x,y,z':>24s}")
-    for lr in args.lr:
-        for row in fit(args.data, config, lr, args.steps, args.every, args.seed, probe):
-            print(f"{lr:8.0e} {row['step']:5d} {row['loss']:7.4f} {row['rotation_deg']:11.3f} "
-                  f"({row['true_rotation_deg']:.3f}) {','.join(f'{c:5.2f}' for c in row['axis_correlation']):>24s}",
-                  flush=True)
+    print(f"PoseNet {args.pose_net_kwargs} alone on a given depth, {args.height}x{args.width}, batch "
+          f"{args.batch_size}, auto-mask {args.automask}, augmentation {args.augment}; rotation on "
+          f"{args.triplets} fixed triplets")
+    print(f"{'depth':>8s} {'lr':>8s} {'step':>5s} {'loss':>7s} {'rotation deg (true)':>20s} "
+          f"{'axis correlation x,y,z':>24s}")
+    for depth_kind in args.depth:
+        for lr in args.lr:
+            for row in fit(args.data, config, lr, args.steps, args.every, args.seed, probe, depth_kind,
+                           args.augment):
+                print(f"{depth_kind:>8s} {lr:8.0e} {row['step']:5d} {row['loss']:7.4f} {row['rotation_deg']:11.3f} "
+                      f"({row['true_rotation_deg']:.3f}) {','.join(f'{c:5.2f}' for c in row['axis_correlation']):>24s}",
+                      flush=True)
     return 0
 
 

@@ -1,4 +1,4 @@
-"""benchmarks/geometry_probe.py and pose_fit.py on a real bag and a real one-step run."""
+"""benchmarks/geometry_probe.py, rotation_probe.py and pose_fit.py on a real bag and a real one-step run."""
 import json
 import re
 import subprocess
@@ -30,14 +30,20 @@ def data(tmp_path_factory):
     return root
 
 
-def test_probe_ranks_the_truth_first_and_reports_the_true_motion(data, tmp_path):
+@pytest.fixture(scope="module")
+def one_step_run(data, tmp_path_factory):
     torch.set_num_threads(1)
     config = TrainConfig(height=64, width=64, batch_size=2, depth_net_kwargs={"width": 8},
                          pose_net_kwargs={"width": 8}, warmup_steps=1, followup_steps=0, checkpoint_every=1,
                          progress=False)
     dataset = BagTripletDataset([data / "bag"], height=64, width=64)
-    train(config, dataset, tmp_path / "run", K_normalised=dataset.bags[0].K_normalised[0])
-    run = benchmark("geometry_probe", str(tmp_path / "run"), "1", "--data", str(data / "data.yaml"), "--triplets", "4")
+    run_dir = tmp_path_factory.mktemp("run")
+    train(config, dataset, run_dir, K_normalised=dataset.bags[0].K_normalised[0])
+    return run_dir
+
+
+def test_probe_ranks_the_truth_first_and_reports_the_true_motion(data, one_step_run):
+    run = benchmark("geometry_probe", str(one_step_run), "1", "--data", str(data / "data.yaml"), "--triplets", "4")
     terms = {m[1].strip(): float(m[2]) for m in re.finditer(r"^([a-z ,]+?)\s+(\d\.\d{5})$", run.stdout, re.M)}
     assert set(terms) == {"truth", "constant depth, true motion", "networks", "their depth, true motion",
                           "their translation, true rotation", "their rotation, true translation"}
@@ -51,9 +57,26 @@ def test_probe_ranks_the_truth_first_and_reports_the_true_motion(data, tmp_path)
 def test_pose_fit_trains_a_posenet_on_the_true_depth(data):
     run = benchmark("pose_fit", "--data", str(data / "data.yaml"), "--lr", "1e-3", "--steps", "6", "--every", "3",
                     "--height", "64", "--width", "64", "--batch-size", "2", "--pose-net-kwargs", '{"width": 8}',
-                    "--triplets", "4")
+                    "--triplets", "4", "--depth", "true", "constant")
     rows = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
-    assert [r["step"] for r in rows] == [3, 6]
+    assert [(r["depth"], r["step"]) for r in rows] == [("true", 3), ("true", 6), ("constant", 3), ("constant", 6)]
+    # the same seed and batches: only the depth differs, so the losses must too
+    assert rows[0]["loss"] != rows[2]["loss"]
     assert all(r["true_rotation_deg"] > 0.05 and len(r["axis_correlation"]) == 3 for r in rows)
     # the weights move: the predicted rotation differs between the two reports
     assert rows[0]["rotation_deg"] != rows[1]["rotation_deg"]
+
+
+def test_rotation_probe_finds_the_true_rotation_and_reads_a_checkpoint(data, one_step_run):
+    run = benchmark("rotation_probe", "--data", str(data / "data.yaml"), "--triplets", "4", "--fit-triplets", "4",
+                    "--iterations", "8", "--height", "64", "--width", "64", "--threads", "1",
+                    "--checkpoints", str(one_step_run / "checkpoints" / "step_00000001.pt"))
+    terms = {(float(r), float(t)): float(v) for r, t, v in
+             re.findall(r"rotation ×(\S+)\s+translation ×(\S+)\s+(\d\.\d{5})", run.stdout)}
+    assert len(terms) == 9
+    # the true motion explains the frames best; reversing the rotation or dropping all motion does worse
+    assert terms[1, 1] == min(terms.values()) and terms[1, 1] < terms[-1, 1] and terms[1, 1] < terms[0, 0]
+    fitted = [float(m) for m in re.findall(r"iteration\s+\d+ (\d\.\d{5})", run.stdout)]
+    assert len(fitted) == 4 and fitted[-1] < fitted[0]  # the free rotations descend the term
+    matrices = re.findall(r"against its (rotation|translation) \(columns\)\n((?:.*\n){3})", run.stdout)
+    assert [kind for kind, _ in matrices] == ["rotation", "translation"]
