@@ -210,3 +210,22 @@ def test_initial_depth_sets_the_untrained_depth_net_s_prediction(depth_net):
 def test_initial_depth_outside_the_depth_range_is_refused():
     with pytest.raises(ValueError, match="initial_depth must lie between loss.min_depth"):
         TrainConfig(initial_depth=200.0)
+
+
+def test_init_depth_from_takes_the_depth_net_alone(tiny_bag, tmp_path):
+    """`--init-depth-from` over a 0-step run: the exported DepthNet is the source's, the PoseNet is not."""
+    from monopcc.inference.model_file import export_model
+    from monopcc.networks import build_depth_net
+    from monopcc.networks.pose import PoseNet
+    torch.manual_seed(1)
+    source = tmp_path / "source.pt"
+    export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
+                 depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=H, input_width=W,
+                 K_normalised=_dataset(tiny_bag).bags[0].K_normalised[0], min_depth=0.1, max_depth=100.0)
+    _run([sys.executable, "-m", "training.train", str(tiny_bag), "--run-dir", str(tmp_path / "run"), "--threads",
+          "1", "--height", str(H), "--width", str(W), "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}',
+          "--pose-net-kwargs", '{"width": 8}', "--batch-size", "2", "--warmup-steps", "0", "--followup-steps", "0",
+          "--no-progress", "--init-depth-from", str(source)])
+    stored, trained = (torch.load(p, weights_only=True) for p in (source, tmp_path / "run" / "model.pt"))
+    assert all(torch.equal(v, stored["depth_state_dict"][k]) for k, v in trained["depth_state_dict"].items())
+    assert not all(torch.equal(v, stored["pose_state_dict"][k]) for k, v in trained["pose_state_dict"].items())

@@ -142,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
                              "or a torchvision ResNet18 file")
     parser.add_argument("--init-from", type=Path, metavar="PATH",
                         help="both networks from a previous run, a model file or an official MonoPCC folder")
+    parser.add_argument("--init-depth-from", type=Path, metavar="PATH",
+                        help="the DepthNet alone from a previous run, a model file or an official folder (after "
+                             "--init-from); the PoseNet keeps its fresh or --init-from weights")
     parser.add_argument("--init-pose-from", type=Path, metavar="PATH",
                         help="the PoseNet alone from a previous run, a model file or an official folder (after "
                              "--init-from)")
@@ -227,6 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(config.seed)
     try:
         result = run_training(config, spec, run_dir, init_from_path=args.init_from,
+                              init_depth_from_path=args.init_depth_from,
                               init_pose_from_path=args.init_pose_from,
                               init_depth_encoder_path=args.init_depth_encoder,
                               init_pose_encoder_path=args.init_pose_encoder, resume=args.resume is not None,

@@ -10,11 +10,11 @@ from monopcc.training.trainer import TrainConfig, TrainResult, build_nets, train
 
 
 def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, init_from_path=None,
-                 init_pose_from_path=None, init_depth_encoder_path=None, init_pose_encoder_path=None,
+                 init_depth_from_path=None, init_pose_from_path=None, init_depth_encoder_path=None, init_pose_encoder_path=None,
                  resume: bool = False, override: bool = False, provenance: dict | None = None) -> TrainResult:
     """Train `config` on `data` in `run_dir`. Initial weights (ignored on resume): both networks from a
-    run, model file or official folder, then the PoseNet alone from another, then ImageNet encoders
-    ('imagenet' or a file) on top."""
+    run, model file or official folder, then the DepthNet alone and the PoseNet alone from others, then
+    ImageNet encoders ('imagenet' or a file) on top."""
     train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation)
     val_set = build_dataset(data.val, config, augment=False, ground_truth=True) if data.val else None
     nets = None
@@ -22,6 +22,8 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
         nets = build_nets(config)
         if init_from_path:
             init_from(nets.depth, nets.pose, init_from_path)
+        if init_depth_from_path:
+            init_from(nets.depth, None, init_depth_from_path)
         if init_pose_from_path:
             init_from(None, nets.pose, init_pose_from_path)
         if init_depth_encoder_path:
