@@ -1,7 +1,8 @@
 """What several benchmarks share: the sample bag and its frames, a line naming the machine, a random model
 file, one depth_node process fed a live stream (`run_rate`, which reads the node's summary line,
-`monopcc_ros.diagnostics.Stats.summary`), timed training steps (`time_steps`), and training triplets with
-their true motion (`true_motion_triplets`). A library, not a tool."""
+`monopcc_ros.diagnostics.Stats.summary`), timed training steps (`time_steps`), a checkpoint's networks
+(`nets_from_checkpoint`), and training triplets with their true motion (`true_motion_triplets`). A library,
+not a tool."""
 from __future__ import annotations
 
 import contextlib
@@ -35,6 +36,7 @@ from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
+from monopcc.training.checkpoint import load_checkpoint
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, autocast_networks, build_nets,
                                       build_optimizer, learning_rates, new_ema, train_step)
 
@@ -207,6 +209,15 @@ def time_steps(config: TrainConfig, batch: dict, phase: str, bf16: bool, warmup:
     for handle in handles:
         handle.remove()
     return statistics.median(times)
+
+
+def nets_from_checkpoint(path: Path) -> tuple[torch.nn.Module, TrainConfig, int]:
+    """A training checkpoint's networks (in eval mode), the config they were trained with and its step."""
+    state = load_checkpoint(path)
+    config = TrainConfig.from_json(state["config"])
+    nets = build_nets(config)
+    nets.load_state_dict(state["nets"])
+    return nets.eval(), config, state["step"]
 
 
 def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:

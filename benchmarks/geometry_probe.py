@@ -25,11 +25,10 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import rotation_agreement, true_motion_triplets  # noqa: E402
+from benchmarks.common import nets_from_checkpoint, rotation_agreement, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
-from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
-from monopcc.training.trainer import TrainConfig, build_nets  # noqa: E402
+from monopcc.training.trainer import TrainConfig  # noqa: E402
 
 
 def with_parts(T: torch.Tensor, rotation_from: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:
@@ -85,11 +84,7 @@ def main(argv: list[str] | None = None) -> int:
     batches, rows = None, []
     for step in args.steps:
         path = args.run_dir / "checkpoints" / f"step_{step:08d}.pt"
-        state = load_checkpoint(path)
-        config = TrainConfig.from_json(state["config"])
-        nets = build_nets(config)
-        nets.load_state_dict(state["nets"])
-        nets.eval()
+        nets, config, _ = nets_from_checkpoint(path)
         batches = batches or true_motion_triplets(args.data, config, args.triplets)
         rows.append((step, probe(batches, nets, config)))
     print(f"{args.run_dir}: {args.triplets} training triplets at {config.height}x{config.width}, auto-mask "

@@ -27,12 +27,11 @@ from scipy.spatial.transform import Rotation
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import true_motion_triplets  # noqa: E402
+from benchmarks.common import nets_from_checkpoint, true_motion_triplets  # noqa: E402
 from monopcc.geometry import transformation_from_parameters  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
-from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
-from monopcc.training.trainer import TrainConfig, build_nets  # noqa: E402
+from monopcc.training.trainer import TrainConfig  # noqa: E402
 
 
 def rotvecs(T: torch.Tensor) -> np.ndarray:
@@ -90,11 +89,7 @@ def optimise_rotations(batch: dict, config: TrainConfig, iterations: int, lr: fl
 def where_rotation_goes(batches: list, path: Path) -> dict:
     """The checkpoint's PoseNet on `batches`: correlations of the true rotation with its rotation and
     translation (3×3 each, rows the true axes) and the mean rotation sizes (degrees)."""
-    state = load_checkpoint(path)
-    config = TrainConfig.from_json(state["config"])
-    nets = build_nets(config)
-    nets.load_state_dict(state["nets"])
-    nets.eval()
+    nets, config, _ = nets_from_checkpoint(path)
     true_rotation, rotation, translation = [], [], []
     with torch.no_grad():
         for batch in batches:

@@ -23,22 +23,17 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.common import nets_from_checkpoint  # noqa: E402
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image  # noqa: E402
 from monopcc.evaluation.scoring import EvalSettings, read_sequence  # noqa: E402
 from monopcc.geometry import disp_to_depth  # noqa: E402
-from monopcc.training.checkpoint import load_checkpoint  # noqa: E402
-from monopcc.training.trainer import TrainConfig, build_nets  # noqa: E402
 
 SATURATED = 0.02  # a sigmoid within this of 0 or 1
 
 
 def probe(checkpoint: Path, sequences: list, frames: int) -> dict:
     """The figures of one checkpoint on `sequences` (lists of `SequenceFrame`)."""
-    state = load_checkpoint(checkpoint)
-    config = TrainConfig.from_json(state["config"])
-    nets = build_nets(config)
-    nets.load_state_dict(state["nets"])
-    nets.eval()
+    nets, config, step = nets_from_checkpoint(checkpoint)
     low, high = config.loss.min_depth, config.loss.max_depth
     sigmoids, rows, translations = [], [], []
     for sequence in sequences:
@@ -59,7 +54,7 @@ def probe(checkpoint: Path, sequences: list, frames: int) -> dict:
         translations.append((translation[:, 0, 0].norm(dim=-1).numpy(), np.asarray(truth)))
     s = np.concatenate(sigmoids)
     predicted, truth = (np.concatenate(parts) for parts in zip(*translations))
-    return {"step": state["step"], "sigmoid_percentiles": np.percentile(s, [1, 50, 99]).round(4).tolist(),
+    return {"step": step, "sigmoid_percentiles": np.percentile(s, [1, 50, 99]).round(4).tolist(),
             "saturated_share": float(np.mean((s > 1 - SATURATED) | (s < SATURATED))),
             "median_depth": float(np.median([r["median_depth"] for r in rows])),
             "abs_rel": float(np.mean([r["abs_rel"] for r in rows])),
