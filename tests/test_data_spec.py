@@ -58,3 +58,17 @@ def test_command_line_bags_and_every_training_setting_as_a_flag(bags):
     assert (args.stm, args.batch_size, args.frame_offsets, args.cycle) == (False, 3, [-2, 2], None)
     with pytest.raises(ValueError, match="no training bags"):
         DataSpec.from_args(argparse.Namespace(data=None, bags=[], val=[]))
+
+
+def test_augment_and_perturbation_flags_apply_over_the_data_file(bags):
+    folder, _ = bags
+    path = folder / "perturbed.yaml"
+    path.write_text("train: [a]\nperturbation: global\n")
+    parser = build_parser()
+    as_written = DataSpec.from_args(parser.parse_args(["--data", str(path)]))
+    assert (as_written.augment, as_written.perturbation) == (True, "global")
+    flagged = DataSpec.from_args(parser.parse_args(["--data", str(path), "--no-augment",
+                                                    "--perturbation", "global+local"]))
+    assert (flagged.augment, flagged.perturbation) == (False, "global+local")
+    bare = DataSpec.from_args(parser.parse_args([str(folder / "a")]))
+    assert (bare.augment, bare.perturbation) == (True, "none")

@@ -124,9 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--camera-info-topic", help="CameraInfo topic")
     parser.add_argument("--depth-topic", help="ground-truth depth topic (validation)")
     parser.add_argument("--pose-topic", help="ground-truth odometry topic")
-    parser.add_argument("--no-augment", action="store_true", help="no colour jitter or flips")
-    parser.add_argument("--perturbation", choices=PERTURBATIONS, default="none",
-                        help="MonoPCC brightness perturbation of the training frames, drawn per frame")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="no colour jitter or flips (over the --data file's augment)")
+    parser.add_argument("--perturbation", choices=PERTURBATIONS,
+                        help="MonoPCC brightness perturbation of the training frames, drawn per frame (default: "
+                             "the --data file's, else none)")
     parser.add_argument("--run-dir", type=Path, help="output directory (default: runs/<date-time>)")
     parser.add_argument("--resume", type=Path, metavar="RUN_DIR", help="continue a run exactly where it stopped")
     parser.add_argument("--override", action="store_true",

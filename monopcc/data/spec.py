@@ -14,7 +14,7 @@ Relative bag paths in a YAML file are taken relative to the file. Bags with the 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -43,16 +43,23 @@ class DataSpec:
 
     @classmethod
     def from_args(cls, args) -> "DataSpec":
+        """The bags of the command line or of `--data`; `--no-augment` and `--perturbation`, when given,
+        apply over the file's `augment` and `perturbation`."""
         if args.data is not None:
             if args.bags or args.val:
                 raise ValueError("give bags either on the command line or in --data, not both")
-            return cls.from_yaml(args.data)
-        if not args.bags:
+            spec = cls.from_yaml(args.data)
+        elif not args.bags:
             raise ValueError("no training bags: give BAG ... or --data FILE")
-        topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
-                                if getattr(args, f"{key}_topic")}, "command line")
-        return cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val],
-                   augment=not args.no_augment, perturbation=args.perturbation)
+        else:
+            topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
+                                    if getattr(args, f"{key}_topic")}, "command line")
+            spec = cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val])
+        if getattr(args, "no_augment", False):
+            spec = replace(spec, augment=False)
+        if getattr(args, "perturbation", None) is not None:
+            spec = replace(spec, perturbation=args.perturbation)
+        return spec
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> "DataSpec":
