@@ -220,26 +220,34 @@ def nets_from_checkpoint(path: Path) -> tuple[torch.nn.Module, TrainConfig, int]
     return nets.eval(), config, state["step"]
 
 
-def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
-    """`count` evenly spaced training triplets in batches: the collated tensors plus "T" (one (B,4,4) true
-    T_target→source per source) and "depth_gt" (B,1,H,W) metres."""
+def true_motion_dataset(data: Path, config: TrainConfig):
+    """The training bags of a data description, unaugmented, with ground-truth depth and odometry topics."""
     spec = DataSpec.from_yaml(data)
     spec = dataclasses.replace(spec, train=[dataclasses.replace(s, topics={**s.topics, "pose": ODOM_GT_TOPIC})
                                             for s in spec.train])
-    dataset = build_dataset(spec.train, config, augment=False, ground_truth=True)
-    parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
-    items = []
-    for index in np.linspace(0, len(dataset) - 1, count).astype(int):
-        for part in parts:
-            if index < len(part):
-                break
-            index -= len(part)
-        bag, target = (int(v) for v in part.samples[index])
-        odom_T_cam = part.bags[bag].poses
-        item = part[index]
-        item["T"] = [torch.as_tensor(np.linalg.inv(odom_T_cam[target + o]) @ odom_T_cam[target], dtype=torch.float32)
-                     for o in part.frame_offsets]
-        items.append(item)
+    return build_dataset(spec.train, config, augment=False, ground_truth=True)
+
+
+def with_true_motion(dataset, index: int) -> dict:
+    """Item `index` of a `true_motion_dataset` plus "T": one (4,4) true T_target→source per source."""
+    part = dataset
+    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
+        if index < len(part):
+            break
+        index -= len(part)
+    bag, target = (int(v) for v in part.samples[index])
+    odom_T_cam = part.bags[bag].poses
+    item = part[index]
+    item["T"] = [torch.as_tensor(np.linalg.inv(odom_T_cam[target + o]) @ odom_T_cam[target], dtype=torch.float32)
+                 for o in part.frame_offsets]
+    return item
+
+
+def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
+    """`count` evenly spaced training triplets in batches: the collated tensors plus "T" (one (B,4,4) true
+    T_target→source per source) and "depth_gt" (B,1,H,W) metres."""
+    dataset = true_motion_dataset(data, config)
+    items = [with_true_motion(dataset, int(i)) for i in np.linspace(0, len(dataset) - 1, count).astype(int)]
     batches = []
     for start in range(0, count, batch_size):
         chunk = items[start:start + batch_size]

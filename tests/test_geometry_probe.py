@@ -1,4 +1,5 @@
-"""benchmarks/geometry_probe.py, rotation_probe.py and pose_fit.py on a real bag and a real one-step run."""
+"""benchmarks/geometry_probe.py, rotation_probe.py, pose_fit.py and depth_fit.py on a real bag and a real one-step
+run."""
 import json
 import re
 import subprocess
@@ -80,3 +81,17 @@ def test_rotation_probe_finds_the_true_rotation_and_reads_a_checkpoint(data, one
     assert len(fitted) == 4 and fitted[-1] < fitted[0]  # the free rotations descend the term
     matrices = re.findall(r"against its (rotation|translation) \(columns\)\n((?:.*\n){3})", run.stdout)
     assert [kind for kind, _ in matrices] == ["rotation", "translation"]
+
+
+def test_depth_fit_trains_the_depth_net_with_the_true_motion_and_with_the_pose_net(data, one_step_run):
+    bag = json.loads((data / "data.yaml").read_text())["train"][0]
+    (data / "with_val.yaml").write_text(json.dumps({"train": [bag], "val": [bag]}))
+    run = benchmark("depth_fit", "--data", str(data / "with_val.yaml"), "--init", str(one_step_run / "model.pt"),
+                    "--steps", "2", "--every", "1", "--validate-frames", "4", "--batch-size", "2")
+    rows = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
+    assert [(r["motion"], r["step"]) for r in rows] == [("true", 1), ("true", 2), ("networks", 1), ("networks", 2)]
+    # same start, same first batch: only the motion differs, so the first losses must too
+    assert rows[0]["loss"] != rows[2]["loss"]
+    # the DepthNet trains in both arms: its validation score moves
+    assert rows[0]["val_abs_rel"] != rows[1]["val_abs_rel"] and rows[2]["val_abs_rel"] != rows[3]["val_abs_rel"]
+    assert len(re.findall(r"^\s+(true|networks)\s+\d+ ", run.stdout, re.M)) == 4

@@ -1,0 +1,145 @@
+"""Does the DepthNet keep improving when the motion is right? The warm-up's own step with the true motion
+in place of the PoseNet's, against the same step with the PoseNet, from one model file.
+
+Both arms start from `--init` (a model file) and train its DepthNet with the trainer's warm-up objective
+(`monopcc.method.steps.warmup_losses`, the trainer's optimiser groups and rates) on the unaugmented training
+bags, the same batches in the same order:
+- `networks`: the model's PoseNet trained beside it at `--lr-pose` (the ordinary warm-up);
+- `true`: the ground-truth T_target→source of every triplet, its translation divided by the model's
+  `metric_scale` (metres per depth unit), in place of the PoseNet.
+Every `--every` steps each arm's DepthNet is scored on the validation bags (median-scaled Abs Rel,
+`monopcc.evaluation.scoring.evaluate_depth`). If the `true` arm keeps improving where `networks` collapses,
+the motion is what limits the depth.
+
+    .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \\
+        --init models/monopcc_efficientnet_synthetic.pt --motion true networks --steps 150
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import torch
+from scipy.spatial.transform import Rotation
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import true_motion_dataset, with_true_motion  # noqa: E402
+from monopcc.data.dataset import collate_triplets  # noqa: E402
+from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
+from monopcc.evaluation.scoring import evaluate_depth  # noqa: E402
+from monopcc.inference.model_file import read_model_file  # noqa: E402
+from monopcc.method.steps import warmup_losses  # noqa: E402
+from monopcc.training.init_weights import init_from  # noqa: E402
+from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer  # noqa: E402
+
+
+class TrueMotion(Dataset):
+    """A `true_motion_dataset` whose items carry "T" (`with_true_motion`)."""
+
+    def __init__(self, dataset):
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict:
+        return with_true_motion(self.dataset, index)
+
+
+class TruePose(nn.Module):
+    """Stands in for the PoseNet in `poses_target_to_sources`: the parameters of the batch's true motion.
+
+    The pairs come in that function's order (one block of B per source offset, the earlier frame first), so
+    the motion returned is earlier→later: T_target→source for a later source, its inverse for an earlier one.
+    Translation ÷ `metres_per_unit`. Returns axisangle, translation (len(offsets)·B, 1, 1, 3)."""
+
+    def __init__(self, offsets, metres_per_unit: float):
+        super().__init__()
+        self.offsets, self.metres_per_unit, self.T = list(offsets), metres_per_unit, None
+
+    def forward(self, pairs: torch.Tensor):
+        motion = torch.cat([torch.linalg.inv(T) if offset < 0 else T for T, offset in zip(self.T, self.offsets)])
+        axisangle = torch.as_tensor(Rotation.from_matrix(motion[:, :3, :3].double().numpy()).as_rotvec(),
+                                    dtype=pairs.dtype)
+        translation = motion[:, :3, 3] / self.metres_per_unit
+        return axisangle.reshape(-1, 1, 1, 3), translation.to(pairs.dtype).reshape(-1, 1, 1, 3)
+
+
+def fit(args, config: TrainConfig, motion: str, metres_per_unit: float, val_set) -> list:
+    """Validation rows every `args.every` steps of one arm."""
+    torch.manual_seed(args.seed)
+    nets = build_nets(config)
+    init_from(nets.depth, nets.pose, args.init)
+    nets.train()
+    optimizer = build_optimizer(nets, config)
+    pose = nets.pose if motion == "networks" else TruePose(config.loss.frame_offsets, metres_per_unit)
+    loader = DataLoader(TrueMotion(true_motion_dataset(args.data, config)), batch_size=config.batch_size,
+                        shuffle=True, drop_last=True, collate_fn=collate_triplets,
+                        generator=torch.Generator().manual_seed(args.seed))
+    rows, step = [], 0
+    while step < args.steps:
+        for batch in loader:
+            if isinstance(pose, TruePose):
+                pose.T = batch["T"]
+            losses = warmup_losses(nets.depth, pose, batch, config.loss)
+            optimizer.zero_grad(set_to_none=True)
+            losses["loss"].backward()
+            optimizer.step()
+            step += 1
+            if step % args.every == 0:
+                nets.eval()
+                summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth,
+                                         config.gt_min_depth, config.gt_max_depth, max_frames=args.validate_frames)
+                nets.train()
+                rows.append({"motion": motion, "step": step, "loss": float(losses["loss"].detach()),
+                             "val_abs_rel": summary["abs_rel"], "val_correlation": summary["correlation"]})
+                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+            if step == args.steps:
+                break
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="a data description with train and val bags")
+    parser.add_argument("--init", type=Path, required=True, help="the model file both arms start from")
+    parser.add_argument("--motion", nargs="+", choices=("true", "networks"), default=["true", "networks"])
+    parser.add_argument("--steps", type=int, default=150)
+    parser.add_argument("--every", type=int, default=25)
+    parser.add_argument("--validate-frames", type=int, default=48)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--lr-depth-encoder", type=float, default=1e-4)
+    parser.add_argument("--lr-rest", type=float, default=5e-5)
+    parser.add_argument("--lr-pose", type=float, default=1e-3)
+    parser.add_argument("--automask", action=argparse.BooleanOptionalAction, default=False)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    model = read_model_file(args.init)
+    config = TrainConfig(height=model["input_height"], width=model["input_width"], batch_size=args.batch_size,
+                         depth_net=model["depth_net"], depth_net_kwargs=model["depth_net_kwargs"],
+                         pose_net_kwargs=model["pose_net_kwargs"], lr_depth_encoder=args.lr_depth_encoder,
+                         lr_rest=args.lr_rest, lr_pose=args.lr_pose)
+    config = dataclasses.replace(config, loss=dataclasses.replace(config.loss, automask=args.automask))
+    val_set = build_dataset(DataSpec.from_yaml(args.data).val, config, augment=False, ground_truth=True)
+    print(f"{args.init}: DepthNet {model['depth_net']} at {config.height}x{config.width}, batch {args.batch_size}, "
+          f"rates {args.lr_depth_encoder:g} / {args.lr_rest:g} (PoseNet {args.lr_pose:g}), auto-mask {args.automask}; "
+          f"validation Abs Rel on {args.validate_frames} frames")
+    print(f"{'motion':>9s} {'step':>5s} {'loss':>7s} {'val Abs Rel':>12s} {'correlation':>12s}")
+    for motion in args.motion:
+        for row in fit(args, config, motion, model["metric_scale"], val_set):
+            print(f"{motion:>9s} {row['step']:5d} {row['loss']:7.4f} {row['val_abs_rel']:12.4f} "
+                  f"{row['val_correlation']:12.3f}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
