@@ -1,7 +1,8 @@
 """What several benchmarks share: the sample bag and its frames, a line naming the machine, a random model
 file, one depth_node process fed a live stream (`run_rate`, which reads the node's summary line,
 `monopcc_ros.diagnostics.Stats.summary`), timed training steps (`time_steps`), a checkpoint's networks
-(`nets_from_checkpoint`), and training triplets with their true motion (`true_motion_triplets`). A library,
+(`nets_from_checkpoint`), training batches by step (`numbered_batches`), and training triplets with their
+true motion (`true_motion_triplets`). A library,
 not a tool."""
 from __future__ import annotations
 
@@ -218,6 +219,17 @@ def nets_from_checkpoint(path: Path) -> tuple[torch.nn.Module, TrainConfig, int]
     nets = build_nets(config)
     nets.load_state_dict(state["nets"])
     return nets.eval(), config, state["step"]
+
+
+def numbered_batches(loader, steps: int):
+    """(step, batch) for steps 1 … `steps`, going over `loader` again as often as needed."""
+    step = 0
+    while step < steps:
+        for batch in loader:
+            step += 1
+            yield step, batch
+            if step == steps:
+                return
 
 
 def true_motion_dataset(data: Path, config: TrainConfig):

@@ -30,7 +30,7 @@ from torch.utils.data import DataLoader, Dataset
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import true_motion_dataset, with_true_motion  # noqa: E402
+from benchmarks.common import numbered_batches, true_motion_dataset, with_true_motion  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.evaluation.scoring import evaluate_depth  # noqa: E402
@@ -83,26 +83,22 @@ def fit(args, config: TrainConfig, motion: str, metres_per_unit: float, val_set)
     loader = DataLoader(TrueMotion(true_motion_dataset(args.data, config)), batch_size=config.batch_size,
                         shuffle=True, drop_last=True, collate_fn=collate_triplets,
                         generator=torch.Generator().manual_seed(args.seed))
-    rows, step = [], 0
-    while step < args.steps:
-        for batch in loader:
-            if isinstance(pose, TruePose):
-                pose.T = batch["T"]
-            losses = warmup_losses(nets.depth, pose, batch, config.loss)
-            optimizer.zero_grad(set_to_none=True)
-            losses["loss"].backward()
-            optimizer.step()
-            step += 1
-            if step % args.every == 0:
-                nets.eval()
-                summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth,
-                                         config.gt_min_depth, config.gt_max_depth, max_frames=args.validate_frames)
-                nets.train()
-                rows.append({"motion": motion, "step": step, "loss": float(losses["loss"].detach()),
-                             "val_abs_rel": summary["abs_rel"], "val_correlation": summary["correlation"]})
-                print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
-            if step == args.steps:
-                break
+    rows = []
+    for step, batch in numbered_batches(loader, args.steps):
+        if isinstance(pose, TruePose):
+            pose.T = batch["T"]
+        losses = warmup_losses(nets.depth, pose, batch, config.loss)
+        optimizer.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        optimizer.step()
+        if step % args.every == 0:
+            nets.eval()
+            summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth,
+                                     config.gt_min_depth, config.gt_max_depth, max_frames=args.validate_frames)
+            nets.train()
+            rows.append({"motion": motion, "step": step, "loss": float(losses["loss"].detach()),
+                         "val_abs_rel": summary["abs_rel"], "val_correlation": summary["correlation"]})
+            print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
     return rows
 
 

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import rotation_agreement, true_motion_triplets  # noqa: E402
+from benchmarks.common import numbered_batches, rotation_agreement, true_motion_triplets  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
@@ -57,24 +57,20 @@ def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed
                         generator=torch.Generator().manual_seed(seed))
     pose_net = PoseNet(**config.pose_net_kwargs)
     optimizer = torch.optim.AdamW(pose_net.parameters(), lr=lr, weight_decay=config.weight_decay)
-    rows, step, start = [], 0, time.perf_counter()
-    while step < steps:
-        for batch in loader:
-            views = views_from_batch(batch, config.loss)
-            depth = batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
-            depth = depth / depth.median() if depth_kind == "true" else torch.ones_like(depth)
-            T = poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
-            loss, _ = forward_photometric(views, [depth], T, config.loss)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            step += 1
-            if step % every == 0:
-                rows.append({"step": step, "loss": float(loss.detach()), "seconds": time.perf_counter() - start,
-                             **pose_agreement(pose_net, probe, config)})
-                print(json.dumps({"depth": depth_kind, "lr": lr, **rows[-1]}), file=sys.stderr, flush=True)
-            if step == steps:
-                break
+    rows, start = [], time.perf_counter()
+    for step, batch in numbered_batches(loader, steps):
+        views = views_from_batch(batch, config.loss)
+        depth = batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
+        depth = depth / depth.median() if depth_kind == "true" else torch.ones_like(depth)
+        T = poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
+        loss, _ = forward_photometric(views, [depth], T, config.loss)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if step % every == 0:
+            rows.append({"step": step, "loss": float(loss.detach()), "seconds": time.perf_counter() - start,
+                         **pose_agreement(pose_net, probe, config)})
+            print(json.dumps({"depth": depth_kind, "lr": lr, **rows[-1]}), file=sys.stderr, flush=True)
     return rows
 
 
