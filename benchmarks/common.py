@@ -1,8 +1,8 @@
 """What several benchmarks share: the sample bag and its frames, a line naming the machine, a random model
 file, one depth_node process fed a live stream (`run_rate`, which reads the node's summary line,
 `monopcc_ros.diagnostics.Stats.summary`), timed training steps (`time_steps`), a checkpoint's networks
-(`nets_from_checkpoint`), training batches by step (`numbered_batches`), and training triplets with their
-true motion (`true_motion_triplets`). A library,
+(`nets_from_checkpoint`), training batches by step (`numbered_batches`), training triplets with their true
+motion and depth (`true_motion_triplets`, `true_depth`) and rotation vectors (`rotation_vectors`). A library,
 not a tool."""
 from __future__ import annotations
 
@@ -242,7 +242,6 @@ def true_motion_dataset(data: Path, config: TrainConfig):
 
 def with_true_motion(dataset, index: int) -> dict:
     """Item `index` of a `true_motion_dataset` plus "T": one (4,4) true T_target→source per source."""
-    part = dataset
     for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
         if index < len(part):
             break
@@ -269,11 +268,20 @@ def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size
     return batches
 
 
+def true_depth(batch: dict) -> torch.Tensor:
+    """A `true_motion_triplets` batch's true depth (B,1,H,W) metres, invalid pixels at the batch median."""
+    return batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
+
+
+def rotation_vectors(T: torch.Tensor) -> np.ndarray:
+    """(B,3) axis-angle vectors (radians) of the rotations of T (B,4,4)."""
+    return Rotation.from_matrix(T[:, :3, :3].detach().double().numpy()).as_rotvec()
+
+
 def rotation_agreement(true: list, predicted: list) -> dict:
     """How rotations predicted for `true_motion_triplets` agree with the truth: lists of (B,4,4) T each, paired.
     The mean angle of each (degrees) and the per-axis correlation of the axis-angle vectors."""
-    true, predicted = ([Rotation.from_matrix(T[:, :3, :3].double().numpy()).as_rotvec() for T in group]
-                       for group in (true, predicted))
+    true, predicted = ([rotation_vectors(T) for T in group] for group in (true, predicted))
     true, predicted = np.concatenate(true), np.concatenate(predicted)
     return {"rotation_deg": float(np.degrees(np.linalg.norm(predicted, axis=1)).mean()),
             "true_rotation_deg": float(np.degrees(np.linalg.norm(true, axis=1)).mean()),

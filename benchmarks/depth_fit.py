@@ -23,14 +23,13 @@ import sys
 from pathlib import Path
 
 import torch
-from scipy.spatial.transform import Rotation
 from torch import nn
 from torch.utils.data import DataLoader, Dataset
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import numbered_batches, true_motion_dataset, with_true_motion  # noqa: E402
+from benchmarks.common import numbered_batches, rotation_vectors, true_motion_dataset, with_true_motion  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.evaluation.scoring import evaluate_depth  # noqa: E402
@@ -66,8 +65,7 @@ class TruePose(nn.Module):
 
     def forward(self, pairs: torch.Tensor):
         motion = torch.cat([torch.linalg.inv(T) if offset < 0 else T for T, offset in zip(self.T, self.offsets)])
-        axisangle = torch.as_tensor(Rotation.from_matrix(motion[:, :3, :3].double().numpy()).as_rotvec(),
-                                    dtype=pairs.dtype)
+        axisangle = torch.as_tensor(rotation_vectors(motion), dtype=pairs.dtype)
         translation = motion[:, :3, 3] / self.metres_per_unit
         return axisangle.reshape(-1, 1, 1, 3), translation.to(pairs.dtype).reshape(-1, 1, 1, 3)
 

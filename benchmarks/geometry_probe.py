@@ -25,7 +25,7 @@ import torch
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import nets_from_checkpoint, rotation_agreement, true_motion_triplets  # noqa: E402
+from benchmarks.common import nets_from_checkpoint, rotation_agreement, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402
@@ -51,7 +51,7 @@ def probe(batches: list, nets, config: TrainConfig) -> dict:
     with torch.no_grad():
         for batch in batches:
             views = views_from_batch(batch, config.loss)
-            truth = batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
+            truth = true_depth(batch)
             depth = full_resolution_depths(nets.depth(views.target)[:1], *views.target.shape[-2:], config.loss)[0]
             T_net = poses_target_to_sources(nets.pose, views.target, views.sources, config.loss.frame_offsets)
             ratio = truth.flatten(1).median(1).values / depth.flatten(1).median(1).values  # metres per unit, (B,)

@@ -28,7 +28,7 @@ from torch.utils.data import DataLoader
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import numbered_batches, rotation_agreement, true_motion_triplets  # noqa: E402
+from benchmarks.common import numbered_batches, rotation_agreement, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
@@ -60,7 +60,7 @@ def fit(data: Path, config: TrainConfig, lr: float, steps: int, every: int, seed
     rows, start = [], time.perf_counter()
     for step, batch in numbered_batches(loader, steps):
         views = views_from_batch(batch, config.loss)
-        depth = batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
+        depth = true_depth(batch)
         depth = depth / depth.median() if depth_kind == "true" else torch.ones_like(depth)
         T = poses_target_to_sources(pose_net, views.target, views.sources, config.loss.frame_offsets)
         loss, _ = forward_photometric(views, [depth], T, config.loss)

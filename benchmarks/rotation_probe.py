@@ -27,29 +27,19 @@ from scipy.spatial.transform import Rotation
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import nets_from_checkpoint, true_motion_triplets  # noqa: E402
+from benchmarks.common import nets_from_checkpoint, rotation_vectors, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.geometry import transformation_from_parameters  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402
 
 
-def rotvecs(T: torch.Tensor) -> np.ndarray:
-    """(B,4,4) -> (B,3) axis-angle vectors, radians."""
-    return Rotation.from_matrix(T[:, :3, :3].detach().double().numpy()).as_rotvec()
-
-
 def scaled_motion(T: torch.Tensor, rotation: float, translation: float) -> torch.Tensor:
     """(B,4,4) with the rotation angle × `rotation` (same axis) and the translation × `translation`."""
     out = T.clone()
-    out[:, :3, :3] = torch.as_tensor(Rotation.from_rotvec(rotvecs(T) * rotation).as_matrix(), dtype=T.dtype)
+    out[:, :3, :3] = torch.as_tensor(Rotation.from_rotvec(rotation_vectors(T) * rotation).as_matrix(), dtype=T.dtype)
     out[:, :3, 3] = T[:, :3, 3] * translation
     return out
-
-
-def true_depth(batch: dict) -> torch.Tensor:
-    """The batch's ground-truth depth (B,1,H,W) with invalid pixels at the batch median."""
-    return batch["depth_gt"].nan_to_num(float(batch["depth_gt"].nanmedian()))
 
 
 def sensitivity(batches: list, config: TrainConfig, scales: list) -> dict:
@@ -70,7 +60,7 @@ def optimise_rotations(batch: dict, config: TrainConfig, iterations: int, lr: fl
     views, depth = views_from_batch(batch, config.loss), true_depth(batch)
     rotations = [(1e-4 * torch.randn(T.shape[0], 1, 3)).requires_grad_() for T in batch["T"]]
     optimizer = torch.optim.Adam(rotations, lr=lr)
-    truth = np.concatenate([rotvecs(T) for T in batch["T"]])
+    truth = np.concatenate([rotation_vectors(T) for T in batch["T"]])
     rows = []
     for iteration in range(1, iterations + 1):
         motion = [transformation_from_parameters(r, T[:, :3, 3].reshape(-1, 1, 3))
@@ -96,8 +86,8 @@ def where_rotation_goes(batches: list, path: Path) -> dict:
             views = views_from_batch(batch, config.loss)
             for T_true, T in zip(batch["T"], poses_target_to_sources(nets.pose, views.target, views.sources,
                                                                      config.loss.frame_offsets)):
-                true_rotation.append(rotvecs(T_true))
-                rotation.append(rotvecs(T))
+                true_rotation.append(rotation_vectors(T_true))
+                rotation.append(rotation_vectors(T))
                 translation.append(T[:, :3, 3].numpy())
     true_rotation, rotation, translation = (np.concatenate(x) for x in (true_rotation, rotation, translation))
     return {"rotation": np.corrcoef(true_rotation.T, rotation.T)[:3, 3:],

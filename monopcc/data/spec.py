@@ -55,9 +55,9 @@ class DataSpec:
             topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
                                     if getattr(args, f"{key}_topic")}, "command line")
             spec = cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val])
-        if getattr(args, "no_augment", False):
+        if args.no_augment:
             spec = replace(spec, augment=False)
-        if getattr(args, "perturbation", None) is not None:
+        if args.perturbation is not None:
             spec = replace(spec, perturbation=args.perturbation)
         return spec
 

@@ -10,8 +10,9 @@ from monopcc.training.trainer import TrainConfig, TrainResult, build_nets, train
 
 
 def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, init_from_path=None,
-                 init_depth_from_path=None, init_pose_from_path=None, init_depth_encoder_path=None, init_pose_encoder_path=None,
-                 resume: bool = False, override: bool = False, provenance: dict | None = None) -> TrainResult:
+                 init_depth_from_path=None, init_pose_from_path=None, init_depth_encoder_path=None,
+                 init_pose_encoder_path=None, resume: bool = False, override: bool = False,
+                 provenance: dict | None = None) -> TrainResult:
     """Train `config` on `data` in `run_dir`. Initial weights (ignored on resume): both networks from a
     run, model file or official folder, then the DepthNet alone and the PoseNet alone from others, then
     ImageNet encoders ('imagenet' or a file) on top."""
