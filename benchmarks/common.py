@@ -7,7 +7,6 @@ not a tool."""
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import os
 import platform
 import re
@@ -28,9 +27,8 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import qos_profile_sensor_data
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Image
-from torch.utils.data import ConcatDataset
 
-from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, image_from_msg
+from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg
 from monopcc.data.images import encode_rgb8
 from monopcc.data.spec import DataSpec, build_dataset
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
@@ -233,24 +231,14 @@ def numbered_batches(loader, steps: int):
 
 
 def true_motion_dataset(data: Path, config: TrainConfig):
-    """The training bags of a data description, unaugmented, with ground-truth depth and odometry topics."""
-    spec = DataSpec.from_yaml(data)
-    spec = dataclasses.replace(spec, train=[dataclasses.replace(s, topics={**s.topics, "pose": ODOM_GT_TOPIC})
-                                            for s in spec.train])
-    return build_dataset(spec.train, config, augment=False, ground_truth=True)
+    """The training bags of a data description, unaugmented, with ground-truth depth and the odometry's motion."""
+    return build_dataset(DataSpec.from_yaml(data).train, config, augment=False, ground_truth=True, motion=True)
 
 
 def with_true_motion(dataset, index: int) -> dict:
-    """Item `index` of a `true_motion_dataset` plus "T": one (4,4) true T_target→source per source."""
-    for part in dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]:
-        if index < len(part):
-            break
-        index -= len(part)
-    bag, target = (int(v) for v in part.samples[index])
-    odom_T_cam = part.bags[bag].poses
-    item = part[index]
-    item["T"] = [torch.as_tensor(np.linalg.inv(odom_T_cam[target + o]) @ odom_T_cam[target], dtype=torch.float32)
-                 for o in part.frame_offsets]
+    """Item `index` of a `true_motion_dataset` plus "T": its "T_target_to_sources" as a list, one (4,4) per source."""
+    item = dataset[index]
+    item["T"] = list(item["T_target_to_sources"].unbind(0))
     return item
 
 

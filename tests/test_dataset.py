@@ -54,7 +54,8 @@ def pose(i: int) -> np.ndarray:
     return T
 
 
-def write_bag(path, n=10, storage="mcap", encoding="rgb8", stamps=None, camera_info=True, gt=True, bad=()):
+def write_bag(path, n=10, storage="mcap", encoding="rgb8", stamps=None, camera_info=True, gt=True, bad=(),
+              unposed=()):
     stamps = [T0 + i * PERIOD for i in range(n)] if stamps is None else stamps
     with BagWriter(path, storage) as writer:
         for i, stamp in enumerate(stamps):
@@ -70,7 +71,8 @@ def write_bag(path, n=10, storage="mcap", encoding="rgb8", stamps=None, camera_i
                 writer.write(CAMERA_INFO_TOPIC, camera_info_msg(K_PIXELS, W, H, stamp))
             if gt:
                 writer.write(DEPTH_GT_TOPIC, depth_msg(np.full((H, W), 0.01 * (i + 1), np.float32), stamp))
-                writer.write(ODOM_GT_TOPIC, odometry_msg(pose(i), stamp))
+                if i not in unposed:
+                    writer.write(ODOM_GT_TOPIC, odometry_msg(pose(i), stamp))
     return path
 
 
@@ -154,6 +156,23 @@ def test_ground_truth_depth_and_pose(tmp_path):
     assert torch.allclose(item["pose_gt"], torch.as_tensor(pose(3), dtype=torch.float32))
 
 
+def test_camera_motion_between_the_frames_of_an_item(tmp_path):
+    """T_t→s = inv(P_s)·P_t per source; with `require_poses` targets whose frames lack a pose are no items."""
+    bag = write_bag(tmp_path / "bag", unposed=(5,))
+    item = BagTripletDataset(bag, height=H, width=W, pose_topic=ODOM_GT_TOPIC)[2]  # target 3, sources 2 and 4
+    expected = [np.linalg.inv(pose(s)) @ pose(3) for s in (2, 4)]
+    torch.testing.assert_close(item["T_target_to_sources"], torch.as_tensor(np.stack(expected), dtype=torch.float32))
+    assert item["T_target_to_sources"][0, 0, 3].item() == pytest.approx(0.001)  # the earlier camera is behind
+    posed = BagTripletDataset(bag, height=H, width=W, pose_topic=ODOM_GT_TOPIC, require_poses=True)
+    assert [ids[0] for ids in targets_and_sources(posed)] == [1, 2, 3, 7, 8]
+    assert all(torch.isfinite(posed[i]["T_target_to_sources"]).all() for i in range(len(posed)))
+    with pytest.raises(ValueError, match="needs a pose_topic"):
+        BagTripletDataset(bag, height=H, width=W, require_poses=True)
+    with pytest.raises(ValueError, match=f"a {ODOM_GT_TOPIC} pose on each"):
+        BagTripletDataset(write_bag(tmp_path / "few", n=4, unposed=(1, 2)), height=H, width=W,
+                          pose_topic=ODOM_GT_TOPIC, require_poses=True)
+
+
 def test_pose_stamped_ground_truth(tmp_path):
     types = TYPESTORE.types
     bag_with_poses = tmp_path / "bag2"
@@ -181,6 +200,10 @@ def test_augmentation_flips_everything_and_jitters_only_frames_aug(tmp_path):
     assert flipped["K"][0, 2].item() == pytest.approx(W - 1 - plain["K"][0, 2].item())
     assert torch.equal(flipped["depth_gt"], plain["depth_gt"].flip(-1))
     assert flipped["pose_gt"][0, 3].item() == pytest.approx(-plain["pose_gt"][0, 3].item())
+    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
+    flipped_poses = [S @ torch.as_tensor(pose(i), dtype=torch.float32) @ S for i in (0, 1, 2)]
+    torch.testing.assert_close(flipped["T_target_to_sources"],  # the motion between the mirrored poses
+                               torch.stack([torch.linalg.inv(flipped_poses[s]) @ flipped_poses[1] for s in (0, 2)]))
     unflipped = BagTripletDataset(bag, augment=True, flip_probability=0.0, jitter=dict(hue=0.0), **options)[0]
     assert torch.equal(unflipped["frames"], plain["frames"])
 

@@ -187,7 +187,72 @@ def test_normalised_depth_makes_the_warps_blind_to_the_depth_scale(nets, batch):
 @pytest.mark.parametrize("setting, value", [("source_reduction", "max"), ("stm_amplitude_mix", 1.5),
                                             ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
                                             ("pcp_weight", -1.0), ("abt", 1),
-                                            ("normalise_depth", "yes")])
+                                            ("normalise_depth", "yes"), ("motion", "imu"),
+                                            ("odometry_scale", 0.0)])
 def test_invalid_loss_settings_are_refused_by_name(setting, value):
     with pytest.raises(ValueError, match=setting):
         LossConfig(**{setting: value})
+
+
+class _FixedDepth(torch.nn.Module):
+    """A DepthNet stand-in that predicts one fixed depth (B,1,H,W) in model units, as its sigmoid disparity."""
+
+    def __init__(self, depth: torch.Tensor):
+        super().__init__()
+        self.gain = torch.nn.Parameter(torch.ones(()))
+        min_disp, max_disp = 1 / CONFIG.max_depth, 1 / CONFIG.min_depth
+        self.disparity = (1 / depth - min_disp) / (max_disp - min_disp)
+
+    def forward(self, images):
+        return [self.gain * self.disparity]
+
+
+def test_known_motion_drives_the_warp_in_model_units_and_trains_the_pose_net_by_regression():
+    """The plane scene (metres) with its true depth in units of 0.5 m: with the known motion and the right
+    odometry_scale the warm-up's photometric term is the interpolation error alone; a wrong scale or no known
+    motion (the untrained PoseNet) is far worse. The PoseNet's gradient comes from the regression term only."""
+    from plane_scene import make_plane_scene
+    from monopcc.method.losses import pose_regression_loss
+    scene = make_plane_scene()
+    frames = torch.stack([scene.target, scene.source], dim=1)  # (1, 2, 3, H, W): the target, one source
+    batch = {"frames": frames, "frames_aug": frames, "K": scene.K, "inv_K": scene.inv_K,
+             "T_target_to_sources": scene.T_target_to_source[:, None]}
+    depth_net, pose_net = _FixedDepth(scene.depth_target / 0.5), make_nets()["pose"]
+    known = dataclasses.replace(CONFIG, frame_offsets=(1,), automask=False, smoothness_weight=0.0,
+                                motion="odometry", odometry_scale=0.5)
+    losses = {scale: warmup_losses(depth_net, pose_net, batch, dataclasses.replace(known, odometry_scale=scale))
+              for scale in (0.5, 0.25)}
+    posenet = warmup_losses(depth_net, pose_net, batch, dataclasses.replace(known, motion="posenet"))
+    assert losses[0.5]["photometric"] < 0.01
+    assert 4 * losses[0.5]["photometric"] < min(losses[0.25]["photometric"], posenet["photometric"])
+    assert "pose" not in posenet and losses[0.5]["pose"] > 0
+
+    pose_grads = torch.autograd.grad(losses[0.5]["loss"], list(pose_net.decoder.parameters()))
+    assert any(g.abs().sum() > 0 for g in pose_grads)
+    with torch.no_grad():  # another PoseNet: the regression term changes, the warp does not
+        for p in pose_net.decoder.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    moved = warmup_losses(depth_net, pose_net, batch, known)
+    assert moved["photometric"] == losses[0.5]["photometric"] and moved["pose"] != losses[0.5]["pose"]
+
+    T = scene.T_target_to_source
+    shifted = T.clone()
+    shifted[:, :3, 3] += torch.tensor([0.03, 0.0, -0.04])
+    points = torch.cat([torch.rand(1, 3, 100), torch.ones(1, 1, 100)], dim=1)
+    assert pose_regression_loss([T], [T], points) == 0
+    torch.testing.assert_close(pose_regression_loss([shifted], [T], points), torch.tensor(0.05))
+    turned = T @ torch.tensor([[1.0, -0.01, 0, 0], [0.01, 1.0, 0, 0], [0, 0, 1.0, 0], [0, 0, 0, 1.0]])
+    twice_as_far = torch.cat([2 * points[:, :3], points[:, 3:]], dim=1)
+    torch.testing.assert_close(pose_regression_loss([turned], [T], twice_as_far),
+                               2 * pose_regression_loss([turned], [T], points))
+
+
+def test_known_motion_needs_the_batch_s_motion_and_a_free_depth_scale(nets, batch):
+    config = dataclasses.replace(CONFIG, motion="odometry")
+    with pytest.raises(ValueError, match="needs batches with T_target_to_sources"):
+        warmup_losses(nets["depth"], nets["pose"], batch, config)
+    unposed = dict(batch, T_target_to_sources=torch.full((BATCH, 2, 4, 4), float("nan")))
+    with pytest.raises(ValueError, match="must be finite"):
+        warmup_losses(nets["depth"], nets["pose"], unposed, config)
+    with pytest.raises(ValueError, match="motion"):
+        LossConfig(motion="odometry", normalise_depth=True)

@@ -35,6 +35,7 @@ import torch.distributed as dist
 if __package__ in (None, ""):  # run as a script (torchrun training/train.py): make the repo importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from monopcc.data.bag import BagError
 from monopcc.data.spec import DataSpec
 from monopcc.data.synthetic import PERTURBATIONS
 from monopcc.method.steps import LossConfig
@@ -70,6 +71,10 @@ HELP = {
     "pcp_distance": "L_pcp distance: cosine, or l1 (the paper's Eq. 8)",
     "pcp_features": "L_pcp features: ema (the first-warp encoder) or imagenet (a frozen EfficientNet-Lite0)",
     "pcp_levels": "L_pcp feature levels (0 = stride 2 … 4 = stride 32)",
+    "motion": "the warm-up's warp motion: posenet (self-supervised), or odometry (known, from the training bags' "
+              "--pose-topic, e.g. robot kinematics; the PoseNet learns it by regression; warm-up only)",
+    "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "
+                      "metric_scale); pick it so the scene's depths lie well inside --min-depth … --max-depth",
     "depth_net": "lite (ResNet18), efficientnet_lite0 or monovit (MPViT-small)",
     "depth_net_kwargs": "JSON dict passed to the DepthNet constructor",
     "pose_net_kwargs": "JSON dict passed to PoseNet, e.g. '{\"encoder\": \"efficientnet_lite0\"}'",
@@ -123,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic", help="image topic (Image or CompressedImage)")
     parser.add_argument("--camera-info-topic", help="CameraInfo topic")
     parser.add_argument("--depth-topic", help="ground-truth depth topic (validation)")
-    parser.add_argument("--pose-topic", help="ground-truth odometry topic")
+    parser.add_argument("--pose-topic", help="odometry or PoseStamped topic: the camera motion of --motion odometry "
+                        "(default /ground_truth/odom)")
     parser.add_argument("--no-augment", action="store_true",
                         help="no colour jitter or flips (over the --data file's augment)")
     parser.add_argument("--perturbation", choices=PERTURBATIONS,
@@ -237,7 +243,8 @@ def main(argv: list[str] | None = None) -> int:
                               init_depth_encoder_path=args.init_depth_encoder,
                               init_pose_encoder_path=args.init_pose_encoder, resume=args.resume is not None,
                               override=args.override, provenance=_provenance(argv, config))
-    except CheckpointError as e:  # unwritable or full run dir, settings that differ, nothing fit to resume from
+    except (CheckpointError, BagError) as e:  # run dir unwritable or full, settings that differ, nothing to resume
+        # from; a bag that cannot be read or lacks a topic
         print(f"monopcc-train: {e}", file=sys.stderr)
         return 2
     if dist.is_initialized():

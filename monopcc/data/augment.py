@@ -49,7 +49,8 @@ def flip_intrinsics(K: torch.Tensor, width: int) -> torch.Tensor:
     return K
 
 
-def flip_pose(odom_T_cam: torch.Tensor) -> torch.Tensor:
-    """The pose (4, 4) seen in a mirrored world, S·T·S with S = diag(−1, 1, 1, 1): what a flipped image implies."""
-    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=odom_T_cam.dtype))
-    return S @ odom_T_cam @ S
+def flip_pose(T: torch.Tensor) -> torch.Tensor:
+    """A pose or motion (…, 4, 4) seen in a mirrored world, S·T·S with S = diag(−1, 1, 1, 1): what a flipped
+    image implies (for a motion inv(P_s)·P_t of two poses, the motion of the two flipped poses)."""
+    S = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=T.dtype))
+    return S @ T @ S

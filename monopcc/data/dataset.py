@@ -74,7 +74,9 @@ class BagTripletDataset(Dataset):
     Item dict: `frames (N, 3, H, W)` float32 in [0, 1], target first, then the sources in `frame_offsets`
     order; `frames_aug` (colour-jittered, equal to `frames` without augmentation); `K`, `inv_K` (4, 4) at
     (H, W); `depth_gt (1, H, W)` metres, NaN invalid, when `depth_topic` is given; `pose_gt (4, 4)`
-    odom_T_cam of the target when `pose_topic` is given (NaN when the bag has no pose near that stamp).
+    odom_T_cam of the target when `pose_topic` is given (NaN when the bag has no pose near that stamp), and
+    then `T_target_to_sources (S, 4, 4)`, the camera motion T_t→s = inv(odom_T_cam_s)·odom_T_cam_t per source
+    in metres (NaN likewise). With `require_poses` only targets whose frames all have a pose are items.
 
     `image_topic` defaults to `/endoscope/image_raw`, or its `/compressed` when only that exists.
     Intrinsics come from the CameraInfo with the nearest stamp, or from `K` (normalised: fx/W, fy/H, cx/W,
@@ -93,7 +95,8 @@ class BagTripletDataset(Dataset):
                  image_topic: str | None = None, camera_info_topic: str = CAMERA_INFO_TOPIC,
                  depth_topic: str | None = None, pose_topic: str | None = None, K=None,
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
-                 flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none"):
+                 flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none",
+                 require_poses: bool = False):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
             raise ValueError(f"frame_offsets must not contain 0 (the target is always included): {frame_offsets}")
@@ -105,13 +108,16 @@ class BagTripletDataset(Dataset):
         self.perturbation = perturbation
         self.jitter = dict(brightness=0.2, contrast=0.2, saturation=0.2, hue=0.1) | (jitter or {})
         self.max_gap, self.sync_tolerance = max_gap, sync_tolerance
+        if require_poses and pose_topic is None:
+            raise ValueError("require_poses needs a pose_topic")
         self.bags = [self._index(path, image_topic, camera_info_topic, depth_topic, pose_topic)
                      for path in expand_bags(bags)]
-        self.samples = np.concatenate([self._valid_targets(i) for i in range(len(self.bags))]) \
+        self.samples = np.concatenate([self._valid_targets(i, require_poses) for i in range(len(self.bags))]) \
             if self.bags else np.zeros((0, 2), np.int64)
         if len(self.samples) == 0:
-            raise ValueError(f"no frame has all of the offsets {self.frame_offsets} within one bag without a gap: "
-                             + ", ".join(f"{b.path} ({len(b.stamps)} frames)" for b in self.bags))
+            needs = f" and a {pose_topic} pose on each" if require_poses else ""
+            raise ValueError(f"no frame has all of the offsets {self.frame_offsets} within one bag without a gap"
+                             f"{needs}: " + ", ".join(f"{b.path} ({len(b.stamps)} frames)" for b in self.bags))
         self.skipped = 0
         self._bad: set = set()
         self._readers: dict[int, BagReader] = {}
@@ -196,8 +202,9 @@ class BagTripletDataset(Dataset):
             out[match >= 0] = np.stack(poses)[order][match[match >= 0]]
         return out
 
-    def _valid_targets(self, bag: int) -> np.ndarray:
-        """(n, 2) [bag, frame] for every frame whose offsets all land in the same gap-free segment."""
+    def _valid_targets(self, bag: int, require_poses: bool = False) -> np.ndarray:
+        """(n, 2) [bag, frame] for every frame whose offsets all land in the same gap-free segment (and, with
+        `require_poses`, whose frames all have a pose)."""
         stamps = self.bags[bag].stamps
         if len(stamps) < 2:
             return np.zeros((0, 2), np.int64)
@@ -210,6 +217,10 @@ class BagTripletDataset(Dataset):
             source = frames + offset
             inside = (source >= 0) & (source < len(stamps))
             valid &= inside & (segment[np.clip(source, 0, len(stamps) - 1)] == segment)
+        if require_poses:
+            posed = np.isfinite(self.bags[bag].poses).all(axis=(1, 2))
+            for offset in (0,) + self.frame_offsets:
+                valid &= posed[np.clip(frames + offset, 0, len(stamps) - 1)]
         return np.stack([np.full(valid.sum(), bag), frames[valid]], axis=1)
 
     # ------------------------------------------------------------------------------------------ reading
@@ -309,6 +320,9 @@ class BagTripletDataset(Dataset):
             item["depth_gt"] = torch.from_numpy(depth)[None]
         if index.poses is not None:
             item["pose_gt"] = torch.as_tensor(index.poses[target], dtype=torch.float32)
+            item["T_target_to_sources"] = torch.as_tensor(
+                np.stack([np.linalg.inv(index.poses[target + o]) @ index.poses[target] for o in self.frame_offsets]),
+                dtype=torch.float32)
         jittered = images
         if self.augment:
             jitter = ColourJitter.draw(**self.jitter)
@@ -320,6 +334,7 @@ class BagTripletDataset(Dataset):
                     item["depth_gt"] = item["depth_gt"].flip(-1)
                 if "pose_gt" in item:
                     item["pose_gt"] = flip_pose(item["pose_gt"])
+                    item["T_target_to_sources"] = flip_pose(item["T_target_to_sources"])
         item["frames"] = torch.from_numpy(np.ascontiguousarray(images))
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))
         item["K"], item["inv_K"] = K, torch.linalg.inv(K)

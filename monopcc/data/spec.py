@@ -20,7 +20,7 @@ from pathlib import Path
 import yaml
 from torch.utils.data import ConcatDataset, Dataset
 
-from monopcc.data.bag import DEPTH_GT_TOPIC
+from monopcc.data.bag import DEPTH_GT_TOPIC, ODOM_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import PERTURBATIONS
 
@@ -121,16 +121,19 @@ def _check_topics(topics: dict, where: str) -> dict:
 
 
 def build_dataset(sources: list, config, augment: bool, ground_truth: bool = False,
-                  perturbation: str = "none") -> Dataset:
+                  perturbation: str = "none", motion: bool = False) -> Dataset:
     """One BagTripletDataset per group of bags with the same topics (concatenated). With `ground_truth`
-    (validation) the depth topic defaults to the recording layout's."""
+    (validation) the depth topic defaults to the recording layout's. With `motion` every item carries the
+    camera motion from the bags' pose topic (default: the recording layout's odometry), and only triplets
+    with a pose on every frame are items."""
     groups: dict = {}
     for source in sources:
-        topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) | source.topics
+        topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) | ({"pose": ODOM_GT_TOPIC} if motion else {}) \
+            | source.topics
         groups.setdefault(tuple(sorted(topics.items())), []).append(source.path)
     datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.loss.frame_offsets), height=config.height,
                                   width=config.width, augment=augment, perturbation=perturbation,
-                                  **{f"{key}_topic": topic for key, topic in topics})
+                                  require_poses=motion, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
 

@@ -1,6 +1,6 @@
 """Training losses: photometric error (paper Eq. 3), edge-aware smoothness, auto-masking, the
-perceptual loss on encoder features (Eq. 8) and the affine brightness transform of the comparison
-technique ABT (Endo-SfMLearner)."""
+perceptual loss on encoder features (Eq. 8), the affine brightness transform of the comparison
+technique ABT (Endo-SfMLearner) and the PoseNet's regression onto a known camera motion."""
 import torch
 import torch.nn.functional as F
 
@@ -105,3 +105,14 @@ def affine_brightness_transform(warped: torch.Tensor, target: torch.Tensor) -> t
         mean_t, std_t = target.mean(dim=(2, 3), keepdim=True), target.std(dim=(2, 3), keepdim=True)
         gain = std_t / std_w.clamp_min(1e-6)
     return (warped - mean_w) * gain + mean_t
+
+
+def pose_regression_loss(T_predicted: list, T_known: list, points: torch.Tensor) -> torch.Tensor:
+    """How far the predicted motion moves the target's points from where the known motion puts them: the
+    mean over sources and points of ‖(T_pred − T_known)·X‖, in the points' units. Rotation and translation
+    are weighed by what they do to the scene, at its depth.
+
+    T_predicted, T_known: one (B,4,4) T_t→s per source; points X (B,4,N) homogeneous, in the target camera.
+    """
+    return torch.stack([((predicted - known)[:, :3] @ points).norm(dim=1).mean()
+                        for predicted, known in zip(T_predicted, T_known)]).mean()

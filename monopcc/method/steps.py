@@ -19,6 +19,11 @@ The cycle term takes the per-pixel minimum over sources without auto-masking: th
 comparison L(I_t, I_s) that auto-masking needs is exactly the brightness-sensitive one the cycle
 avoids.
 
+With `motion = "odometry"` the warm-up warps with the camera motion the batch carries (the bags' pose topic,
+e.g. a robot's kinematics) instead of the PoseNet's, its translation in model depth units (metres ÷
+`odometry_scale`), so the depth learns that scale; the PoseNet then learns the known motion by regression
+(`pose_regression_loss` on the target's points at the detached depth), a term only it receives.
+
 With `pcp_features = "imagenet"` F are the features of a frozen ImageNet EfficientNet-Lite0 on the
 un-augmented I_t and I_s instead (the authors' later runs used a frozen pretrained network at λ ≈ 1e-3).
 
@@ -35,13 +40,14 @@ import torch.nn.functional as F
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
 from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
-                                   smoothness_loss)
+                                   pose_regression_loss, smoothness_loss)
 from monopcc.networks.pose import poses_target_to_sources
 
 
 SOURCE_REDUCTIONS = ("min", "mean")
 PCP_DISTANCES = ("cosine", "l1")
 PCP_FEATURES = ("ema", "imagenet")
+MOTIONS = ("posenet", "odometry")
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,9 @@ class LossConfig:
     stm, ema and pcp act on the cycle only; with cycle off, follow-up is the warm-up objective.
     normalise_depth: every warp uses D / mean(D) per image (Wang et al., CVPR 2018, "DDVO"), so the depth
     scale cannot drift and the PoseNet's translation carries the scale.
+    motion: the warm-up's warp moves with the PoseNet's motion ("posenet", self-supervised) or with the
+    batch's known motion ("odometry"; warm-up only), whose translation is divided by `odometry_scale`,
+    metres per model depth unit.
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -81,6 +90,8 @@ class LossConfig:
     pcp_features: str = "ema"
     pcp_levels: tuple = (0, 1, 2, 3, 4)
     normalise_depth: bool = False
+    motion: str = "posenet"
+    odometry_scale: float = 0.01
 
     def __post_init__(self):
         checks = {
@@ -94,6 +105,9 @@ class LossConfig:
             "pcp_weight": (_number(self.pcp_weight) and self.pcp_weight >= 0, "zero or more"),
             "pcp_distance": (self.pcp_distance in PCP_DISTANCES, f"one of {PCP_DISTANCES}"),
             "pcp_features": (self.pcp_features in PCP_FEATURES, f"one of {PCP_FEATURES}"),
+            "motion": (self.motion in MOTIONS and not (self.motion == "odometry" and self.normalise_depth is True),
+                       f"one of {MOTIONS} (odometry gives the depth its scale: not with normalise_depth)"),
+            "odometry_scale": (_number(self.odometry_scale) and self.odometry_scale > 0, "positive (metres per unit)"),
             "pcp_levels": (bool(self.pcp_levels) and all(isinstance(v, int) and 0 <= v <= 4 for v in self.pcp_levels)
                            and len(set(self.pcp_levels)) == len(self.pcp_levels), "distinct levels in 0..4"),
         }
@@ -205,16 +219,39 @@ def _step_result(loss: torch.Tensor, **terms) -> dict:
                              for name, value in terms.items()}}
 
 
+def known_motion(batch: dict, config: LossConfig) -> list:
+    """The batch's known T_t→s, one (B,4,4) per source, translation in model depth units (÷ odometry_scale).
+
+    batch["T_target_to_sources"] (B,S,4,4) metres, as `BagTripletDataset` gives it from a pose topic."""
+    T = batch.get("T_target_to_sources")
+    if T is None:
+        raise ValueError("loss motion 'odometry' needs batches with T_target_to_sources: train on bags with a pose "
+                         "topic (the training dataset built with motion=True)")
+    if T.shape[1:] != (len(config.frame_offsets), 4, 4) or not torch.isfinite(T).all():
+        raise ValueError(f"batch['T_target_to_sources'] must be finite (B, {len(config.frame_offsets)}, 4, 4), got "
+                         f"{tuple(T.shape)}")
+    T = T.clone()
+    T[..., :3, 3] /= config.odometry_scale
+    return list(T.unbind(1))
+
+
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     """One warm-up step's losses: {"loss": scalar tensor to back-propagate, plus float logs}."""
     views = views_from_batch(batch, config)
     height, width = views.target.shape[-2:]
     disparities = depth_net(views.target_aug)
+    depths = full_resolution_depths(disparities, height, width, config)
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
-    photometric, kept = forward_photometric(views, full_resolution_depths(disparities, height, width, config),
-                                            T_target_to_sources, config)
+    terms = {}
+    if config.motion == "odometry":
+        T_known = known_motion(batch, config)
+        terms["pose"] = pose_regression_loss(T_target_to_sources, T_known,
+                                             backproject(depths[0].detach(), views.inv_K))
+        T_target_to_sources = T_known
+    photometric, kept = forward_photometric(views, depths, T_target_to_sources, config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
-    return _step_result(photometric + smoothness, photometric=photometric, smoothness=smoothness, automask=kept)
+    return _step_result(photometric + smoothness + sum(terms.values()), photometric=photometric,
+                        smoothness=smoothness, automask=kept, **terms)
 
 
 @dataclass

@@ -117,6 +117,10 @@ class TrainConfig:
         if self.initial_depth is not None and not self.loss.min_depth < self.initial_depth < self.loss.max_depth:
             raise ValueError(f"training setting initial_depth must lie between loss.min_depth ({self.loss.min_depth}) "
                              f"and loss.max_depth ({self.loss.max_depth}), got {self.initial_depth!r}")
+        followup = self.followup_steps if self.followup_steps is not None else self.followup_epochs
+        if self.loss.motion == "odometry" and followup:
+            raise ValueError("loss motion 'odometry' trains the warm-up objective only: set followup_steps "
+                             f"(or followup_epochs) to 0, got {followup!r}")
         if self.ema_refresh == "validation" and not self.validate_every:
             raise ValueError("ema_refresh 'validation' refreshes the EMA copy after validations: "
                              "validate_every must be positive")
@@ -514,7 +518,8 @@ def _calibrate_and_export(run_dir: Path, nets: TrainNets, config: TrainConfig, K
                           provenance: dict) -> tuple[Path, dict | None]:
     """Validate the final live DepthNet (if there is ground truth) and export the model file.
 
-    metric_scale is the median of the per-frame median-scaling ratios: metres per model depth unit.
+    metric_scale, metres per model depth unit, is the odometry's (`loss.odometry_scale`) when the warps moved
+    with known motion, else the median of the per-frame median-scaling ratios on validation (else 1).
     """
     summary = None
     metric_scale = 1.0
@@ -523,6 +528,8 @@ def _calibrate_and_export(run_dir: Path, nets: TrainNets, config: TrainConfig, K
                                  config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
         if summary is not None:
             metric_scale = summary["median_ratio"]
+    if config.loss.motion == "odometry":
+        metric_scale = config.loss.odometry_scale
     path = export_model(run_dir / "model.pt", nets.depth, nets.pose, depth_net_name=config.depth_net,
                         depth_net_kwargs=config.depth_net_kwargs, pose_net_kwargs=config.pose_net_kwargs,
                         input_height=config.height,
