@@ -5,8 +5,8 @@ Both arms start from `--init` (a model file) and train its DepthNet with the tra
 (`monopcc.method.steps.warmup_losses`, the trainer's optimiser groups and rates) on the unaugmented training
 bags, the same batches in the same order:
 - `networks`: the model's PoseNet trained beside it at `--lr-pose` (the ordinary warm-up);
-- `true`: the ground-truth T_target→source of every triplet, its translation divided by the model's
-  `metric_scale` (metres per depth unit), in place of the PoseNet.
+- `true`: the ground-truth T_target→source of every triplet in place of the PoseNet's, its translation divided
+  by the model's `metric_scale` (metres per depth unit): the trainer's `--motion odometry` warm-up.
 Every `--every` steps each arm's DepthNet is scored on the validation bags (median-scaled Abs Rel,
 `monopcc.evaluation.scoring.evaluate_depth`). If the `true` arm keeps improving where `networks` collapses,
 the motion is what limits the depth.
@@ -23,13 +23,12 @@ import sys
 from pathlib import Path
 
 import torch
-from torch import nn
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.common import numbered_batches, rotation_vectors, true_motion_dataset, with_true_motion  # noqa: E402
+from benchmarks.common import numbered_batches, true_motion_dataset  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.evaluation.scoring import evaluate_depth  # noqa: E402
@@ -39,37 +38,6 @@ from monopcc.training.init_weights import init_from  # noqa: E402
 from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer  # noqa: E402
 
 
-class TrueMotion(Dataset):
-    """A `true_motion_dataset` whose items carry "T" (`with_true_motion`)."""
-
-    def __init__(self, dataset):
-        self.dataset = dataset
-
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index: int) -> dict:
-        return with_true_motion(self.dataset, index)
-
-
-class TruePose(nn.Module):
-    """Stands in for the PoseNet in `poses_target_to_sources`: the parameters of the batch's true motion.
-
-    The pairs come in that function's order (one block of B per source offset, the earlier frame first), so
-    the motion returned is earlier→later: T_target→source for a later source, its inverse for an earlier one.
-    Translation ÷ `metres_per_unit`. Returns axisangle, translation (len(offsets)·B, 1, 1, 3)."""
-
-    def __init__(self, offsets, metres_per_unit: float):
-        super().__init__()
-        self.offsets, self.metres_per_unit, self.T = list(offsets), metres_per_unit, None
-
-    def forward(self, pairs: torch.Tensor):
-        motion = torch.cat([torch.linalg.inv(T) if offset < 0 else T for T, offset in zip(self.T, self.offsets)])
-        axisangle = torch.as_tensor(rotation_vectors(motion), dtype=pairs.dtype)
-        translation = motion[:, :3, 3] / self.metres_per_unit
-        return axisangle.reshape(-1, 1, 1, 3), translation.to(pairs.dtype).reshape(-1, 1, 1, 3)
-
-
 def fit(args, config: TrainConfig, motion: str, metres_per_unit: float, val_set) -> list:
     """Validation rows every `args.every` steps of one arm."""
     torch.manual_seed(args.seed)
@@ -77,15 +45,14 @@ def fit(args, config: TrainConfig, motion: str, metres_per_unit: float, val_set)
     init_from(nets.depth, nets.pose, args.init)
     nets.train()
     optimizer = build_optimizer(nets, config)
-    pose = nets.pose if motion == "networks" else TruePose(config.loss.frame_offsets, metres_per_unit)
-    loader = DataLoader(TrueMotion(true_motion_dataset(args.data, config)), batch_size=config.batch_size,
+    loss = config.loss if motion == "networks" else \
+        dataclasses.replace(config.loss, motion="odometry", odometry_scale=metres_per_unit)
+    loader = DataLoader(true_motion_dataset(args.data, config), batch_size=config.batch_size,
                         shuffle=True, drop_last=True, collate_fn=collate_triplets,
                         generator=torch.Generator().manual_seed(args.seed))
     rows = []
     for step, batch in numbered_batches(loader, args.steps):
-        if isinstance(pose, TruePose):
-            pose.T = batch["T"]
-        losses = warmup_losses(nets.depth, pose, batch, config.loss)
+        losses = warmup_losses(nets.depth, nets.pose, batch, loss)
         optimizer.zero_grad(set_to_none=True)
         losses["loss"].backward()
         optimizer.step()
