@@ -247,6 +247,28 @@ def test_known_motion_drives_the_warp_in_model_units_and_trains_the_pose_net_by_
                                2 * pose_regression_loss([turned], [T], points))
 
 
+def test_known_motion_drives_both_warps_of_the_cycle(nets, ema, batch):
+    """In follow-up with known motion, neither the live nor the first-warp PoseNet moves the photometric term."""
+    from monopcc.geometry import transformation_from_parameters
+    motion = transformation_from_parameters(torch.tensor([[[0.01, -0.02, 0.005]]]), torch.tensor([[[0.02, 0.0, 0.05]]]))
+    known = dict(batch, T_target_to_sources=torch.stack([torch.linalg.inv(motion[0]), motion[0]]).expand(BATCH, 2, 4, 4))
+    odometry = dataclasses.replace(CONFIG, motion="odometry")
+    live, first = copy.deepcopy(nets["pose"]), copy.deepcopy(ema.module["pose"])
+
+    def photometric(config):
+        with torch.no_grad():
+            losses = followup_losses(nets["depth"], live, ema.module["depth"], first, known, config)
+        return losses["photometric"], losses.get("pose")
+
+    before = {name: photometric(c) for name, c in (("odometry", odometry), ("posenet", CONFIG))}
+    with torch.no_grad():
+        for p in list(live.decoder.parameters()) + list(first.decoder.parameters()):
+            p.add_(0.1 * torch.randn_like(p))
+    after = {name: photometric(c) for name, c in (("odometry", odometry), ("posenet", CONFIG))}
+    assert after["odometry"][0] == before["odometry"][0] and after["odometry"][1] != before["odometry"][1]
+    assert after["posenet"][0] != before["posenet"][0] and before["posenet"][1] is None
+
+
 def test_known_motion_needs_the_batch_s_motion_and_a_free_depth_scale(nets, batch):
     config = dataclasses.replace(CONFIG, motion="odometry")
     with pytest.raises(ValueError, match="needs batches with T_target_to_sources"):

@@ -232,24 +232,21 @@ def test_init_depth_from_takes_the_depth_net_alone(tiny_bag, tmp_path):
 
 
 def test_training_with_the_bags_odometry_as_the_motion(tiny_bag, tmp_path):
-    """`--motion odometry` through the real CLI: the regression term is logged, the exported metric scale is the
-    odometry's; a follow-up phase and bags without the pose topic are refused, naming the problem."""
+    """`--motion odometry` through the real CLI: the regression term is logged in both phases, the exported
+    metric scale is the odometry's; bags without the pose topic are refused, naming the problem."""
     from monopcc.data.bag import CAMERA_INFO_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, BagWriter
     base = [sys.executable, "-m", "training.train", "--threads", "1", "--height", str(H), "--width", str(W),
             "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}', "--pose-net-kwargs", '{"width": 8}',
             "--batch-size", "2", "--warmup-steps", "2", "--no-progress", "--motion", "odometry",
             "--odometry-scale", "0.05"]
-    _run(base + [str(tiny_bag), "--val", str(tiny_bag), "--followup-steps", "0", "--log-every", "1",
+    _run(base + [str(tiny_bag), "--val", str(tiny_bag), "--followup-steps", "1", "--log-every", "1",
                  "--run-dir", str(tmp_path / "run")])
     rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
-    steps = [r for r in rows if r["phase"] == WARMUP]
-    assert len(steps) == 2 and all(r["pose"] > 0 for r in steps)
+    steps = [r for r in rows if r["phase"] in (WARMUP, FOLLOWUP)]
+    assert [r["phase"] for r in steps] == [WARMUP, WARMUP, FOLLOWUP] and all(r["pose"] > 0 for r in steps)
     final = [r for r in rows if r["phase"] == "final"][0]
     assert load_model(tmp_path / "run" / "model.pt").metric_scale == 0.05 != pytest.approx(final["val_median_ratio"])
 
-    refused = subprocess.run(base + [str(tiny_bag), "--run-dir", str(tmp_path / "followup")], cwd=REPO,
-                             capture_output=True, text=True, timeout=120)
-    assert refused.returncode == 2 and "warm-up objective only: set followup_steps" in refused.stderr
     unposed = tmp_path / "unposed"
     with BagReader(tiny_bag) as reader, BagWriter(unposed) as writer:
         for topic, _, msg in reader.messages([IMAGE_TOPIC, CAMERA_INFO_TOPIC]):

@@ -72,7 +72,7 @@ HELP = {
     "pcp_features": "L_pcp features: ema (the first-warp encoder) or imagenet (a frozen EfficientNet-Lite0)",
     "pcp_levels": "L_pcp feature levels (0 = stride 2 … 4 = stride 32)",
     "motion": "the warm-up's warp motion: posenet (self-supervised), or odometry (known, from the training bags' "
-              "--pose-topic, e.g. robot kinematics; the PoseNet learns it by regression; warm-up only)",
+              "--pose-topic, e.g. robot kinematics; the PoseNet learns it by regression)",
     "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "
                       "metric_scale); pick it so the scene's depths lie well inside --min-depth … --max-depth",
     "depth_net": "lite (ResNet18), efficientnet_lite0 or monovit (MPViT-small)",

@@ -19,10 +19,10 @@ The cycle term takes the per-pixel minimum over sources without auto-masking: th
 comparison L(I_t, I_s) that auto-masking needs is exactly the brightness-sensitive one the cycle
 avoids.
 
-With `motion = "odometry"` the warm-up warps with the camera motion the batch carries (the bags' pose topic,
-e.g. a robot's kinematics) instead of the PoseNet's, its translation in model depth units (metres ÷
-`odometry_scale`), so the depth learns that scale; the PoseNet then learns the known motion by regression
-(`pose_regression_loss` on the target's points at the detached depth), a term only it receives.
+With `motion = "odometry"` every warp (both of the cycle's) moves with the camera motion the batch carries
+(the bags' pose topic, e.g. a robot's kinematics) instead of the nets', its translation in model depth units
+(metres ÷ `odometry_scale`), so the depth learns that scale; the PoseNet then learns the known motion by
+regression (`pose_regression_loss` on the target's points at the detached D_t), a term only it receives.
 
 With `pcp_features = "imagenet"` F are the features of a frozen ImageNet EfficientNet-Lite0 on the
 un-augmented I_t and I_s instead (the authors' later runs used a frozen pretrained network at λ ≈ 1e-3).
@@ -67,9 +67,8 @@ class LossConfig:
     stm, ema and pcp act on the cycle only; with cycle off, follow-up is the warm-up objective.
     normalise_depth: every warp uses D / mean(D) per image (Wang et al., CVPR 2018, "DDVO"), so the depth
     scale cannot drift and the PoseNet's translation carries the scale.
-    motion: the warm-up's warp moves with the PoseNet's motion ("posenet", self-supervised) or with the
-    batch's known motion ("odometry"; warm-up only), whose translation is divided by `odometry_scale`,
-    metres per model depth unit.
+    motion: the warps move with the nets' motion ("posenet", self-supervised) or with the batch's known
+    motion ("odometry"), whose translation is divided by `odometry_scale`, metres per model depth unit.
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -235,19 +234,25 @@ def known_motion(batch: dict, config: LossConfig) -> list:
     return list(T.unbind(1))
 
 
+def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config: LossConfig) -> tuple[list, dict]:
+    """The T_t→s (B,4,4) per source that the warps use, and the extra loss terms (tensors) this adds: the live
+    PoseNet's motion and none; or, with `config.motion` "odometry", the batch's known motion and the PoseNet's
+    regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached."""
+    T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
+    if config.motion != "odometry":
+        return T_target_to_sources, {}
+    T_known = known_motion(batch, config)
+    return T_known, {"pose": pose_regression_loss(T_target_to_sources, T_known,
+                                                  backproject(depth.detach(), views.inv_K))}
+
+
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     """One warm-up step's losses: {"loss": scalar tensor to back-propagate, plus float logs}."""
     views = views_from_batch(batch, config)
     height, width = views.target.shape[-2:]
     disparities = depth_net(views.target_aug)
     depths = full_resolution_depths(disparities, height, width, config)
-    T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
-    terms = {}
-    if config.motion == "odometry":
-        T_known = known_motion(batch, config)
-        terms["pose"] = pose_regression_loss(T_target_to_sources, T_known,
-                                             backproject(depths[0].detach(), views.inv_K))
-        T_target_to_sources = T_known
+    T_target_to_sources, terms = warp_motion(pose_net, views, batch, depths[0], config)
     photometric, kept = forward_photometric(views, depths, T_target_to_sources, config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     return _step_result(photometric + smoothness + sum(terms.values()), photometric=photometric,
@@ -262,10 +267,12 @@ class _FirstWarp:
     target_features: list      # encoder features of I_t (None unless asked)
 
 
-def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig, with_target_features: bool):
+def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig, with_target_features: bool,
+                           T_known: list | None = None):
     """D_s, T_s→t and encoder features from the first-warp nets, one batched encoder call.
 
-    T_s→t is the inverse of the T_t→s these nets predict for the same (earlier, later) pair.
+    T_s→t is the inverse of the T_t→s these nets predict for the same (earlier, later) pair, or of `T_known`
+    (one (B,4,4) T_t→s per source) when given.
     """
     batch = views.target.shape[0]
     first_source = batch if with_target_features else 0
@@ -277,7 +284,8 @@ def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig
     per_source = [[feature[i:i + batch] for feature in sources_features]
                   for i in range(0, len(views.sources) * batch, batch)]
     target_features = [feature[:batch] for feature in features] if with_target_features else None
-    T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
+    T_target_to_sources = T_known if T_known is not None else \
+        poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     return _FirstWarp(list(depths), [invert_pose(T) for T in T_target_to_sources], per_source, target_features)
 
 
@@ -294,25 +302,27 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     target_features = depth_net.encoder(views.target_aug)
     disparities = depth_net.decoder(target_features)
     depths = full_resolution_depths(disparities, height, width, config)
-    T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
+    T_target_to_sources, motion_terms = warp_motion(pose_net, views, batch, depths[0], config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     if not config.cycle:
         photometric, _ = forward_photometric(views, depths, T_target_to_sources, config)
-        return _step_result(photometric + smoothness, photometric=photometric, smoothness=smoothness)
+        return _step_result(photometric + smoothness + sum(motion_terms.values()), photometric=photometric,
+                            smoothness=smoothness, **motion_terms)
 
     ema_features = config.pcp and config.pcp_features == "ema"
     no_grad = torch.no_grad() if config.ema else contextlib.nullcontext()
     with no_grad:
         first = first_warp_predictions(first_depth_net, first_pose_net, views, config,
-                                       with_target_features=ema_features and config.ema)
+                                       with_target_features=ema_features and config.ema,
+                                       T_known=T_target_to_sources if config.motion == "odometry" else None)
         transplanted = [warp_target_to_source(views.target, source, depth, T, views.K, views.inv_K, config.stm,
                                               config.stm_amplitude_mix, config.stm_all_axes,
                                               config.stm_zero_out_of_range)[1]
                         for source, depth, T in zip(views.sources, first.depth_sources, first.T_source_to_targets)]
     photometric, _, grids = warped_photometric(views, transplanted, depths, T_target_to_sources,
                                                reduction=config.source_reduction)
-    loss = photometric + smoothness
-    terms = {"photometric": photometric, "smoothness": smoothness}
+    loss = photometric + smoothness + sum(motion_terms.values())
+    terms = {"photometric": photometric, "smoothness": smoothness, **motion_terms}
     if config.pcp:
         features_target, features_sources = _perceptual_features(views, first, target_features, config,
                                                                  perceptual_net)

@@ -117,10 +117,6 @@ class TrainConfig:
         if self.initial_depth is not None and not self.loss.min_depth < self.initial_depth < self.loss.max_depth:
             raise ValueError(f"training setting initial_depth must lie between loss.min_depth ({self.loss.min_depth}) "
                              f"and loss.max_depth ({self.loss.max_depth}), got {self.initial_depth!r}")
-        followup = self.followup_steps if self.followup_steps is not None else self.followup_epochs
-        if self.loss.motion == "odometry" and followup:
-            raise ValueError("loss motion 'odometry' trains the warm-up objective only: set followup_steps "
-                             f"(or followup_epochs) to 0, got {followup!r}")
         if self.ema_refresh == "validation" and not self.validate_every:
             raise ValueError("ema_refresh 'validation' refreshes the EMA copy after validations: "
                              "validate_every must be positive")
