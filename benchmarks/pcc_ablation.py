@@ -64,7 +64,7 @@ def arm_config(arm: str, args) -> TrainConfig:
     recipe, loss = ARMS[arm]
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
-    loss = {**loss, "automask": args.automask}
+    loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale}
     shared = dict(height=args.height, width=args.width, batch_size=args.batch_size, depth_net=args.depth_net,
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
@@ -102,6 +102,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--automask", action=argparse.BooleanOptionalAction, default=True,
                         help="the auto-mask of forward warping (baseline, abt), as in the warm-up")
+    parser.add_argument("--motion", default="posenet", choices=("posenet", "odometry"),
+                        help="the warps' motion in every arm: the nets', or the bags' odometry (the training "
+                             "bags' /ground_truth/odom), which leaves the photometric objective alone to compare")
+    parser.add_argument("--odometry-scale", type=float, default=0.01,
+                        help="with --motion odometry: metres per depth unit, the warm-up's (its metric_scale)")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--train-only", action="store_true",
                         help="train the arms (e.g. several processes, each some arms) and stop; a later run "

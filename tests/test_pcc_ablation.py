@@ -63,3 +63,12 @@ def test_arms_branch_from_one_warmup_and_are_compared_with_the_baseline(bags, tm
 def test_unknown_arm_is_refused(bags):
     run = ablation(["--data", str(bags / "data.yaml"), "--test", str(bags / "test"), "--arms", "no_everything"])
     assert run.returncode == 2 and "unknown arm 'no_everything'" in run.stderr
+
+
+def test_known_motion_reaches_every_arm():
+    from benchmarks.pcc_ablation import ARMS, arm_config, build_parser
+    args = build_parser().parse_args(["--data", "d.yaml", "--test", "t", "--motion", "odometry",
+                                      "--odometry-scale", "0.23"])
+    configs = [arm_config(arm, args) for arm in ARMS]
+    assert all(c.loss.motion == "odometry" and c.loss.odometry_scale == 0.23 for c in configs)
+    assert arm_config("release", build_parser().parse_args(["--data", "d", "--test", "t"])).loss.motion == "posenet"
