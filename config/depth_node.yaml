@@ -21,7 +21,7 @@
     use_camera_info: true    # take intrinsics from `camera_info` (must match the image size)
     odom_frame: odom         # frame_id of `odom`
     camera_frame: ""         # child_frame_id of `odom`; "" = the image's frame_id
-    pose_scale: 1.0          # metres per PoseNet translation unit (monocular scale is unknown)
+    pose_scale: 1.0          # factor on the odometry's translation (the PoseNet's, at the model's depth scale)
     publish_depth: true      # `depth/image_rect` (32FC1 metres) and `depth/camera_info`
     publish_colored: true    # `depth/colored` (bgr8), only while subscribed
     publish_points: true     # `points` (PointCloud2), only while subscribed

@@ -90,7 +90,8 @@ PARAMETERS = {
     "use_camera_info": (True, "take intrinsics from `camera_info` when it is published", {}),
     "odom_frame": ("odom", "frame_id of `odom`", {}),
     "camera_frame": ("", "child_frame_id of `odom`; empty = the image's frame_id", {}),
-    "pose_scale": (1.0, "metres per PoseNet translation unit (monocular scale is unknown)", _float_range(1e-6, 1e6)),
+    "pose_scale": (1.0, "factor on the odometry's translation, which is the PoseNet's at the model's stored depth scale "
+                        "(metres when the model's scale is metric)", _float_range(1e-6, 1e6)),
     "publish_depth": (True, "publish `depth/image_rect` and `depth/camera_info`", {}),
     "publish_colored": (True, "publish `depth/colored` while it has subscribers", {}),
     "publish_points": (True, "publish `points` while it has subscribers", {}),
@@ -442,7 +443,8 @@ class DepthNodeCore:
             colors = resize_colours(rgb, out_h, out_w) if self.param("points_rgb") else None
             self.points_pub.publish(cv.point_cloud(depth, self._rays(K_normalised, out_h, out_w), header, colors))
             self.stats.published[POINTS_TOPIC] += 1
-        odometry = self.odometry.advance(prediction.T_prev_to_curr, stamp, self.param("pose_scale"))
+        odometry = self.odometry.advance(prediction.T_prev_to_curr, stamp,
+                                         self.engine.metres_per_depth * self.param("pose_scale"))
         if self.param("publish_odom"):
             child = self.param("camera_frame") or header.frame_id
             self.odom_pub.publish(cv.odometry(odometry.odom_T_cam, header, self.param("odom_frame"), child,

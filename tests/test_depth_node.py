@@ -216,6 +216,29 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     assert pose_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
 
 
+def test_odometry_is_in_the_model_s_metres_times_pose_scale(graph, tmp_path):
+    """The same networks stored with metric_scale 1 and 2.5: the second node's odometry moves 2.5 × 0.4 as far."""
+    from nav_msgs.msg import Odometry
+    from random_model import random_model_file
+    context, add = graph
+    client = add(rclpy.create_node("viewer", context=context))
+    translations = []
+    for name, metric_scale, pose_scale in (("unit", 1.0, 1.0), ("scaled", 2.5, 0.4)):
+        model = random_model_file(tmp_path / f"{name}.pt", width=16, metric_scale=metric_scale)
+        node = add(_depth_node(context, model, remap=[("image", f"{name}/image"), ("odom", f"{name}/odom")],
+                               pose_scale=pose_scale))
+        images = client.create_publisher(Image, f"{name}/image", 10)
+        odom = []
+        client.create_subscription(Odometry, f"{name}/odom", odom.append, 10)
+        assert wait_for(lambda: images.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
+        for second in (1, 2):
+            images.publish(rgb8_image(stamp_sec=second))
+            assert wait_for(lambda: len(odom) == second, 10.0)
+        translations.append(pose_from_odometry(odom[-1])[:3, 3])
+    assert np.linalg.norm(translations[0]) > 1e-6
+    np.testing.assert_allclose(translations[1], translations[0] * 2.5 * 0.4, rtol=1e-4, atol=1e-9)
+
+
 def test_parameters_are_validated_with_reasons(graph, random_model):
     context, add = graph
     node = add(_depth_node(context, random_model))
