@@ -1,7 +1,9 @@
 """The dataset description of monopcc-train: a YAML of train/val bags and topics, checked key by key."""
 import argparse
+import dataclasses
 
 import pytest
+import torch
 from torch.utils.data import ConcatDataset
 
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC
@@ -72,3 +74,21 @@ def test_augment_and_perturbation_flags_apply_over_the_data_file(bags):
     assert (flagged.augment, flagged.perturbation) == (False, "global+local")
     bare = DataSpec.from_args(parser.parse_args([str(folder / "a")]))
     assert (bare.augment, bare.perturbation) == (True, "none")
+
+
+def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path):
+    """build_dataset(motion=True): the recording layout's odometry by default, or the topic a bag's entry names."""
+    from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter, MissingTopicError
+    folder, (a, _) = bags
+    robot = tmp_path / "robot"
+    with BagReader(a) as reader, BagWriter(robot) as writer:  # the same recording, its odometry renamed
+        for topic, _, msg in reader.messages(list(reader.topics)):
+            writer.write("/robot/endoscope_pose" if topic == ODOM_GT_TOPIC else topic, msg)
+    (tmp_path / "data.yaml").write_text(f"train: [{a}, {{bag: {robot}, topics: {{pose: /robot/endoscope_pose}}}}]\n")
+    spec = DataSpec.from_yaml(tmp_path / "data.yaml")
+    both = build_dataset(spec.train, TrainConfig(height=64, width=64), augment=False, motion=True)
+    assert torch.equal(both[0]["T_target_to_sources"], both[3]["T_target_to_sources"])
+    assert torch.isfinite(both[0]["T_target_to_sources"]).all()
+    with pytest.raises(MissingTopicError, match=f"{robot} has no topic '{ODOM_GT_TOPIC}'"):
+        build_dataset([spec.train[0], dataclasses.replace(spec.train[1], topics={})], TrainConfig(height=64, width=64),
+                      augment=False, motion=True)
