@@ -13,6 +13,7 @@ bundled model's; or, without it, a warm-up trained here per seed from the ImageN
 | `paper_pcp` | the paper's recipe with L_pcp (EMA-encoder features, `--pcp-distance`, `--pcp-weight`) |
 | `release` | the authors' released follow-up trainer (`--recipe release`) |
 | `release_pcp` | the release with L_pcp on frozen ImageNet EfficientNet-Lite0 features at `--pcp-weight` |
+| `release_paper_rate` | the release at the paper's follow-up rate, 5e-5 (the release's 2e-5 alone against it) |
 
 Each model is scored on the validation bags (choose settings there) and on the held-out test bags, clean
 and under `--corruptions` (`monopcc.evaluation.scoring.corrupt`). Seeds change the follow-up's data order,
@@ -48,20 +49,21 @@ from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402
 
-ARMS = {  # arm → (recipe, loss settings)
-    "baseline": ("paper", {"cycle": False}),
-    "abt": ("paper", {"cycle": False, "abt": True}),
-    "paper": ("paper", {"pcp_weight": 0.0}),
-    "paper_pcp": ("paper", {}),
-    "release": ("release", {}),
-    "release_pcp": ("release", {"pcp_features": "imagenet"}),
+ARMS = {  # arm → (recipe, loss settings, training settings)
+    "baseline": ("paper", {"cycle": False}, {}),
+    "abt": ("paper", {"cycle": False, "abt": True}, {}),
+    "paper": ("paper", {"pcp_weight": 0.0}, {}),
+    "paper_pcp": ("paper", {}, {}),
+    "release": ("release", {}, {}),
+    "release_pcp": ("release", {"pcp_features": "imagenet"}, {}),
+    "release_paper_rate": ("release", {}, {"lr_followup": 5e-5}),
 }
 TABLE_METRICS = ("abs_rel", "rmse", "a1", "correlation")
 
 
 def arm_config(arm: str, args) -> TrainConfig:
     """The follow-up TrainConfig of `arm`: its recipe, then the shared sizes and schedule, then its losses."""
-    recipe, loss = ARMS[arm]
+    recipe, loss, training = ARMS[arm]
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
     loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale}
@@ -69,7 +71,7 @@ def arm_config(arm: str, args) -> TrainConfig:
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
                   ema_every=args.ema_every, validate_every=args.validate_every, validate_frames=args.validate_frames,
-                  checkpoint_every=args.followup_steps, autocast_bf16=args.bf16, progress=False)
+                  checkpoint_every=args.followup_steps, autocast_bf16=args.bf16, progress=False, **training)
     return resolve(recipe, shared, loss)
 
 

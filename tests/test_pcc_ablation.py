@@ -72,3 +72,5 @@ def test_known_motion_reaches_every_arm():
     configs = [arm_config(arm, args) for arm in ARMS]
     assert all(c.loss.motion == "odometry" and c.loss.odometry_scale == 0.23 for c in configs)
     assert arm_config("release", build_parser().parse_args(["--data", "d", "--test", "t"])).loss.motion == "posenet"
+    rates = {arm: arm_config(arm, args).lr_followup for arm in ("paper", "release", "release_paper_rate")}
+    assert rates == {"paper": 5e-5, "release": 2e-5, "release_paper_rate": 5e-5}
