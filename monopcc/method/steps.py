@@ -227,8 +227,8 @@ def known_motion(batch: dict, config: LossConfig) -> list:
         raise ValueError("loss motion 'odometry' needs batches with T_target_to_sources: train on bags with a pose "
                          "topic (the training dataset built with motion=True)")
     if T.shape[1:] != (len(config.frame_offsets), 4, 4) or not torch.isfinite(T).all():
-        raise ValueError(f"batch['T_target_to_sources'] must be finite (B, {len(config.frame_offsets)}, 4, 4), got "
-                         f"{tuple(T.shape)}")
+        raise ValueError(f"batch['T_target_to_sources'] must be finite, of shape (B, {len(config.frame_offsets)}, 4, 4);"
+                         f" got shape {tuple(T.shape)} with {int((~torch.isfinite(T)).sum())} non-finite values")
     T = T.clone()
     T[..., :3, 3] /= config.odometry_scale
     return list(T.unbind(1))
