@@ -255,3 +255,22 @@ def test_training_with_the_bags_odometry_as_the_motion(tiny_bag, tmp_path):
                              cwd=REPO, capture_output=True, text=True, timeout=120)
     assert missing.returncode == 2 and "Traceback" not in missing.stderr
     assert f"bag {unposed} has no topic '{ODOM_GT_TOPIC}'" in missing.stderr
+
+
+def test_resume_keeps_the_run_s_threads_unless_told(tiny_bag, tmp_path):
+    """config.json records the threads a run used; `--resume` takes them again (not the process default, here
+    OMP_NUM_THREADS=2), and `--threads` beside it wins."""
+    run = tmp_path / "run"
+    env = {**os.environ, "OMP_NUM_THREADS": "2"}
+
+    def train_cli(*argv):
+        done = subprocess.run([sys.executable, "-m", "training.train", *argv], cwd=REPO, capture_output=True,
+                              text=True, timeout=300, env=env)
+        assert done.returncode == 0, done.stderr[-3000:]
+        return json.loads((run / "config.json").read_text())["resolved"]["threads"]
+
+    common = ["--height", str(H), "--width", str(W), "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}',
+              "--pose-net-kwargs", '{"width": 8}', "--batch-size", "2", "--followup-steps", "0", "--no-progress"]
+    assert train_cli(str(tiny_bag), "--run-dir", str(run), "--threads", "1", "--warmup-steps", "1", *common) == 1
+    assert train_cli("--resume", str(run), "--override", "--warmup-steps", "2") == 1
+    assert train_cli("--resume", str(run), "--override", "--warmup-steps", "3", "--threads", "2") == 2

@@ -156,7 +156,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--init-pose-from", type=Path, metavar="PATH",
                         help="the PoseNet alone from a previous run, a model file or an official folder (after "
                              "--init-from)")
-    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's; with --resume, the run's)")
     _add_config_flags(parser)
     return parser
 
@@ -215,6 +215,8 @@ def main(argv: list[str] | None = None) -> int:
         saved = json.loads((args.resume / "config.json").read_text()) if (args.resume / "config.json").is_file() else None
         if saved is None:
             parser.error(f"{args.resume}: no config.json, not a run directory")
+        if not args.threads and saved.get("resolved", {}).get("threads"):
+            torch.set_num_threads(saved["resolved"]["threads"])  # the run's own, unless --threads says otherwise
         try:
             base = checkpoint_config(latest_checkpoint(args.resume))
             config = _config_from_args(args, base)

@@ -593,7 +593,8 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
         check_run_dir(run_dir, _bytes_needed(nets, config))
         resolved = {"world_size": info.world_size, "global_batch_size": config.batch_size * info.world_size,
                     "steps_per_epoch": schedule.steps_per_epoch, "warmup_steps": schedule.warmup_steps,
-                    "followup_steps": schedule.followup_steps, "train_triplets": len(train_set)}
+                    "followup_steps": schedule.followup_steps, "train_triplets": len(train_set),
+                    "threads": torch.get_num_threads()}
         document = {"train": config.to_json(), "resolved": resolved, **(run_info or {})}
         (run_dir / "config.json").write_text(json.dumps(document, indent=2) + "\n")
     log = _Log(run_dir / "log.jsonl", info.is_main)
