@@ -29,6 +29,7 @@ from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import Image
 
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagReader, image_from_msg
+from monopcc.data.dataset import collate_triplets
 from monopcc.data.images import encode_rgb8
 from monopcc.data.spec import DataSpec, build_dataset
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
@@ -235,24 +236,14 @@ def true_motion_dataset(data: Path, config: TrainConfig):
     return build_dataset(DataSpec.from_yaml(data).train, config, augment=False, ground_truth=True, motion=True)
 
 
-def with_true_motion(dataset, index: int) -> dict:
-    """Item `index` of a `true_motion_dataset` plus "T": its "T_target_to_sources" as a list, one (4,4) per source."""
-    item = dataset[index]
-    item["T"] = list(item["T_target_to_sources"].unbind(0))
-    return item
-
-
 def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
     """`count` evenly spaced training triplets in batches: the collated tensors plus "T" (one (B,4,4) true
     T_target→source per source) and "depth_gt" (B,1,H,W) metres."""
     dataset = true_motion_dataset(data, config)
-    items = [with_true_motion(dataset, int(i)) for i in np.linspace(0, len(dataset) - 1, count).astype(int)]
-    batches = []
-    for start in range(0, count, batch_size):
-        chunk = items[start:start + batch_size]
-        batch = {k: torch.stack([it[k] for it in chunk]) for k in ("frames", "frames_aug", "K", "inv_K", "depth_gt")}
-        batch["T"] = [torch.stack([it["T"][s] for it in chunk]) for s in range(len(chunk[0]["T"]))]
-        batches.append(batch)
+    items = [dataset[int(i)] for i in np.linspace(0, len(dataset) - 1, count).astype(int)]
+    batches = [collate_triplets(items[start:start + batch_size]) for start in range(0, count, batch_size)]
+    for batch in batches:
+        batch["T"] = list(batch["T_target_to_sources"].unbind(1))
     return batches
 
 

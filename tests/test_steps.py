@@ -199,12 +199,11 @@ class _FixedDepth(torch.nn.Module):
 
     def __init__(self, depth: torch.Tensor):
         super().__init__()
-        self.gain = torch.nn.Parameter(torch.ones(()))
         min_disp, max_disp = 1 / CONFIG.max_depth, 1 / CONFIG.min_depth
         self.disparity = (1 / depth - min_disp) / (max_disp - min_disp)
 
     def forward(self, images):
-        return [self.gain * self.disparity]
+        return [self.disparity]
 
 
 def test_known_motion_drives_the_warp_in_model_units_and_trains_the_pose_net_by_regression():
