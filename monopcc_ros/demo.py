@@ -5,7 +5,7 @@ Three processes, the installed executables (`ros2 run monopcc_ros …` finds the
 `OUT/output_bag`, and `bag_play --clock` playing the sample bag's images and camera_info in real time. When
 the node has handled every frame, the recorder and the node are stopped with SIGINT and the recording is
 scored: frames processed and latency (from the node's own /diagnostics, recorded with the rest), Abs Rel
-against the bag's ground truth, odometry ATE. It leaves in OUT: `frames/NNNN.png` (input | depth | ground
+against the bag's ground truth, odometry ATE and path ratio. It leaves in OUT: `frames/NNNN.png` (input | depth | ground
 truth | error), `preview.mp4`, `trajectory.png`, `summary.json`, `logs/` (each process's output), and
 prints a short table.
 """
@@ -35,7 +35,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
                               image_from_msg)
-from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map  # noqa: E402
+from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map, path_length_ratios  # noqa: E402
 from monopcc.evaluation.scoring import aligned_trajectory  # noqa: E402
 from monopcc.evaluation.visualize import colorize_depth, colorize_error  # noqa: E402
 from monopcc.messages import pose_from_odometry, stamp_to_ns  # noqa: E402
@@ -308,11 +308,14 @@ def score(bag: Path, output_bag: Path, out: Path, fps: float) -> dict:
     stamps = [s for s in sorted(odom) if s in gt_pose]
     if len(stamps) > 2:
         odom_T_cam = np.stack([odom[s] for s in stamps])
-        gt, aligned = aligned_trajectory(np.stack([gt_pose[s] for s in stamps]),
-                                         np.linalg.inv(odom_T_cam[:-1]) @ odom_T_cam[1:])
+        gt_odom_T_cam = np.stack([gt_pose[s] for s in stamps])
+        local = np.linalg.inv(odom_T_cam[:-1]) @ odom_T_cam[1:]
+        gt, aligned = aligned_trajectory(gt_odom_T_cam, local)
         ate = compute_ate(gt, aligned)
         plot_trajectory(gt, aligned, ate, out / "trajectory.png")
-        result.update(ate_m=round(ate, 6), trajectory_plot=str(out / "trajectory.png"))
+        ratios = path_length_ratios(np.linalg.inv(gt_odom_T_cam[:-1]) @ gt_odom_T_cam[1:], local)
+        result.update(ate_m=round(ate, 6), odometry_path_ratio=round(float(np.median(ratios)), 3),
+                      trajectory_plot=str(out / "trajectory.png"))
     return result
 
 
@@ -344,6 +347,8 @@ def table(summary: dict) -> str:
         ("backend / device", f"{summary['backend']} / {summary['device']}", ""),
         ("Abs Rel, median-scaled / metric", f"{summary['abs_rel_median_scaled']} / {summary['abs_rel_metric']}", ""),
         ("odometry ATE (scale-aligned)", f"{summary.get('ate_m')} m", ""),
+        ("odometry path ÷ true path", f"{summary.get('odometry_path_ratio')}",
+         "median of 5-frame snippets; 1 where the odometry is metric"),
     ]
     width = max(len(r[0]) for r in rows)
     value_width = max(len(r[1]) for r in rows)

@@ -332,3 +332,4 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     assert summary["stamp_age_ms_median"] is not None and abs(summary["stamp_age_ms_median"]) < 1000  # sim time
     printed = capsys.readouterr().out
     assert "frames processed" in printed and "receive→publish median / p95" in printed and "pictures:" in printed
+    assert summary["odometry_path_ratio"] > 0 and "odometry path ÷ true path" in printed

@@ -72,6 +72,16 @@ def test_metric_scale_without_median_scaling_equals_median_scaling_at_that_ratio
     assert unscaled.rows[0]["abs_rel"] > 2 * median.rows[0]["abs_rel"]
 
 
+def test_path_ratio_reads_the_odometry_at_the_stored_metric_scale(bag, models, tmp_path):
+    settings = EvalSettings(pictures=0)
+    unit = evaluate_model(resolve_model(models[0]), [bag], settings).summary()
+    scaled = evaluate_model(resolve_model(_export(tmp_path / "scaled.pt", 0, metric_scale=2.5)), [bag],
+                            settings).summary()
+    assert unit["snippets"] == FRAMES - 2 and unit["path_ratio_mean"] > 0
+    assert scaled["path_ratio_mean"] == pytest.approx(2.5 * unit["path_ratio_mean"], rel=1e-6)
+    assert scaled["ate_mean"] == pytest.approx(unit["ate_mean"], rel=1e-6)  # ATE fits its own scale
+
+
 def test_compare_reports_paired_t_test_p_values_per_metric(bag, models, tmp_path):
     assert main([str(bag), "--compare", str(models[0]), str(models[1]), "--report", str(tmp_path),
                  "--pictures", "0"]) == 0

@@ -76,3 +76,20 @@ def test_evaluate_pose_snippets_runs_the_official_loop(pose_ref):
     assert res[0] == pytest.approx(float(pose_ref["re_gt_first"]), rel=1e-9)
     with pytest.raises(ValueError, match="matching"):
         metrics.evaluate_pose_snippets(gt, pred[:2])
+
+
+def test_path_length_ratio_is_the_odometry_scale_over_each_snippet(pose_ref):
+    gt = np.array(pose_ref["gt_local_poses"], dtype=np.float64)
+    half = gt.copy()
+    half[:, :3, 3] *= 0.5
+    ratios = metrics.path_length_ratios(gt, half)
+    assert ratios.shape == (len(gt) - 1,) and np.allclose(ratios, 0.5)
+    # A wrong direction keeps the distance travelled; the ratio measures scale, not heading
+    flipped = gt.copy()
+    flipped[:, :3, 3] *= -1
+    assert np.allclose(metrics.path_length_ratios(gt, flipped), 1.0)
+    still = gt.copy()
+    still[:, :3, 3] = 0.0
+    assert metrics.path_length_ratios(still, gt).size == 0  # no true path, no ratio
+    with pytest.raises(ValueError, match="matching"):
+        metrics.path_length_ratios(gt, half[:2])

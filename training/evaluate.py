@@ -87,7 +87,7 @@ def _fmt(value) -> str:
 
 
 def summary_markdown(summaries: list[dict], comparison: dict | None, settings: EvalSettings) -> str:
-    columns = list(DEPTH_ERROR_NAMES) + ["ate_mean", "re_mean"] + list(DIAGNOSTIC_NAMES)
+    columns = list(DEPTH_ERROR_NAMES) + ["ate_mean", "re_mean", "path_ratio_mean"] + list(DIAGNOSTIC_NAMES)
     lines = [f"Median scaling: {'per frame' if settings.median_scaling else 'off (metric)'}; "
              f"ground truth in ({settings.gt_min_depth}, {settings.gt_max_depth}) m. floor_abs_rel: a constant "
              f"depth per frame, median-scaled; correlation: Pearson's r of predicted and true depth per frame.", "",

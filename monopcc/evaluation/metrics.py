@@ -138,3 +138,22 @@ def evaluate_pose_snippets(gt_local_poses: np.ndarray, pred_local_poses: np.ndar
         ates.append(compute_ate(gt_xyz, pred_xyz))
         res.append(compute_re(gt_rotations, pred_rotations))
     return np.array(ates), np.array(res)
+
+
+def path_length_ratios(gt_local_poses: np.ndarray, pred_local_poses: np.ndarray,
+                       track_length: int = TRACK_LENGTH) -> np.ndarray:
+    """Predicted ÷ true distance travelled over each snippet of `evaluate_pose_snippets` (same loop): the
+    odometry's scale, 1 where its translation is metric. Snippets whose true path is zero are left out.
+
+    gt/pred local poses (N,4,4), translations in the same unit (metres for a metric model).
+    """
+    gt_steps = np.linalg.norm(np.asarray(gt_local_poses, dtype=np.float64)[:, :3, 3], axis=1)
+    pred_steps = np.linalg.norm(np.asarray(pred_local_poses, dtype=np.float64)[:, :3, 3], axis=1)
+    if gt_steps.shape != pred_steps.shape:
+        raise ValueError(f"need matching (N,4,4) poses, got {np.shape(gt_local_poses)} and {np.shape(pred_local_poses)}")
+    ratios = []
+    for i in range(len(gt_steps) - 1):
+        true_path = gt_steps[i:i + track_length - 1].sum()
+        if true_path > 0:
+            ratios.append(pred_steps[i:i + track_length - 1].sum() / true_path)
+    return np.array(ratios)

@@ -7,7 +7,8 @@ the demo and the benchmarks call it; the metrics themselves are `monopcc.evaluat
 Depth (per frame, then averaged): the prediction is resized to the ground truth's resolution, the
 mask keeps ground truth in (gt_min_depth, gt_max_depth), the prediction is median-scaled per frame
 (off for metric models) and clipped, as the official evaluation. Pose: ATE of 5-frame snippets with
-one least-squares scale (SfMLearner convention) and RE.
+one least-squares scale (SfMLearner convention) and RE, and the path ratio: the snippet's distance travelled
+at the model's stored metric scale ÷ the true one (1 for metric odometry; ATE is blind to it).
 """
 from __future__ import annotations
 
@@ -26,10 +27,10 @@ from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
-                                        evaluate_pose_snippets)
+                                        evaluate_pose_snippets, path_length_ratios)
 
 DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
-POSE_METRICS = ("ate", "re")
+POSE_METRICS = ("ate", "re", "path_ratio")
 from monopcc.networks import pose_target_to_source
 
 
@@ -157,8 +158,8 @@ class Evaluation:
 
     model: str
     rows: list = field(default_factory=list)             # one dict per frame: bag, stamp_ns, errors, ratio
-    snippets: dict = field(default_factory=lambda: {"ate": [], "re": []})
-    trajectories: list = field(default_factory=list)     # per bag: (gt odom_T_cam (N,4,4), pred local (N−1,4,4))
+    snippets: dict = field(default_factory=lambda: {name: [] for name in POSE_METRICS})
+    trajectories: list = field(default_factory=list)     # per bag: (gt odom_T_cam (N,4,4), pred local (N−1,4,4) m)
     pictures: list = field(default_factory=list)         # (name, image, pred depth m, gt depth m)
 
     def summary(self) -> dict:
@@ -221,10 +222,13 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
             pred_local = np.concatenate([predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1]
                                                              .to(settings.device))
                                          for i in range(0, len(images) - 1, settings.batch_size)])
+            pred_local[:, :3, 3] *= to_metres
             gt = np.stack([f.odom_T_cam for f in frames])
-            ates, res = evaluate_pose_snippets(np.linalg.inv(gt[:-1]) @ gt[1:], pred_local)
+            gt_local = np.linalg.inv(gt[:-1]) @ gt[1:]
+            ates, res = evaluate_pose_snippets(gt_local, pred_local)
             result.snippets["ate"] += ates.tolist()
             result.snippets["re"] += res.tolist()
+            result.snippets["path_ratio"] += path_length_ratios(gt_local, pred_local).tolist()
             result.trajectories.append((str(bag), gt, pred_local))
     if not result.rows and not result.snippets["ate"]:
         raise ValueError(f"no ground truth (depth or pose) in {', '.join(map(str, bags))}")
