@@ -95,3 +95,33 @@ def test_depth_fit_trains_the_depth_net_with_the_true_motion_and_with_the_pose_n
     # the DepthNet trains in both arms: its validation score moves
     assert rows[0]["val_abs_rel"] != rows[1]["val_abs_rel"] and rows[2]["val_abs_rel"] != rows[3]["val_abs_rel"]
     assert len(re.findall(r"^\s+(true|networks)\s+\d+ ", run.stdout, re.M)) == 4
+
+
+def test_perturbed_motion_composes_a_rigid_error_of_the_given_spread():
+    from benchmarks.depth_fit import perturbed_motion
+    from monopcc.geometry import transformation_from_parameters
+    count = 4000
+    T = transformation_from_parameters(torch.randn(count, 1, 3, dtype=torch.float64) * 0.1,
+                                       torch.randn(count, 1, 3, dtype=torch.float64) * 1e-3).reshape(count // 2, 2, 4, 4)
+    noisy = perturbed_motion(T, 3e-4, 0.005, torch.Generator().manual_seed(0))
+    error = torch.linalg.inv(T) @ noisy
+    R = error[..., :3, :3]
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-12)
+    assert error[..., :3, 3].std().item() == pytest.approx(3e-4, rel=0.05)
+    # the rotation angle of N(0, σ²) per axis: a Maxwell distribution, mean 2σ·sqrt(2/π)
+    angle = torch.arccos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert angle.mean().item() == pytest.approx(2 * 0.005 * (2 / torch.pi) ** 0.5, rel=0.05)
+    assert torch.equal(perturbed_motion(T, 0.0, 0.0, torch.Generator().manual_seed(0)), T)
+
+
+def test_depth_fit_noisy_arm_without_noise_is_the_true_arm(data, one_step_run):
+    bag = json.loads((data / "data.yaml").read_text())["train"][0]
+    (data / "with_val.yaml").write_text(json.dumps({"train": [bag], "val": [bag]}))
+    common = ("--data", str(data / "with_val.yaml"), "--init", str(one_step_run / "model.pt"), "--steps", "1",
+              "--every", "1", "--validate-frames", "4", "--batch-size", "2", "--motion", "true", "noisy")
+    runs = [benchmark("depth_fit", *common, "--noise-mm", mm, "--noise-deg", mm) for mm in ("0", "2")]
+    rows = [[json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")] for run in runs]
+    (true_0, noisy_0), (true_2, noisy_2) = rows
+    assert noisy_0["motion"] == "noisy" and noisy_0["loss"] == true_0["loss"]
+    assert true_2["loss"] == true_0["loss"] and noisy_2["loss"] != true_2["loss"]  # 2 mm, 2° per axis moves it
+    assert "noisy motion: 2 mm, 2° per axis" in runs[1].stdout
