@@ -16,7 +16,7 @@ the motion is what limits the depth.
 
     .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \\
         --init models/monopcc_efficientnet_synthetic.pt --motion true networks --steps 150
-    .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \
+    .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \\
         --init models/monopcc_efficientnet_synthetic.pt --motion noisy --noise-mm 0.3 --noise-deg 0.3
 """
 from __future__ import annotations

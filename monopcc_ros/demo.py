@@ -5,9 +5,9 @@ Three processes, the installed executables (`ros2 run monopcc_ros …` finds the
 `OUT/output_bag`, and `bag_play --clock` playing the sample bag's images and camera_info in real time. When
 the node has handled every frame, the recorder and the node are stopped with SIGINT and the recording is
 scored: frames processed and latency (from the node's own /diagnostics, recorded with the rest), Abs Rel
-against the bag's ground truth, odometry ATE and path ratio. It leaves in OUT: `frames/NNNN.png` (input | depth | ground
-truth | error), `preview.mp4`, `trajectory.png`, `summary.json`, `logs/` (each process's output), and
-prints a short table.
+against the bag's ground truth, odometry ATE and path ratio. It leaves in OUT: `frames/NNNN.png` (input |
+depth | ground truth | error), `preview.mp4`, `trajectory.png`, `summary.json`, `logs/` (each process's
+output), and prints a short table.
 """
 from __future__ import annotations
 

@@ -102,7 +102,8 @@ def test_perturbed_motion_composes_a_rigid_error_of_the_given_spread():
     from monopcc.geometry import transformation_from_parameters
     count = 4000
     T = transformation_from_parameters(torch.randn(count, 1, 3, dtype=torch.float64) * 0.1,
-                                       torch.randn(count, 1, 3, dtype=torch.float64) * 1e-3).reshape(count // 2, 2, 4, 4)
+                                       torch.randn(count, 1, 3, dtype=torch.float64) * 1e-3)
+    T = T.reshape(count // 2, 2, 4, 4)
     noisy = perturbed_motion(T, 3e-4, 0.005, torch.Generator().manual_seed(0))
     error = torch.linalg.inv(T) @ noisy
     R = error[..., :3, :3]

@@ -8,8 +8,8 @@ Depth (per frame, then averaged): the prediction is resized to the ground truth'
 keeps ground truth in (--gt-min-depth, cap), the prediction is median-scaled per frame (switch off with
 --no-median-scaling for metric models) and clipped, as the official evaluation. Pose: ATE of 5-frame
 snippets with one least-squares scale (SfMLearner convention) and RE, and the path ratio: each snippet's
-distance travelled at the model's stored metric scale ÷ the true one (1 for metric odometry). `--compare` evaluates both
-models on the same frames and runs a paired t-test (scipy.stats.ttest_rel) per metric.
+distance travelled at the model's stored metric scale ÷ the true one (1 for metric odometry). `--compare`
+evaluates both models on the same frames and runs a paired t-test (scipy.stats.ttest_rel) per metric.
 
 The report folder holds summary.json / summary.md, per_frame.json, error_maps/ (per-pixel Abs Rel, jet),
 previews/ (input | prediction | ground truth) and trajectory.png (ground truth vs aligned prediction).

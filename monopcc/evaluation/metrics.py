@@ -150,7 +150,8 @@ def path_length_ratios(gt_local_poses: np.ndarray, pred_local_poses: np.ndarray,
     gt_steps = np.linalg.norm(np.asarray(gt_local_poses, dtype=np.float64)[:, :3, 3], axis=1)
     pred_steps = np.linalg.norm(np.asarray(pred_local_poses, dtype=np.float64)[:, :3, 3], axis=1)
     if gt_steps.shape != pred_steps.shape:
-        raise ValueError(f"need matching (N,4,4) poses, got {np.shape(gt_local_poses)} and {np.shape(pred_local_poses)}")
+        raise ValueError(f"need matching (N,4,4) poses, got {np.shape(gt_local_poses)} and "
+                         f"{np.shape(pred_local_poses)}")
     ratios = []
     for i in range(len(gt_steps) - 1):
         true_path = gt_steps[i:i + track_length - 1].sum()
