@@ -35,7 +35,7 @@ from rclpy.executors import SingleThreadedExecutor  # noqa: E402
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
                               image_from_msg)
-from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map, path_length_ratios  # noqa: E402
+from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map, local_motions, path_length_ratios  # noqa: E402
 from monopcc.evaluation.scoring import aligned_trajectory  # noqa: E402
 from monopcc.evaluation.visualize import colorize_depth, colorize_error  # noqa: E402
 from monopcc.messages import pose_from_odometry, stamp_to_ns  # noqa: E402
@@ -307,13 +307,12 @@ def score(bag: Path, output_bag: Path, out: Path, fps: float) -> dict:
         result["video"] = str(write_video(panels, out / "preview.mp4", fps))
     stamps = [s for s in sorted(odom) if s in gt_pose]
     if len(stamps) > 2:
-        odom_T_cam = np.stack([odom[s] for s in stamps])
         gt_odom_T_cam = np.stack([gt_pose[s] for s in stamps])
-        local = np.linalg.inv(odom_T_cam[:-1]) @ odom_T_cam[1:]
+        local = local_motions(np.stack([odom[s] for s in stamps]))
         gt, aligned = aligned_trajectory(gt_odom_T_cam, local)
         ate = compute_ate(gt, aligned)
         plot_trajectory(gt, aligned, ate, out / "trajectory.png")
-        ratios = path_length_ratios(np.linalg.inv(gt_odom_T_cam[:-1]) @ gt_odom_T_cam[1:], local)
+        ratios = path_length_ratios(local_motions(gt_odom_T_cam), local)
         result.update(ate_m=round(ate, 6), odometry_path_ratio=round(float(np.median(ratios)), 3),
                       trajectory_plot=str(out / "trajectory.png"))
     return result

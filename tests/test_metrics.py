@@ -93,3 +93,11 @@ def test_path_length_ratio_is_the_odometry_scale_over_each_snippet(pose_ref):
     assert metrics.path_length_ratios(still, gt).size == 0  # no true path, no ratio
     with pytest.raises(ValueError, match="matching"):
         metrics.path_length_ratios(gt, half[:2])
+
+
+def test_local_motions_are_what_accumulate_local_poses_chains_back(pose_ref):
+    xyz, rotations = metrics.accumulate_local_poses(pose_ref["gt_local_poses"])
+    poses = np.tile(np.eye(4), (len(xyz), 1, 1))
+    poses[:, :3, :3], poses[:, :3, 3] = rotations, xyz
+    odom_T_cam = np.array([[0, 0, 1, 0.5], [-1, 0, 0, 0.2], [0, -1, 0, 0.1], [0, 0, 0, 1.0]]) @ poses  # any fixed frame
+    assert np.allclose(metrics.local_motions(odom_T_cam), pose_ref["gt_local_poses"], atol=1e-12)

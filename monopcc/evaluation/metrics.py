@@ -89,6 +89,14 @@ def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
     return {"floor_abs_rel": floor, "correlation": correlation}
 
 
+def local_motions(odom_T_cam: np.ndarray) -> np.ndarray:
+    """Camera poses (N,4,4) in a fixed frame -> the motion between neighbours (N−1,4,4), entry i =
+    inv(odom_T_cam_i) @ odom_T_cam_{i+1}: the pose of frame i+1 in frame i's camera (what
+    `accumulate_local_poses` chains back)."""
+    odom_T_cam = np.asarray(odom_T_cam, dtype=np.float64)
+    return np.linalg.inv(odom_T_cam[:-1]) @ odom_T_cam[1:]
+
+
 def accumulate_local_poses(local_poses: np.ndarray) -> tuple:
     """Chain local 4×4 motions (N,4,4) from the identity: positions (N+1,3), rotations (N+1,3,3)."""
     pose = np.eye(4)

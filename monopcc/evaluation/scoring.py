@@ -27,7 +27,7 @@ from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
-                                        evaluate_pose_snippets, path_length_ratios)
+                                        evaluate_pose_snippets, local_motions, path_length_ratios)
 
 DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
 POSE_METRICS = ("ate", "re", "path_ratio")
@@ -53,7 +53,7 @@ def predict_disparity(depth_net: nn.Module, images: torch.Tensor, min_depth: flo
 @torch.no_grad()
 def predict_local_poses(pose_net: nn.Module, frames: torch.Tensor) -> np.ndarray:
     """Motion between consecutive frames (N,3,H,W) -> (N−1,4,4) float64, entry i = T_{i+1→i}: the pose of
-    frame i+1 in frame i's camera, as `inv(odom_T_cam_i) @ odom_T_cam_{i+1}` (what
+    frame i+1 in frame i's camera, as `metrics.local_motions` gives the ground truth (what
     `metrics.evaluate_pose_snippets` chains)."""
     was_training = pose_net.training
     pose_net.eval()
@@ -224,7 +224,7 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                                          for i in range(0, len(images) - 1, settings.batch_size)])
             pred_local[:, :3, 3] *= to_metres
             gt = np.stack([f.odom_T_cam for f in frames])
-            gt_local = np.linalg.inv(gt[:-1]) @ gt[1:]
+            gt_local = local_motions(gt)
             ates, res = evaluate_pose_snippets(gt_local, pred_local)
             result.snippets["ate"] += ates.tolist()
             result.snippets["re"] += res.tolist()
