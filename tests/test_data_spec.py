@@ -77,7 +77,7 @@ def test_augment_and_perturbation_flags_apply_over_the_data_file(bags):
 
 
 def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path):
-    """build_dataset(motion=True): the recording layout's odometry by default, or the topic a bag's entry names."""
+    """build_dataset(motion="odometry"): the recording layout's odometry by default, or the topic a bag's entry names."""
     from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter, MissingTopicError
     folder, (a, _) = bags
     robot = tmp_path / "robot"
@@ -86,9 +86,9 @@ def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path)
             writer.write("/robot/endoscope_pose" if topic == ODOM_GT_TOPIC else topic, msg)
     (tmp_path / "data.yaml").write_text(f"train: [{a}, {{bag: {robot}, topics: {{pose: /robot/endoscope_pose}}}}]\n")
     spec = DataSpec.from_yaml(tmp_path / "data.yaml")
-    both = build_dataset(spec.train, TrainConfig(height=64, width=64), augment=False, motion=True)
+    both = build_dataset(spec.train, TrainConfig(height=64, width=64), augment=False, motion="odometry")
     assert torch.equal(both[0]["T_target_to_sources"], both[3]["T_target_to_sources"])
     assert torch.isfinite(both[0]["T_target_to_sources"]).all()
     with pytest.raises(MissingTopicError, match=f"{robot} has no topic '{ODOM_GT_TOPIC}'"):
         build_dataset([spec.train[0], dataclasses.replace(spec.train[1], topics={})], TrainConfig(height=64, width=64),
-                      augment=False, motion=True)
+                      augment=False, motion="odometry")

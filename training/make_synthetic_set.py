@@ -3,7 +3,8 @@
     python -m training.make_synthetic_set out/varied --train 20 --val 2 --test 4 --frames 150 --workers 2
 
 Every sequence is a scene of its own (`monopcc.data.synthetic.random_config`: tube shape, folds, texture,
-lighting, noise, exposure, camera speed, field of view and image size drawn per seed). The three splits
+lighting, noise, exposure, camera speed, field of view and image size drawn per seed, from the ranges of
+`--family`: colon by default, or narrow, another endoscope's scenes). The three splits
 use disjoint seeds: train 1000+i, val 2000+i, test 3000+i (`--seed-offset` shifts all three). Written:
 OUT/{train,val,test}/seq_NNNN (compressed mcap bags), OUT/data.yaml (train + val, for `monopcc-train
 --data`), OUT/scenes.json (every sequence's resolved settings). Existing sequences are kept, so an
@@ -20,7 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from monopcc.data.synthetic import PERTURBATIONS, random_config, write_synthetic_bag
+from monopcc.data.synthetic import PERTURBATIONS, SCENE_FAMILIES, random_config, write_synthetic_bag
 
 SPLIT_SEEDS = {"train": 1000, "val": 2000, "test": 3000}
 
@@ -40,6 +41,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--seed-offset", type=int, default=0)
     parser.add_argument("--image-size", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"),
                         help="render every sequence at this size instead of a drawn one")
+    parser.add_argument("--family", choices=sorted(SCENE_FAMILIES), default="colon",
+                        help="the scene family the sequences are drawn from (monopcc.data.synthetic.SCENE_FAMILIES)")
     parser.add_argument("--workers", type=int, default=1, help="processes rendering frames")
     return parser.parse_args(argv)
 
@@ -51,7 +54,8 @@ def main(argv=None) -> int:
         for i in range(count):
             seed = SPLIT_SEEDS[split] + args.seed_offset + i
             config = random_config(seed, frames=args.frames if split == "train" else args.eval_frames,
-                                   perturbation=args.test_perturbation if split == "test" else args.perturbation)
+                                   perturbation=args.test_perturbation if split == "test" else args.perturbation,
+                                   family=args.family)
             if args.image_size:
                 config = dataclasses.replace(config, width=args.image_size[0], height=args.image_size[1])
             plan.append((split, args.output / split / f"seq_{seed:04d}", config))

@@ -71,8 +71,12 @@ HELP = {
     "pcp_distance": "L_pcp distance: cosine, or l1 (the paper's Eq. 8)",
     "pcp_features": "L_pcp features: ema (the first-warp encoder) or imagenet (a frozen EfficientNet-Lite0)",
     "pcp_levels": "L_pcp feature levels (0 = stride 2 … 4 = stride 32)",
-    "motion": "the warm-up's warp motion: posenet (self-supervised), or odometry (known, from the training bags' "
-              "--pose-topic, e.g. robot kinematics; the PoseNet learns it by regression)",
+    "motion": "the warps' motion: posenet (self-supervised), odometry (known, from the training bags' "
+              "--pose-topic, e.g. robot kinematics), or flow (two-view geometry on optical flow, no pose topic "
+              "read: rotation and direction from the flow, length from the PoseNet); with odometry and flow the "
+              "PoseNet learns the motion by regression",
+    "flow_fallback": "with --motion flow: pairs the two-view geometry flags move with the PoseNet's motion "
+                     "(posenet) or are left out (skip)",
     "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "
                       "metric_scale); pick it so the scene's depths lie well inside --min-depth … --max-depth",
     "depth_net": "lite (ResNet18), efficientnet_lite0 or monovit (MPViT-small)",

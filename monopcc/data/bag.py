@@ -13,6 +13,7 @@ The endoscope recording layout shared by the synthetic renderer, the converters 
 """
 from __future__ import annotations
 
+import hashlib
 import struct
 from pathlib import Path
 from typing import Iterator
@@ -63,6 +64,17 @@ def bag_directory(path: str | Path) -> Path:
         return path.parent
     return path
 
+
+
+def bag_digest(path: str | Path) -> str:
+    """SHA-256 of a bag's content: every file of its directory (metadata and storage), in name order."""
+    digest = hashlib.sha256()
+    for file in sorted(p for p in bag_directory(path).rglob("*") if p.is_file()):
+        digest.update(file.name.encode() + b"\0")
+        with open(file, "rb") as stream:
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(block)
+    return digest.hexdigest()
 
 # ----------------------------------------------------------------------------------------------- stamps
 def header(stamp_ns: int, frame_id: str):

@@ -16,13 +16,15 @@ import cv2
 import numpy as np
 import torch
 from torch.utils.data import Dataset, default_collate
+from tqdm import tqdm
 
 from ..geometry import scale_intrinsics
 from .augment import ColourJitter, flip_intrinsics, flip_pose
 from .synthetic import PERTURBATIONS, perturb_brightness
 from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
-                  depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
+                  bag_digest, depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
+from .two_view import TwoViewSettings, cached_sequence_motions, default_cache_dir, motion_cache_key, sequence_motions
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 POSE_TYPES = ("nav_msgs/msg/Odometry", "geometry_msgs/msg/PoseStamped")
@@ -59,6 +61,7 @@ class BagFrames:
     depth_times: np.ndarray      # (F,) int64 bag timestamps of the matching depth, −1 where none
     poses: np.ndarray | None     # (F, 4, 4) odom_T_cam, NaN where none
     topics_types: dict           # topic → message type
+    two_view: tuple | None = None  # (T (F, S, 4, 4) unit-translation T_t→s, usable (F, S)) from optical flow
 
 
 def _nearest(sorted_stamps: np.ndarray, stamps: np.ndarray) -> np.ndarray:
@@ -77,6 +80,12 @@ class BagTripletDataset(Dataset):
     odom_T_cam of the target when `pose_topic` is given (NaN when the bag has no pose near that stamp), and
     then `T_target_to_sources (S, 4, 4)`, the camera motion T_t→s = inv(odom_T_cam_s)·odom_T_cam_t per source
     in metres (NaN likewise). With `require_poses` only targets whose frames all have a pose are items.
+    With `two_view` (a `TwoViewSettings`) and no pose topic, `T_target_to_sources` is instead the two-view
+    motion of optical flow (`monopcc.data.two_view`, unit translation: the direction only) with
+    `motion_usable (S,)`, False for flagged pairs; it is computed once per bag at the bag's own image size, on
+    the frames as `perturbation` changes them, and cached in `two_view_cache` (default
+    `monopcc.data.two_view.default_cache_dir()`) under the bag's content, the offsets, the size and the
+    settings. With `require_motion` only targets whose every pair is usable are items.
 
     `image_topic` defaults to `/endoscope/image_raw`, or its `/compressed` when only that exists.
     Intrinsics come from the CameraInfo with the nearest stamp, or from `K` (normalised: fx/W, fy/H, cx/W,
@@ -96,7 +105,8 @@ class BagTripletDataset(Dataset):
                  depth_topic: str | None = None, pose_topic: str | None = None, K=None,
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
                  flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none",
-                 require_poses: bool = False):
+                 require_poses: bool = False, two_view: TwoViewSettings | None = None, two_view_cache=None,
+                 require_motion: bool = False, progress: bool = True):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
             raise ValueError(f"frame_offsets must not contain 0 (the target is always included): {frame_offsets}")
@@ -110,18 +120,25 @@ class BagTripletDataset(Dataset):
         self.max_gap, self.sync_tolerance = max_gap, sync_tolerance
         if require_poses and pose_topic is None:
             raise ValueError("require_poses needs a pose_topic")
-        self.bags = [self._index(path, image_topic, camera_info_topic, depth_topic, pose_topic)
-                     for path in expand_bags(bags)]
-        self.samples = np.concatenate([self._valid_targets(i, require_poses) for i in range(len(self.bags))]) \
-            if self.bags else np.zeros((0, 2), np.int64)
-        if len(self.samples) == 0:
-            needs = f" and a {pose_topic} pose on each" if require_poses else ""
-            raise ValueError(f"no frame has all of the offsets {self.frame_offsets} within one bag without a gap"
-                             f"{needs}: " + ", ".join(f"{b.path} ({len(b.stamps)} frames)" for b in self.bags))
+        if two_view is not None and pose_topic is not None:
+            raise ValueError("the camera motion comes from a pose topic or from two-view geometry, not both")
+        if require_motion and two_view is None:
+            raise ValueError("require_motion needs two_view")
         self.skipped = 0
         self._bad: set = set()
         self._readers: dict[int, BagReader] = {}
         self._pid = os.getpid()
+        self.bags = [self._index(path, image_topic, camera_info_topic, depth_topic, pose_topic)
+                     for path in expand_bags(bags)]
+        if two_view is not None:
+            self._add_two_view_motions(two_view, Path(two_view_cache or default_cache_dir()), progress)
+        self.samples = np.concatenate([self._valid_targets(i, require_poses, require_motion)
+                                       for i in range(len(self.bags))]) if self.bags else np.zeros((0, 2), np.int64)
+        if len(self.samples) == 0:
+            needs = f" and a {pose_topic} pose on each" if require_poses else \
+                " and a usable two-view motion to each source" if require_motion else ""
+            raise ValueError(f"no frame has all of the offsets {self.frame_offsets} within one bag without a gap"
+                             f"{needs}: " + ", ".join(f"{b.path} ({len(b.stamps)} frames)" for b in self.bags))
 
     # ---------------------------------------------------------------------------------------- indexing
     def _index(self, path: Path, image_topic, camera_info_topic, depth_topic, pose_topic) -> BagFrames:
@@ -202,9 +219,53 @@ class BagTripletDataset(Dataset):
             out[match >= 0] = np.stack(poses)[order][match[match >= 0]]
         return out
 
-    def _valid_targets(self, bag: int, require_poses: bool = False) -> np.ndarray:
+    def _add_two_view_motions(self, settings: TwoViewSettings, cache_dir: Path, progress: bool) -> None:
+        """Every bag's two-view motions (`BagFrames.two_view`), from the cache or computed with a progress bar;
+        `two_view_flags` counts the flags over all bags."""
+        gaps = {abs(o) for o in self.frame_offsets}
+        pairs = [sum(len(index.stamps) - gap for gap in gaps) for index in self.bags]
+        self.two_view_flags = {}
+        with tqdm(total=sum(pairs), unit="pair", desc="two-view motion", disable=not progress,
+                  dynamic_ncols=True) as bar:
+            for bag, index in enumerate(self.bags):
+                key = motion_cache_key(bag_digest(index.path), self.frame_offsets, self._native_size(bag),
+                                       self.perturbation, settings)
+                start = bar.n
+                T, usable, flags = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
+                    bag, settings, lambda done: bar.update(start + done - bar.n)))
+                bar.update(start + pairs[bag] - bar.n)
+                index.two_view = (T, usable)
+                for flag, count in flags.items():
+                    self.two_view_flags[flag] = self.two_view_flags.get(flag, 0) + int(count)
+
+    def _native_size(self, bag: int) -> tuple[int, int]:
+        """(width, height) of the bag's first image."""
+        index = self.bags[bag]
+        key = (index.image_topic, int(index.times[0]), int(index.stamps[0]))
+        image = self._decode(bag, key, self._messages(bag, [key])[0], image_from_msg)
+        return image.shape[1], image.shape[0]
+
+    def _compute_two_view(self, bag: int, settings: TwoViewSettings, progress) -> tuple:
+        """`sequence_motions` of one bag's frames at their own size (after `perturbation`, seeded per frame)."""
+        index = self.bags[bag]
+        reader = self._reader(bag)
+        frames = []
+        for topic, _, raw in reader.raw_messages([index.image_topic]):
+            frames.append((header_stamp_ns(raw), image_from_msg(deserialize(raw, index.topics_types[topic]))))
+        by_stamp = dict(frames)
+        images = [by_stamp[int(stamp)] for stamp in index.stamps]
+        if self.perturbation != "none":
+            images = [perturb_brightness(image, self.perturbation, np.random.default_rng([int(stamp), 11]))
+                      for image, stamp in zip(images, index.stamps)]
+        height, width = images[0].shape[:2]
+        K_normalised = np.broadcast_to(self.K, (len(images), 3, 3)) if self.K is not None else index.K_normalised
+        K = np.diag([width, height, 1.0]) @ K_normalised
+        return sequence_motions(images, K, self.frame_offsets, settings, progress)
+
+    def _valid_targets(self, bag: int, require_poses: bool = False, require_motion: bool = False) -> np.ndarray:
         """(n, 2) [bag, frame] for every frame whose offsets all land in the same gap-free segment (and, with
-        `require_poses`, whose frames all have a pose)."""
+        `require_poses`, whose frames all have a pose; with `require_motion`, whose two-view motions are all
+        usable)."""
         stamps = self.bags[bag].stamps
         if len(stamps) < 2:
             return np.zeros((0, 2), np.int64)
@@ -221,6 +282,8 @@ class BagTripletDataset(Dataset):
             posed = np.isfinite(self.bags[bag].poses).all(axis=(1, 2))
             for offset in (0,) + self.frame_offsets:
                 valid &= posed[np.clip(frames + offset, 0, len(stamps) - 1)]
+        if require_motion:
+            valid &= self.bags[bag].two_view[1].all(axis=1)
         return np.stack([np.full(valid.sum(), bag), frames[valid]], axis=1)
 
     # ------------------------------------------------------------------------------------------ reading
@@ -323,6 +386,9 @@ class BagTripletDataset(Dataset):
             item["T_target_to_sources"] = torch.as_tensor(
                 np.stack([np.linalg.inv(index.poses[target + o]) @ index.poses[target] for o in self.frame_offsets]),
                 dtype=torch.float32)
+        if index.two_view is not None:
+            item["T_target_to_sources"] = torch.as_tensor(index.two_view[0][target], dtype=torch.float32)
+            item["motion_usable"] = torch.as_tensor(index.two_view[1][target])
         jittered = images
         if self.augment:
             jitter = ColourJitter.draw(**self.jitter)
@@ -334,6 +400,7 @@ class BagTripletDataset(Dataset):
                     item["depth_gt"] = item["depth_gt"].flip(-1)
                 if "pose_gt" in item:
                     item["pose_gt"] = flip_pose(item["pose_gt"])
+                if "T_target_to_sources" in item:
                     item["T_target_to_sources"] = flip_pose(item["T_target_to_sources"])
         item["frames"] = torch.from_numpy(np.ascontiguousarray(images))
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))

@@ -23,6 +23,7 @@ from torch.utils.data import ConcatDataset, Dataset
 from monopcc.data.bag import DEPTH_GT_TOPIC, ODOM_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import PERTURBATIONS
+from monopcc.data.two_view import TwoViewSettings
 
 TOPIC_KEYS = ("image", "camera_info", "depth", "pose")
 _TOP_KEYS = ("topics", "augment", "perturbation", "train", "val")
@@ -43,17 +44,20 @@ class DataSpec:
 
     @classmethod
     def from_args(cls, args) -> "DataSpec":
-        """The bags of the command line or of `--data`; `--no-augment` and `--perturbation`, when given,
-        apply over the file's `augment` and `perturbation`."""
+        """The bags of the command line or of `--data`. The command line's topic flags (`--image-topic`,
+        `--pose-topic`, …), `--no-augment` and `--perturbation`, when given, apply over the file's topics (its
+        defaults and each bag's own), `augment` and `perturbation`."""
+        topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
+                                if getattr(args, f"{key}_topic")}, "command line")
         if args.data is not None:
             if args.bags or args.val:
                 raise ValueError("give bags either on the command line or in --data, not both")
             spec = cls.from_yaml(args.data)
+            spec = replace(spec, train=[BagSource(s.path, s.topics | topics) for s in spec.train],
+                           val=[BagSource(s.path, s.topics | topics) for s in spec.val])
         elif not args.bags:
             raise ValueError("no training bags: give BAG ... or --data FILE")
         else:
-            topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
-                                    if getattr(args, f"{key}_topic")}, "command line")
             spec = cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val])
         if args.no_augment:
             spec = replace(spec, augment=False)
@@ -121,19 +125,25 @@ def _check_topics(topics: dict, where: str) -> dict:
 
 
 def build_dataset(sources: list, config, augment: bool, ground_truth: bool = False,
-                  perturbation: str = "none", motion: bool = False) -> Dataset:
+                  perturbation: str = "none", motion: str | None = None) -> Dataset:
     """One BagTripletDataset per group of bags with the same topics (concatenated). With `ground_truth`
-    (validation) the depth topic defaults to the recording layout's. With `motion` every item carries the
-    camera motion from the bags' pose topic (default: the recording layout's odometry), and only triplets
-    with a pose on every frame are items."""
+    (validation) the depth topic defaults to the recording layout's. With `motion` "odometry" every item
+    carries the camera motion from the bags' pose topic (default: the recording layout's odometry), and only
+    triplets with a pose on every frame are items; with "flow", the two-view motion of optical flow (no pose
+    topic is read), without the flagged pairs' triplets when `config.loss.flow_fallback` is "skip"."""
     groups: dict = {}
     for source in sources:
-        topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) | ({"pose": ODOM_GT_TOPIC} if motion else {}) \
-            | source.topics
+        topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) \
+            | ({"pose": ODOM_GT_TOPIC} if motion == "odometry" else {}) | source.topics
+        if motion == "flow":
+            topics.pop("pose", None)
         groups.setdefault(tuple(sorted(topics.items())), []).append(source.path)
+    flow = motion == "flow"
     datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.loss.frame_offsets), height=config.height,
                                   width=config.width, augment=augment, perturbation=perturbation,
-                                  require_poses=motion, **{f"{key}_topic": topic for key, topic in topics})
+                                  require_poses=motion == "odometry", two_view=TwoViewSettings() if flow else None,
+                                  require_motion=flow and config.loss.flow_fallback == "skip",
+                                  progress=config.progress, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)
 

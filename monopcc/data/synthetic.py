@@ -626,22 +626,49 @@ IMAGE_SIZES = ((320, 256), (256, 208), (288, 224), (240, 192))  # (width, height
 FOCAL_RANGE = (0.6, 1.05)  # fx / W; fy follows from square pixels and the image's aspect
 
 
+@dataclass(frozen=True)
+class SceneFamily:
+    """What `random_config` draws a scene from: per-setting ranges (`SCENE_RANGES` layout), texture base
+    colours, image sizes (width, height) and the range of fx / W."""
+
+    ranges: dict
+    textures: dict
+    image_sizes: tuple
+    focal_range: tuple
+
+
+# A second family stands in for another endoscope and organ: narrower lumens, light that falls off faster,
+# a wider field of view on square sensors, more noise and other tissue colours. No bundled model trained on it.
+SCENE_FAMILIES = {
+    "colon": SceneFamily(SCENE_RANGES, TEXTURE_FAMILIES, IMAGE_SIZES, FOCAL_RANGE),
+    "narrow": SceneFamily(
+        {**SCENE_RANGES, "radius": (0.008, 0.013), "falloff": (2.4, 3.0), "noise_std": (0.015, 0.035),
+         "light_power": (0.8, 2.4), "speed": (0.006, 0.02), "vignetting": (0.4, 0.8), "fold_height": (0.3, 0.8)},
+        {"ivory": (0.88, 0.74, 0.62), "purple": (0.62, 0.36, 0.45), "orange": (0.86, 0.48, 0.26)},
+        ((256, 256), (224, 224)), (0.42, 0.58)),
+}
+
+
 def random_config(seed: int, frames: int = 150, perturbation: str = "none", fps: float = 30.0,
-                  max_depth: float = 0.15) -> SyntheticConfig:
+                  max_depth: float = 0.15, family: str = "colon") -> SyntheticConfig:
     """A scene whose shape, texture, lighting, noise, motion, field of view and image size are drawn
-    for `seed` from `SCENE_RANGES`, `TEXTURE_FAMILIES`, `IMAGE_SIZES` and `FOCAL_RANGE`."""
-    rng = np.random.default_rng([seed, 7])
+    for `seed` from the `SCENE_FAMILIES` entry `family` (the "colon" family: `SCENE_RANGES`,
+    `TEXTURE_FAMILIES`, `IMAGE_SIZES` and `FOCAL_RANGE`)."""
+    if family not in SCENE_FAMILIES:
+        raise ValueError(f"scene family must be one of {sorted(SCENE_FAMILIES)}, got {family!r}")
+    scenes = SCENE_FAMILIES[family]
+    rng = np.random.default_rng([seed, 7] if family == "colon" else [seed, 7, list(SCENE_FAMILIES).index(family)])
     values = {}
-    for name, (low, high) in SCENE_RANGES.items():
+    for name, (low, high) in scenes.ranges.items():
         multiplicative = name in ("bend", "fold_spacing", "fold_height", "vessel_strength", "texture_contrast",
                                   "light_power", "noise_std")
         values[name] = float(np.exp(rng.uniform(np.log(low), np.log(high))) if multiplicative
                              else rng.uniform(low, high))
-    family = list(TEXTURE_FAMILIES)[rng.integers(len(TEXTURE_FAMILIES))]
+    texture = list(scenes.textures)[rng.integers(len(scenes.textures))]
     tint = rng.uniform(0.92, 1.08, size=3)
-    colour = tuple(float(c) for c in np.clip(np.array(TEXTURE_FAMILIES[family]) * tint, 0.05, 0.95))
-    width, height = IMAGE_SIZES[rng.integers(len(IMAGE_SIZES))]
-    fx = rng.uniform(*FOCAL_RANGE)
+    colour = tuple(float(c) for c in np.clip(np.array(scenes.textures[texture]) * tint, 0.05, 0.95))
+    width, height = scenes.image_sizes[rng.integers(len(scenes.image_sizes))]
+    fx = rng.uniform(*scenes.focal_range)
     fy = fx * width / height
     K = ((fx, 0.0, rng.uniform(0.47, 0.53)), (0.0, fy, rng.uniform(0.47, 0.53)), (0.0, 0.0, 1.0))
     return SyntheticConfig(width=width, height=height, frames=frames, fps=fps, seed=seed, K_normalised=K,

@@ -23,6 +23,9 @@ With `motion = "odometry"` every warp (both of the cycle's) moves with the camer
 (the bags' pose topic, e.g. a robot's kinematics) instead of the nets', its translation in model depth units
 (metres ÷ `odometry_scale`), so the depth learns that scale; the PoseNet then learns the known motion by
 regression (`pose_regression_loss` on the target's points at the detached D_t), a term only it receives.
+With `motion = "flow"` the warps take their rotation and translation direction from two-view geometry on
+optical flow (`monopcc.data.two_view`, no sensor) and the translation's length from the PoseNet; the PoseNet
+learns that rotation and direction by the same regression.
 
 With `pcp_features = "imagenet"` F are the features of a frozen ImageNet EfficientNet-Lite0 on the
 un-augmented I_t and I_s instead (the authors' later runs used a frozen pretrained network at λ ≈ 1e-3).
@@ -47,7 +50,8 @@ from monopcc.networks.pose import poses_target_to_sources
 SOURCE_REDUCTIONS = ("min", "mean")
 PCP_DISTANCES = ("cosine", "l1")
 PCP_FEATURES = ("ema", "imagenet")
-MOTIONS = ("posenet", "odometry")
+MOTIONS = ("posenet", "odometry", "flow")
+FLOW_FALLBACKS = ("posenet", "skip")
 
 
 @dataclass(frozen=True)
@@ -67,8 +71,11 @@ class LossConfig:
     stm, ema and pcp act on the cycle only; with cycle off, follow-up is the warm-up objective.
     normalise_depth: every warp uses D / mean(D) per image (Wang et al., CVPR 2018, "DDVO"), so the depth
     scale cannot drift and the PoseNet's translation carries the scale.
-    motion: the warps move with the nets' motion ("posenet", self-supervised) or with the batch's known
-    motion ("odometry"), whose translation is divided by `odometry_scale`, metres per model depth unit.
+    motion: the warps move with the nets' motion ("posenet", self-supervised), with the batch's known
+    motion ("odometry"), whose translation is divided by `odometry_scale`, metres per model depth unit, or with
+    the batch's two-view motion of optical flow ("flow": rotation and translation direction, the length the
+    PoseNet's). flow_fallback: pairs that two-view geometry flagged move with the PoseNet's motion
+    ("posenet"), or are left out of the training set ("skip", applied by the dataset).
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -91,6 +98,7 @@ class LossConfig:
     normalise_depth: bool = False
     motion: str = "posenet"
     odometry_scale: float = 0.01
+    flow_fallback: str = "posenet"
 
     def __post_init__(self):
         checks = {
@@ -107,6 +115,7 @@ class LossConfig:
             "motion": (self.motion in MOTIONS and not (self.motion == "odometry" and self.normalise_depth is True),
                        f"one of {MOTIONS} (odometry gives the depth its scale: not with normalise_depth)"),
             "odometry_scale": (_number(self.odometry_scale) and self.odometry_scale > 0, "positive (metres per unit)"),
+            "flow_fallback": (self.flow_fallback in FLOW_FALLBACKS, f"one of {FLOW_FALLBACKS}"),
             "pcp_levels": (bool(self.pcp_levels) and all(isinstance(v, int) and 0 <= v <= 4 for v in self.pcp_levels)
                            and len(set(self.pcp_levels)) == len(self.pcp_levels), "distinct levels in 0..4"),
         }
@@ -234,16 +243,45 @@ def known_motion(batch: dict, config: LossConfig) -> list:
     return list(T.unbind(1))
 
 
+def two_view_motion(T_predicted: list, batch: dict) -> list:
+    """The two-view T_t→s per source (B,4,4) with the translation's length taken from the PoseNet's
+    prediction (with its gradient: the photometric loss sets the length); where the pair was flagged
+    (batch["motion_usable"] False), the prediction itself.
+
+    T_predicted: one (B,4,4) per source; batch["T_target_to_sources"] (B,S,4,4), unit translations, as
+    `BagTripletDataset(two_view=…)` gives them."""
+    T, usable = batch.get("T_target_to_sources"), batch.get("motion_usable")
+    if T is None or usable is None:
+        raise ValueError("loss motion 'flow' needs batches with T_target_to_sources and motion_usable: build the "
+                         "training dataset with two_view settings")
+    if T.shape[1:] != (len(T_predicted), 4, 4) or usable.shape[1:] != (len(T_predicted),):
+        raise ValueError(f"batch two-view motion must be (B, {len(T_predicted)}, 4, 4) with motion_usable "
+                         f"(B, {len(T_predicted)}), got {tuple(T.shape)} and {tuple(usable.shape)}")
+    out = []
+    for source, predicted in enumerate(T_predicted):
+        flow = torch.nan_to_num(T[:, source])
+        length = predicted[:, :3, 3:].norm(dim=1, keepdim=True)  # (B,1,1)
+        flow = torch.cat([torch.cat([flow[:, :3, :3], flow[:, :3, 3:] * length], dim=2), flow[:, 3:]], dim=1)
+        out.append(torch.where(usable[:, source, None, None], flow, predicted))
+    return out
+
+
 def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config: LossConfig) -> tuple[list, dict]:
     """The T_t→s (B,4,4) per source that the warps use, and the extra loss terms (tensors) this adds: the live
     PoseNet's motion and none; or, with `config.motion` "odometry", the batch's known motion and the PoseNet's
-    regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached."""
+    regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached; or, with "flow", the
+    two-view motion at the PoseNet's length (`two_view_motion`) and the PoseNet's regression onto its rotation
+    and direction at that length, detached (zero where flagged)."""
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
-    if config.motion != "odometry":
+    if config.motion == "posenet":
         return T_target_to_sources, {}
-    T_known = known_motion(batch, config)
-    return T_known, {"pose": pose_regression_loss(T_target_to_sources, T_known,
-                                                  backproject(depth.detach(), views.inv_K))}
+    if config.motion == "odometry":
+        T_warp = T_regression = known_motion(batch, config)
+    else:
+        T_warp = two_view_motion(T_target_to_sources, batch)
+        T_regression = [T.detach() for T in T_warp]
+    return T_warp, {"pose": pose_regression_loss(T_target_to_sources, T_regression,
+                                                 backproject(depth.detach(), views.inv_K))}
 
 
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
@@ -314,7 +352,7 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     with no_grad:
         first = first_warp_predictions(first_depth_net, first_pose_net, views, config,
                                        with_target_features=ema_features and config.ema,
-                                       T_known=T_target_to_sources if config.motion == "odometry" else None)
+                                       T_known=T_target_to_sources if config.motion != "posenet" else None)
         transplanted = [warp_target_to_source(views.target, source, depth, T, views.K, views.inv_K, config.stm,
                                               config.stm_amplitude_mix, config.stm_all_axes,
                                               config.stm_zero_out_of_range)[1]

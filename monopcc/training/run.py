@@ -17,7 +17,7 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
     run, model file or official folder, then the DepthNet alone and the PoseNet alone from others, then
     ImageNet encoders ('imagenet' or a file) on top."""
     train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation,
-                              motion=config.loss.motion == "odometry")
+                              motion=config.loss.motion if config.loss.motion != "posenet" else None)
     val_set = build_dataset(data.val, config, augment=False, ground_truth=True) if data.val else None
     nets = None
     if not resume:
