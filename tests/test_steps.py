@@ -188,7 +188,7 @@ def test_normalised_depth_makes_the_warps_blind_to_the_depth_scale(nets, batch):
                                             ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
                                             ("pcp_weight", -1.0), ("abt", 1),
                                             ("normalise_depth", "yes"), ("motion", "imu"),
-                                            ("odometry_scale", 0.0)])
+                                            ("odometry_scale", 0.0), ("flow_fallback", "drop")])
 def test_invalid_loss_settings_are_refused_by_name(setting, value):
     with pytest.raises(ValueError, match=setting):
         LossConfig(**{setting: value})
@@ -277,3 +277,52 @@ def test_known_motion_needs_the_batch_s_motion_and_a_free_depth_scale(nets, batc
         warmup_losses(nets["depth"], nets["pose"], unposed, config)
     with pytest.raises(ValueError, match="motion"):
         LossConfig(motion="odometry", normalise_depth=True)
+
+
+def test_flow_motion_takes_rotation_and_direction_from_the_batch_and_length_from_the_pose_net():
+    """The plane scene with its true motion given as a two-view motion (unit translation): the warp turns and
+    heads as the flow says and goes as far as the PoseNet says, so the photometric term reaches the
+    interpolation error exactly when the PoseNet's length is right; the photometric gradient reaches the
+    PoseNet's translation and not its rotation; a flagged pair moves with the PoseNet's whole motion."""
+    from plane_scene import make_plane_scene
+    from monopcc.method.steps import (forward_photometric, full_resolution_depths, two_view_motion, views_from_batch,
+                                      warp_motion)
+    scene = make_plane_scene()
+    frames = torch.stack([scene.target, scene.source], dim=1)
+    T = scene.T_target_to_source.clone()
+    length = T[:, :3, 3].norm()
+    T[:, :3, 3] /= length
+    batch = {"frames": frames, "frames_aug": frames, "K": scene.K, "inv_K": scene.inv_K,
+             "T_target_to_sources": T[:, None], "motion_usable": torch.tensor([[True]])}
+    config = dataclasses.replace(CONFIG, frame_offsets=(1,), automask=False, smoothness_weight=0.0, motion="flow")
+    depth_net = _FixedDepth(scene.depth_target)
+
+    class _Translation(torch.nn.Module):  # a PoseNet stand-in: no rotation, a translation of learnt length
+        def __init__(self, value):
+            super().__init__()
+            self.axisangle = torch.nn.Parameter(torch.zeros(1, 1, 1, 3))
+            self.translation = torch.nn.Parameter(torch.tensor(value).reshape(1, 1, 1, 3))
+
+        def forward(self, pairs):
+            return self.axisangle.expand(len(pairs), 1, 1, 3), self.translation.expand(len(pairs), 1, 1, 3)
+
+    right = _Translation([0.0, 0.0, float(length)])   # right length, wrong direction: only its length counts
+    short = _Translation([0.0, 0.0, 0.5 * float(length)])
+    exact, too_short = (warmup_losses(depth_net, net, batch, config) for net in (right, short))
+    assert exact["photometric"] < 0.01 and 4 * exact["photometric"] < too_short["photometric"]
+    views = views_from_batch(batch, config)
+    depths = full_resolution_depths(depth_net(frames[:, 0]), *frames.shape[-2:], config)
+    T_warp, _ = warp_motion(short, views, batch, depths[0], config)
+    photometric_grad = torch.autograd.grad(forward_photometric(views, depths, T_warp, config)[0],
+                                           [short.axisangle, short.translation])
+    assert photometric_grad[0].abs().sum() == 0 and photometric_grad[1].abs().sum() > 0
+    assert exact["pose"] > 0  # the regression pulls the PoseNet's direction onto the flow's
+
+    predicted = [scene.T_target_to_source * 0 + torch.eye(4)]
+    predicted[0][:, 2, 3] = 0.3
+    flagged = dict(batch, motion_usable=torch.tensor([[False]]))
+    assert torch.equal(two_view_motion(predicted, flagged)[0], predicted[0])
+    torch.testing.assert_close(two_view_motion(predicted, batch)[0][:, :3, :3], scene.T_target_to_source[:, :3, :3])
+    torch.testing.assert_close(two_view_motion(predicted, batch)[0][:, :3, 3].norm(), torch.tensor(0.3))
+    with pytest.raises(ValueError, match="motion_usable"):
+        warmup_losses(depth_net, right, {k: v for k, v in batch.items() if k != "motion_usable"}, config)

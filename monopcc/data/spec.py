@@ -47,6 +47,8 @@ class DataSpec:
         """The bags of the command line or of `--data`. The command line's topic flags (`--image-topic`,
         `--pose-topic`, …), `--no-augment` and `--perturbation`, when given, apply over the file's topics (its
         defaults and each bag's own), `augment` and `perturbation`."""
+        if args.data is None and not args.bags:
+            raise ValueError("no training bags: give BAG ... or --data FILE")
         topics = _check_topics({key: getattr(args, f"{key}_topic") for key in TOPIC_KEYS
                                 if getattr(args, f"{key}_topic")}, "command line")
         if args.data is not None:
@@ -55,8 +57,6 @@ class DataSpec:
             spec = cls.from_yaml(args.data)
             spec = replace(spec, train=[BagSource(s.path, s.topics | topics) for s in spec.train],
                            val=[BagSource(s.path, s.topics | topics) for s in spec.val])
-        elif not args.bags:
-            raise ValueError("no training bags: give BAG ... or --data FILE")
         else:
             spec = cls([BagSource(str(b), topics) for b in args.bags], [BagSource(str(b), topics) for b in args.val])
         if args.no_augment:
