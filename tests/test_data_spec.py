@@ -92,3 +92,29 @@ def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path)
     with pytest.raises(MissingTopicError, match=f"{robot} has no topic '{ODOM_GT_TOPIC}'"):
         build_dataset([spec.train[0], dataclasses.replace(spec.train[1], topics={})], TrainConfig(height=64, width=64),
                       augment=False, motion="odometry")
+
+
+def test_topic_flags_apply_over_the_data_file(bags, tmp_path):
+    """`--data FILE --pose-topic T` trains with T (it was silently ignored): over the file's defaults and over a
+    bag's own entry alike, for training and validation bags."""
+    from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter, MissingTopicError
+    _, (a, _) = bags
+    robot = tmp_path / "robot"
+    with BagReader(a) as reader, BagWriter(robot) as writer:  # the same recording, its odometry renamed
+        for topic, _, msg in reader.messages(list(reader.topics)):
+            writer.write("/robot/endoscope_pose" if topic == ODOM_GT_TOPIC else topic, msg)
+    path = tmp_path / "data.yaml"
+    path.write_text(f"topics: {{image: /nowhere}}\ntrain: [{{bag: {robot}, topics: {{pose: {ODOM_GT_TOPIC}}}}}]\n"
+                    f"val: [{robot}]\n")
+    parser = build_parser()
+    as_written = DataSpec.from_args(parser.parse_args(["--data", str(path)]))
+    assert as_written.train[0].topics == {"image": "/nowhere", "pose": ODOM_GT_TOPIC}
+    flagged = DataSpec.from_args(parser.parse_args(["--data", str(path), "--pose-topic", "/robot/endoscope_pose",
+                                                    "--image-topic", "/endoscope/image_raw"]))
+    assert flagged.train[0].topics == {"image": "/endoscope/image_raw", "pose": "/robot/endoscope_pose"}
+    assert flagged.val[0].topics == {"image": "/endoscope/image_raw", "pose": "/robot/endoscope_pose"}
+    config = TrainConfig(height=64, width=64)
+    moved = build_dataset(flagged.train, config, augment=False, motion="odometry")
+    assert torch.isfinite(moved[0]["T_target_to_sources"]).all()
+    with pytest.raises(MissingTopicError):
+        build_dataset(as_written.train, config, augment=False, motion="odometry")
