@@ -188,7 +188,7 @@ def test_normalised_depth_makes_the_warps_blind_to_the_depth_scale(nets, batch):
                                             ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
                                             ("pcp_weight", -1.0), ("abt", 1),
                                             ("normalise_depth", "yes"), ("motion", "imu"),
-                                            ("odometry_scale", 0.0), ("flow_fallback", "drop")])
+                                            ("odometry_scale", 0.0), ("flow_fallback", "drop"), ("flow_length", "imu")])
 def test_invalid_loss_settings_are_refused_by_name(setting, value):
     with pytest.raises(ValueError, match=setting):
         LossConfig(**{setting: value})
@@ -321,8 +321,36 @@ def test_flow_motion_takes_rotation_and_direction_from_the_batch_and_length_from
     predicted = [scene.T_target_to_source * 0 + torch.eye(4)]
     predicted[0][:, 2, 3] = 0.3
     flagged = dict(batch, motion_usable=torch.tensor([[False]]))
-    assert torch.equal(two_view_motion(predicted, flagged)[0], predicted[0])
-    torch.testing.assert_close(two_view_motion(predicted, batch)[0][:, :3, :3], scene.T_target_to_source[:, :3, :3])
-    torch.testing.assert_close(two_view_motion(predicted, batch)[0][:, :3, 3].norm(), torch.tensor(0.3))
+    assert torch.equal(two_view_motion(predicted, flagged, scene.depth_target, config)[0], predicted[0])
+    torch.testing.assert_close(two_view_motion(predicted, batch, scene.depth_target, config)[0][:, :3, :3], scene.T_target_to_source[:, :3, :3])
+    torch.testing.assert_close(two_view_motion(predicted, batch, scene.depth_target, config)[0][:, :3, 3].norm(), torch.tensor(0.3))
     with pytest.raises(ValueError, match="motion_usable"):
         warmup_losses(depth_net, right, {k: v for k, v in batch.items() if k != "motion_usable"}, config)
+
+
+def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
+    """Points triangulated with the unit translation (depth ÷ the true length) give the warp the true length
+    at the true depth, whatever the PoseNet predicts; at twice the depth, twice the length (the ratio is what
+    the flow fixes); a pair without points moves with the PoseNet."""
+    from plane_scene import make_plane_scene
+    from monopcc.method.steps import triangulation_scale, two_view_motion
+    scene = make_plane_scene()
+    length = scene.T_target_to_source[:, :3, 3].norm()
+    unit = scene.T_target_to_source.clone()
+    unit[:, :3, 3] /= length
+    height, width = scene.depth_target.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(3, height, 7.0), torch.arange(2, width, 9.0), indexing="ij")
+    z = scene.depth_target[0, 0, ys.long(), xs.long()] / length
+    points = torch.stack([xs / (width - 1), ys / (height - 1), z], dim=-1).reshape(1, -1, 3)
+    points = torch.cat([points, torch.full((1, 5, 3), float("nan"))], dim=1)  # padding rows are ignored
+    torch.testing.assert_close(triangulation_scale(scene.depth_target, points), length[None])
+    torch.testing.assert_close(triangulation_scale(2 * scene.depth_target, points), 2 * length[None])
+    batch = {"T_target_to_sources": unit[:, None], "motion_usable": torch.tensor([[True]]),
+             "two_view_points": points[:, None]}
+    config = dataclasses.replace(CONFIG, frame_offsets=(1,), motion="flow", flow_length="triangulation")
+    predicted = [torch.eye(4)[None].clone()]
+    predicted[0][:, 2, 3] = 5.0
+    torch.testing.assert_close(two_view_motion(predicted, batch, scene.depth_target, config)[0],
+                               scene.T_target_to_source)
+    empty = dict(batch, two_view_points=torch.full_like(points[:, None], float("nan")))
+    assert torch.equal(two_view_motion(predicted, empty, scene.depth_target, config)[0], predicted[0])

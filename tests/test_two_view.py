@@ -97,9 +97,10 @@ def test_dataset_motion_is_cached_by_content_offsets_and_size_and_flips_with_the
     again = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
     assert files[0].stat().st_mtime_ns == written and again.two_view_flags == first.two_view_flags
     np.testing.assert_array_equal(again.bags[0].two_view[0], first.bags[0].two_view[0])
-    T, usable = first.bags[0].two_view
+    T, usable, points = first.bags[0].two_view
     np.testing.assert_allclose(T[5, 0], np.linalg.inv(T[4, 1]), atol=1e-9)  # t→t−1 is the inverse of t−1→t
     assert not usable[0, 0] and np.isnan(T[0, 0]).all()  # the first frame has no earlier source
+    assert np.isfinite(points[usable]).all(axis=-1).sum(axis=-1).min() >= 16  # every usable pair has points
 
     BagTripletDataset(bag, (1,), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
     BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(min_parallax=0.2), two_view_cache=cache,
@@ -115,6 +116,8 @@ def test_dataset_motion_is_cached_by_content_offsets_and_size_and_flips_with_the
     plain = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
     torch.testing.assert_close(flipped[7]["T_target_to_sources"], flip_pose(plain[7]["T_target_to_sources"]))
     assert torch.equal(flipped[7]["motion_usable"], plain[7]["motion_usable"])
+    torch.testing.assert_close(flipped[7]["two_view_points"][..., 0], 1 - plain[7]["two_view_points"][..., 0],
+                               equal_nan=True)
 
     skipping = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache,
                                  progress=False, require_motion=True)
@@ -144,3 +147,22 @@ def test_monopcc_train_with_flow_motion_trains_on_a_bag_without_poses(tmp_path, 
     written = cached[0].stat().st_mtime_ns
     assert main(common + ["--run-dir", str(tmp_path / "again"), "--flow-fallback", "skip"]) == 0
     assert cached[0].stat().st_mtime_ns == written
+
+
+def test_triangulated_inliers_give_the_translation_length_against_the_true_depth(true_motion):
+    """median(D_true(x, y) / z) over a pair's triangulated inliers is the true length of its translation
+    (metres, the true depth's unit), within 25 % at the median over pairs."""
+    depth = BagTripletDataset(SAMPLE_BAG, (1,), 256, 320, pose_topic=ODOM_GT_TOPIC, depth_topic="/ground_truth/depth")
+    ratios = []
+    for index in range(2, len(depth), 6):
+        target, source, K, T_true = _pair(true_motion, index)
+        motion = estimate_motion(target, source, K)
+        if not motion.usable:
+            continue
+        rows = motion.points_target[np.isfinite(motion.points_target).all(axis=1)]
+        assert len(rows) >= 16 and (rows[:, :2] >= 0).all() and (rows[:, :2] <= 1).all() and (rows[:, 2] > 0).all()
+        truth = depth[index]["depth_gt"][0].numpy()
+        x, y = np.rint(rows[:, 0] * 319).astype(int), np.rint(rows[:, 1] * 255).astype(int)
+        length = np.nanmedian(truth[y, x] / rows[:, 2])
+        ratios.append(length / np.linalg.norm(T_true[:3, 3]))
+    assert len(ratios) >= 5 and 0.75 < np.median(ratios) < 1.25

@@ -61,7 +61,8 @@ class BagFrames:
     depth_times: np.ndarray      # (F,) int64 bag timestamps of the matching depth, −1 where none
     poses: np.ndarray | None     # (F, 4, 4) odom_T_cam, NaN where none
     topics_types: dict           # topic → message type
-    two_view: tuple | None = None  # (T (F, S, 4, 4) unit-translation T_t→s, usable (F, S)) from optical flow
+    two_view: tuple | None = None  # from optical flow: T (F, S, 4, 4) unit-translation T_t→s, usable (F, S),
+    #                                triangulated points (F, S, N, 3) as `sequence_motions` gives them
 
 
 def _nearest(sorted_stamps: np.ndarray, stamps: np.ndarray) -> np.ndarray:
@@ -82,7 +83,8 @@ class BagTripletDataset(Dataset):
     in metres (NaN likewise). With `require_poses` only targets whose frames all have a pose are items.
     With `two_view` (a `TwoViewSettings`) and no pose topic, `T_target_to_sources` is instead the two-view
     motion of optical flow (`monopcc.data.two_view`, unit translation: the direction only) with
-    `motion_usable (S,)`, False for flagged pairs; it is computed once per bag at the bag's own image size, on
+    `motion_usable (S,)`, False for flagged pairs, and `two_view_points (S, N, 3)`, triangulated inliers
+    (x, y in [0, 1] of the image, depth for the unit translation; NaN rows pad); it is computed once per bag at the bag's own image size, on
     the frames as `perturbation` changes them, and cached in `two_view_cache` (default
     `monopcc.data.two_view.default_cache_dir()`) under the bag's content, the offsets, the size and the
     settings. With `require_motion` only targets whose every pair is usable are items.
@@ -231,10 +233,10 @@ class BagTripletDataset(Dataset):
                 key = motion_cache_key(bag_digest(index.path), self.frame_offsets, self._native_size(bag),
                                        self.perturbation, settings)
                 start = bar.n
-                T, usable, flags = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
+                T, usable, points, flags = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
                     bag, settings, lambda done: bar.update(start + done - bar.n)))
                 bar.update(start + pairs[bag] - bar.n)
-                index.two_view = (T, usable)
+                index.two_view = (T, usable, points)
                 for flag, count in flags.items():
                     self.two_view_flags[flag] = self.two_view_flags.get(flag, 0) + int(count)
 
@@ -389,6 +391,7 @@ class BagTripletDataset(Dataset):
         if index.two_view is not None:
             item["T_target_to_sources"] = torch.as_tensor(index.two_view[0][target], dtype=torch.float32)
             item["motion_usable"] = torch.as_tensor(index.two_view[1][target])
+            item["two_view_points"] = torch.as_tensor(index.two_view[2][target], dtype=torch.float32)
         jittered = images
         if self.augment:
             jitter = ColourJitter.draw(**self.jitter)
@@ -402,6 +405,8 @@ class BagTripletDataset(Dataset):
                     item["pose_gt"] = flip_pose(item["pose_gt"])
                 if "T_target_to_sources" in item:
                     item["T_target_to_sources"] = flip_pose(item["T_target_to_sources"])
+                if "two_view_points" in item:
+                    item["two_view_points"][..., 0] = 1 - item["two_view_points"][..., 0]
         item["frames"] = torch.from_numpy(np.ascontiguousarray(images))
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))
         item["K"], item["inv_K"] = K, torch.linalg.inv(K)

@@ -52,6 +52,7 @@ PCP_DISTANCES = ("cosine", "l1")
 PCP_FEATURES = ("ema", "imagenet")
 MOTIONS = ("posenet", "odometry", "flow")
 FLOW_FALLBACKS = ("posenet", "skip")
+FLOW_LENGTHS = ("posenet", "triangulation")
 
 
 @dataclass(frozen=True)
@@ -73,9 +74,11 @@ class LossConfig:
     scale cannot drift and the PoseNet's translation carries the scale.
     motion: the warps move with the nets' motion ("posenet", self-supervised), with the batch's known
     motion ("odometry"), whose translation is divided by `odometry_scale`, metres per model depth unit, or with
-    the batch's two-view motion of optical flow ("flow": rotation and translation direction, the length the
-    PoseNet's). flow_fallback: pairs that two-view geometry flagged move with the PoseNet's motion
-    ("posenet"), or are left out of the training set ("skip", applied by the dataset).
+    the batch's two-view motion of optical flow ("flow": rotation and translation direction). flow_length:
+    the translation's length is the PoseNet's ("posenet"), or the scale that aligns the pair's triangulated
+    inliers with the current D_t ("triangulation", as TrianFlow). flow_fallback: pairs that two-view geometry
+    flagged move with the PoseNet's motion ("posenet"), or are left out of the training set ("skip", applied
+    by the dataset).
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -99,6 +102,7 @@ class LossConfig:
     motion: str = "posenet"
     odometry_scale: float = 0.01
     flow_fallback: str = "posenet"
+    flow_length: str = "posenet"
 
     def __post_init__(self):
         checks = {
@@ -116,6 +120,7 @@ class LossConfig:
                        f"one of {MOTIONS} (odometry gives the depth its scale: not with normalise_depth)"),
             "odometry_scale": (_number(self.odometry_scale) and self.odometry_scale > 0, "positive (metres per unit)"),
             "flow_fallback": (self.flow_fallback in FLOW_FALLBACKS, f"one of {FLOW_FALLBACKS}"),
+            "flow_length": (self.flow_length in FLOW_LENGTHS, f"one of {FLOW_LENGTHS}"),
             "pcp_levels": (bool(self.pcp_levels) and all(isinstance(v, int) and 0 <= v <= 4 for v in self.pcp_levels)
                            and len(set(self.pcp_levels)) == len(self.pcp_levels), "distinct levels in 0..4"),
         }
@@ -243,13 +248,24 @@ def known_motion(batch: dict, config: LossConfig) -> list:
     return list(T.unbind(1))
 
 
-def two_view_motion(T_predicted: list, batch: dict) -> list:
-    """The two-view T_t→s per source (B,4,4) with the translation's length taken from the PoseNet's
-    prediction (with its gradient: the photometric loss sets the length); where the pair was flagged
-    (batch["motion_usable"] False), the prediction itself.
+def triangulation_scale(depth: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """(B,) the median over a pair's triangulated inliers of D_t(x, y) / z: the length, in D_t's units, of the
+    unit translation the points were triangulated with; NaN where a pair has none.
 
-    T_predicted: one (B,4,4) per source; batch["T_target_to_sources"] (B,S,4,4), unit translations, as
-    `BagTripletDataset(two_view=…)` gives them."""
+    depth: D_t (B,1,H,W); points (B,N,3) rows (x, y in [0, 1] of the image, z), NaN rows pad."""
+    grid = (points[:, :, None, :2] * 2 - 1).nan_to_num(0.0)  # (B,N,1,2), align_corners: 0 and 1 are pixel centres
+    sampled = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, :, 0]  # (B,N)
+    return torch.nanmedian(sampled / points[..., 2], dim=1).values
+
+
+def two_view_motion(T_predicted: list, batch: dict, depth: torch.Tensor, config: LossConfig) -> list:
+    """The two-view T_t→s per source (B,4,4): its rotation and direction, with the translation's length the
+    PoseNet's (with its gradient: the photometric loss sets the length) or, with `config.flow_length`
+    "triangulation", `triangulation_scale` at the detached D_t (B,1,H,W); where the pair was flagged
+    (batch["motion_usable"] False) or has no triangulated point, the PoseNet's prediction itself.
+
+    T_predicted: one (B,4,4) per source; batch["T_target_to_sources"] (B,S,4,4), unit translations, and
+    batch["two_view_points"] (B,S,N,3), as `BagTripletDataset(two_view=…)` gives them."""
     T, usable = batch.get("T_target_to_sources"), batch.get("motion_usable")
     if T is None or usable is None:
         raise ValueError("loss motion 'flow' needs batches with T_target_to_sources and motion_usable: build the "
@@ -260,9 +276,15 @@ def two_view_motion(T_predicted: list, batch: dict) -> list:
     out = []
     for source, predicted in enumerate(T_predicted):
         flow = torch.nan_to_num(T[:, source])
-        length = predicted[:, :3, 3:].norm(dim=1, keepdim=True)  # (B,1,1)
+        use = usable[:, source]
+        if config.flow_length == "triangulation":
+            length = triangulation_scale(depth.detach(), batch["two_view_points"][:, source])
+            use = use & torch.isfinite(length)
+            length = length.nan_to_num(0.0)[:, None, None]
+        else:
+            length = predicted[:, :3, 3:].norm(dim=1, keepdim=True)  # (B,1,1)
         flow = torch.cat([torch.cat([flow[:, :3, :3], flow[:, :3, 3:] * length], dim=2), flow[:, 3:]], dim=1)
-        out.append(torch.where(usable[:, source, None, None], flow, predicted))
+        out.append(torch.where(use[:, None, None], flow, predicted))
     return out
 
 
@@ -270,15 +292,14 @@ def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config
     """The T_t→s (B,4,4) per source that the warps use, and the extra loss terms (tensors) this adds: the live
     PoseNet's motion and none; or, with `config.motion` "odometry", the batch's known motion and the PoseNet's
     regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached; or, with "flow", the
-    two-view motion at the PoseNet's length (`two_view_motion`) and the PoseNet's regression onto its rotation
-    and direction at that length, detached (zero where flagged)."""
+    two-view motion (`two_view_motion`) and the PoseNet's regression onto it, detached (zero where flagged)."""
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     if config.motion == "posenet":
         return T_target_to_sources, {}
     if config.motion == "odometry":
         T_warp = T_regression = known_motion(batch, config)
     else:
-        T_warp = two_view_motion(T_target_to_sources, batch)
+        T_warp = two_view_motion(T_target_to_sources, batch, depth, config)
         T_regression = [T.detach() for T in T_warp]
     return T_warp, {"pose": pose_regression_loss(T_target_to_sources, T_regression,
                                                  backproject(depth.detach(), views.inv_K))}
