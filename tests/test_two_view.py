@@ -11,13 +11,14 @@ from monopcc.data.augment import flip_pose
 from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.two_view import TwoViewError, TwoViewSettings, estimate_motion
+from monopcc.evaluation.metrics import compute_re
 
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
 
 
 def rotation_angle(R: np.ndarray) -> float:
     """Degrees of the rotation (3, 3)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+    return float(np.degrees(compute_re(R[None], np.eye(3)[None])))
 
 
 @pytest.fixture(scope="module")
@@ -166,3 +167,15 @@ def test_triangulated_inliers_give_the_translation_length_against_the_true_depth
         length = np.nanmedian(truth[y, x] / rows[:, 2])
         ratios.append(length / np.linalg.norm(T_true[:3, 3]))
     assert len(ratios) >= 5 and 0.75 < np.median(ratios) < 1.25
+
+
+def test_two_view_benchmark_runs_as_a_user_would(tmp_path):
+    import json
+    import subprocess
+    import sys
+    out = subprocess.run([sys.executable, "-m", "benchmarks.two_view", str(SAMPLE_BAG), "--every", "20", "--json",
+                          str(tmp_path / "rows.json")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    assert "| synthetic_colon | 320×256 | 5 |" in out.stdout
+    row, = json.loads((tmp_path / "rows.json").read_text())
+    assert row["pairs"] == 5 and 0 <= row["rotation_error_deg_median"] < row["true_rotation_deg_median"]
