@@ -45,6 +45,7 @@ from monopcc.evaluation.corruption import corruption_list  # noqa: E402
 from monopcc.evaluation.scoring import (EvalSettings, degradation_test, evaluate_corruptions, evaluate_model,  # noqa: E402
                                         paired_test)
 from monopcc.inference.model_file import resolve_model  # noqa: E402
+from monopcc.method.steps import FLOW_LENGTHS, MOTIONS  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
 from monopcc.training.trainer import TrainConfig  # noqa: E402
@@ -66,7 +67,8 @@ def arm_config(arm: str, args) -> TrainConfig:
     recipe, loss, training = ARMS[arm]
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
-    loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale}
+    loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale,
+            "flow_length": args.flow_length}
     shared = dict(height=args.height, width=args.width, batch_size=args.batch_size, depth_net=args.depth_net,
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
@@ -104,9 +106,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--bf16", action=argparse.BooleanOptionalAction, default=True)
     parser.add_argument("--automask", action=argparse.BooleanOptionalAction, default=True,
                         help="the auto-mask of forward warping (baseline, abt), as in the warm-up")
-    parser.add_argument("--motion", default="posenet", choices=("posenet", "odometry"),
-                        help="the warps' motion in every arm: the nets', or the bags' odometry (the training "
-                             "bags' /ground_truth/odom), which leaves the photometric objective alone to compare")
+    parser.add_argument("--motion", default="posenet", choices=MOTIONS,
+                        help="the warps' motion in every arm: the nets', the bags' odometry (the training "
+                             "bags' /ground_truth/odom), which leaves the photometric objective alone to compare, "
+                             "or the two-view motion of optical flow (no pose topic read)")
+    parser.add_argument("--flow-length", default="posenet", choices=FLOW_LENGTHS,
+                        help="with --motion flow: the translation's length (monopcc.method.steps.LossConfig)")
     parser.add_argument("--odometry-scale", type=float, default=0.01,
                         help="with --motion odometry: metres per depth unit, the warm-up's (its metric_scale)")
     parser.add_argument("--threads", type=int, default=2)
