@@ -233,3 +233,27 @@ def test_synthetic_set_has_disjoint_splits_and_a_training_description(tmp_path):
     mtime = (out / "train" / "seq_1000" / "metadata.yaml").stat().st_mtime
     assert make_synthetic_set.main(argv) == 0  # a rerun keeps finished sequences
     assert (out / "train" / "seq_1000" / "metadata.yaml").stat().st_mtime == mtime
+
+
+def test_the_narrow_family_draws_from_its_own_ranges():
+    from monopcc.data.synthetic import SCENE_FAMILIES, random_config
+    narrow = SCENE_FAMILIES["narrow"]
+    configs = [random_config(seed, family="narrow") for seed in range(30)]
+    for name, (low, high) in narrow.ranges.items():
+        assert all(low <= getattr(c, name) <= high for c in configs), name
+    assert max(c.radius for c in configs) < min(SCENE_FAMILIES["colon"].ranges["radius"][1], 0.0131)
+    assert {(c.width, c.height) for c in configs} == set(narrow.image_sizes)
+    assert all(narrow.focal_range[0] <= c.K_normalised[0][0] <= narrow.focal_range[1] for c in configs)
+    assert random_config(1000, family="narrow") != random_config(1000)  # same seed, another scene
+    assert random_config(1000, family="narrow") == random_config(1000, family="narrow")
+    with pytest.raises(ValueError, match="scene family"):
+        random_config(0, family="stomach")
+
+
+def test_synthetic_set_of_another_family(tmp_path):
+    from training import make_synthetic_set
+    out = tmp_path / "narrow"
+    assert make_synthetic_set.main([str(out), "--family", "narrow", "--train", "1", "--val", "0", "--test", "0",
+                                    "--frames", "2", "--image-size", "64", "64"]) == 0
+    scene = json.loads((out / "scenes.json").read_text())["train/seq_1000"]
+    assert 0.008 <= scene["radius"] <= 0.013 and 2.4 <= scene["falloff"] <= 3.0
