@@ -1,4 +1,5 @@
 """Two-view motion from optical flow, on the sample bag's rendered frames and their exact camera motion."""
+import json
 import shutil
 
 import cv2
@@ -138,15 +139,25 @@ def test_monopcc_train_with_flow_motion_trains_on_a_bag_without_poses(tmp_path, 
         assert ODOM_GT_TOPIC not in reader.topics
     common = [str(bag), "--motion", "flow", "--warmup-steps", "2", "--followup-steps", "1", "--height", "64",
               "--width", "64", "--batch-size", "2", "--pose-net-kwargs", '{"width": 16}', "--depth-net-kwargs",
-              '{"width": 16}', "--validate-every", "0", "--no-progress"]
-    assert main(common + ["--run-dir", str(tmp_path / "run")]) == 0
+              '{"width": 16}', "--no-progress"]
+    assert main(common + ["--run-dir", str(tmp_path / "run"), "--val", str(bag), "--validate-every", "1",
+                          "--validate-frames", "4"]) == 0
     assert (tmp_path / "run" / "model.pt").is_file()
+    import subprocess
+    import sys
+    curves = subprocess.run([sys.executable, "-m", "benchmarks.training_curves", str(tmp_path / "run"), "--plot",
+                             str(tmp_path / "curves.png"), "--json", str(tmp_path / "curves.json")], cwd=REPO,
+                            capture_output=True, text=True, timeout=120)
+    assert curves.returncode == 0, curves.stderr
+    summary, = json.loads((tmp_path / "curves.json").read_text())
+    assert summary["steps"] == [1, 2, 3] and summary["final_over_best"] >= 1.0
+    assert (tmp_path / "curves.png").stat().st_size > 1000 and "| run |" in curves.stdout
     logged = [line for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines() if '"pose"' in line]
     assert logged  # the PoseNet's regression onto the flow's motion was trained
     cached = sorted((tmp_path / "cache" / "two_view").glob("*.npz"))
     assert len(cached) == 1
     written = cached[0].stat().st_mtime_ns
-    assert main(common + ["--run-dir", str(tmp_path / "again"), "--flow-fallback", "skip"]) == 0
+    assert main(common + ["--run-dir", str(tmp_path / "again"), "--flow-fallback", "skip", "--validate-every", "0"]) == 0
     assert cached[0].stat().st_mtime_ns == written
 
 
@@ -170,7 +181,6 @@ def test_triangulated_inliers_give_the_translation_length_against_the_true_depth
 
 
 def test_two_view_benchmark_runs_as_a_user_would(tmp_path):
-    import json
     import subprocess
     import sys
     out = subprocess.run([sys.executable, "-m", "benchmarks.two_view", str(SAMPLE_BAG), "--every", "20", "--json",
