@@ -101,3 +101,16 @@ def test_local_motions_are_what_accumulate_local_poses_chains_back(pose_ref):
     poses[:, :3, :3], poses[:, :3, 3] = rotations, xyz
     odom_T_cam = np.array([[0, 0, 1, 0.5], [-1, 0, 0, 0.2], [0, -1, 0, 0.1], [0, 0, 0, 1.0]]) @ poses  # any fixed frame
     assert np.allclose(metrics.local_motions(odom_T_cam), pose_ref["gt_local_poses"], atol=1e-12)
+
+
+def test_range_saturation_counts_the_valid_pixels_at_each_end_of_the_model_s_range():
+    from monopcc.evaluation.metrics import range_saturation
+    gt = np.full((4, 6), 0.05, np.float32)
+    gt[0] = np.nan  # not counted
+    depth = np.full((4, 6), 3.0, np.float32)  # model units, range 0.1 … 100
+    depth[1, :3] = 0.1 * 1.005  # at the near end (within 1 %)
+    depth[1, 3:] = 0.1 * 1.05   # near, but inside the range
+    depth[2, :2] = 100.0        # at the far end
+    shares = range_saturation(gt, 1 / depth, 0.1, 100.0)
+    assert shares == {"range_saturation_near": pytest.approx(3 / 18), "range_saturation_far": pytest.approx(2 / 18)}
+    assert range_saturation(gt, 1 / np.full((4, 6), 3.0, np.float32), 0.1, 100.0)["range_saturation_near"] == 0

@@ -13,7 +13,8 @@ evaluates both models on the same frames and runs a paired t-test (scipy.stats.t
 
 The report folder holds summary.json / summary.md, per_frame.json, error_maps/ (per-pixel Abs Rel, jet),
 previews/ (input | prediction | ground truth) and trajectory.png (ground truth vs aligned prediction).
-Each frame's constant-depth floor and depth correlation are reported beside the errors.
+Each frame's constant-depth floor, depth correlation and range saturation (the share of pixels at either end
+of the model's depth range) are reported beside the errors.
 
 `--corruption KIND [KIND ...]` (brightness, contrast, darkening, global, global+local, or all) also
 evaluates every model on the test images under each corruption and severity (`monopcc.evaluation.scoring.corrupt`)
@@ -91,7 +92,9 @@ def summary_markdown(summaries: list[dict], comparison: dict | None, settings: E
     columns = list(DEPTH_ERROR_NAMES) + ["ate_mean", "re_mean", "path_ratio_mean"] + list(DIAGNOSTIC_NAMES)
     lines = [f"Median scaling: {'per frame' if settings.median_scaling else 'off (metric)'}; "
              f"ground truth in ({settings.gt_min_depth}, {settings.gt_max_depth}) m. floor_abs_rel: a constant "
-             f"depth per frame, median-scaled; correlation: Pearson's r of predicted and true depth per frame.", "",
+             f"depth per frame, median-scaled; correlation: Pearson's r of predicted and true depth per frame; "
+             f"range_saturation_near/_far: the share of valid pixels predicted at the model's nearest / farthest "
+             f"depth.", "",
              "| model | frames | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
     for s in summaries:
         lines.append(f"| {s['model']} | {s['frames']} | " + " | ".join(_fmt(s.get(c)) for c in columns) + " |")

@@ -89,6 +89,26 @@ def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
     return {"floor_abs_rel": floor, "correlation": correlation}
 
 
+def range_saturation(gt_depth: np.ndarray, pred_disp: np.ndarray, model_min_depth: float, model_max_depth: float,
+                     min_depth: float = 1e-3, max_depth: float = 150.0, margin: float = 0.01) -> dict:
+    """The share of one frame's valid pixels whose prediction sits at an end of the model's depth range.
+
+    range_saturation_near / _far: predicted depth within `margin` (relative) of `model_min_depth` /
+    `model_max_depth` (model units, the bounds of `disp_to_depth`): depths the model cannot express, clipped
+    there. Valid pixels as `collapse_diagnostics`; pred_disp (h,w) the scaled disparity, resized to (H,W).
+    """
+    gt_depth = np.asarray(gt_depth, dtype=np.float32)
+    height, width = gt_depth.shape
+    pred = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
+    with np.errstate(invalid="ignore"):
+        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
+    pred = pred[mask]
+    if pred.size == 0:
+        return {"range_saturation_near": 0.0, "range_saturation_far": 0.0}
+    return {"range_saturation_near": float(np.mean(pred <= model_min_depth * (1 + margin))),
+            "range_saturation_far": float(np.mean(pred >= model_max_depth * (1 - margin)))}
+
+
 def local_motions(odom_T_cam: np.ndarray) -> np.ndarray:
     """Camera poses (N,4,4) in a fixed frame -> the motion between neighbours (N−1,4,4), entry i =
     inv(odom_T_cam_i) @ odom_T_cam_{i+1}: the pose of frame i+1 in frame i's camera (what

@@ -27,9 +27,9 @@ from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
-                                        evaluate_pose_snippets, local_motions, path_length_ratios)
+                                        evaluate_pose_snippets, local_motions, path_length_ratios, range_saturation)
 
-DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation")
+DIAGNOSTIC_NAMES = ("floor_abs_rel", "correlation", "range_saturation_near", "range_saturation_far")
 POSE_METRICS = ("ate", "re", "path_ratio")
 from monopcc.networks import pose_target_to_source
 
@@ -89,7 +89,8 @@ def evaluate_depth(depth_net: nn.Module, dataset, min_depth: float, max_depth: f
         for item, disp in zip(items, predict_disparity(depth_net, images, min_depth, max_depth)):
             gt = item["depth_gt"][0].numpy()
             errors, ratio = evaluate_depth_image(gt, disp, gt_min_depth, gt_max_depth)
-            rows.append({**errors, **collapse_diagnostics(gt, disp, gt_min_depth, gt_max_depth), "ratio": ratio})
+            rows.append({**errors, **collapse_diagnostics(gt, disp, gt_min_depth, gt_max_depth), "ratio": ratio,
+                         **range_saturation(gt, disp, min_depth, max_depth, gt_min_depth, gt_max_depth)})
     return summarise(rows)
 
 
@@ -212,7 +213,9 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                                                      1.0 if settings.median_scaling else to_metres)
                 result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio,
                                     **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
-                                                           settings.gt_max_depth)})
+                                                           settings.gt_max_depth),
+                                    **range_saturation(frame.depth, disp, model.min_depth, model.max_depth,
+                                                       settings.gt_min_depth, settings.gt_max_depth)})
                 if start + offset in picture_at:
                     pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
                     pred = pred * (ratio if settings.median_scaling else to_metres)
