@@ -37,8 +37,9 @@ from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.training.checkpoint import load_checkpoint
-from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, autocast_networks, build_nets,
+from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, autocast_networks, build_nets,
                                       build_optimizer, learning_rates, new_ema, train_step)
+from monopcc.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -42,7 +42,8 @@ from monopcc.geometry import transformation_from_parameters  # noqa: E402
 from monopcc.inference.model_file import read_model_file  # noqa: E402
 from monopcc.method.steps import warmup_losses  # noqa: E402
 from monopcc.training.init_weights import init_from  # noqa: E402
-from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer  # noqa: E402
+from monopcc.training.trainer import build_nets, build_optimizer
+from monopcc.training.config import TrainConfig
 
 
 def perturbed_motion(T: torch.Tensor, translation_std: float, rotation_std: float,

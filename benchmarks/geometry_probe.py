@@ -28,7 +28,7 @@ if __package__ in (None, ""):
 from benchmarks.common import nets_from_checkpoint, rotation_agreement, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
-from monopcc.training.trainer import TrainConfig  # noqa: E402
+from monopcc.training.config import TrainConfig
 
 
 def with_parts(T: torch.Tensor, rotation_from: torch.Tensor, translation: torch.Tensor) -> torch.Tensor:

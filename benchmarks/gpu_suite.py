@@ -36,7 +36,8 @@ from benchmarks.common import (SAMPLE_BAG, bf16_supported, machine, make_batch, 
 from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
 from monopcc.inference.engine import Engine  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
-from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig  # noqa: E402
+from monopcc.training.trainer import FOLLOWUP, WARMUP
+from monopcc.training.config import TrainConfig
 
 NETS = ("lite", "monovit")
 

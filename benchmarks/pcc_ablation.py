@@ -48,7 +48,7 @@ from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.method.steps import FLOW_LENGTHS, MOTIONS  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
-from monopcc.training.trainer import TrainConfig  # noqa: E402
+from monopcc.training.config import TrainConfig
 
 ARMS = {  # arm → (recipe, loss settings, training settings)
     "baseline": ("paper", {"cycle": False}, {}),

@@ -33,7 +33,7 @@ from monopcc.data.dataset import collate_triplets  # noqa: E402
 from monopcc.data.spec import DataSpec, build_dataset  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
 from monopcc.networks.pose import PoseNet, poses_target_to_sources  # noqa: E402
-from monopcc.training.trainer import TrainConfig  # noqa: E402
+from monopcc.training.config import TrainConfig
 
 
 def pose_agreement(pose_net: PoseNet, batches: list, config: TrainConfig) -> dict:

@@ -31,7 +31,7 @@ from benchmarks.common import nets_from_checkpoint, rotation_vectors, true_depth
 from monopcc.geometry import transformation_from_parameters  # noqa: E402
 from monopcc.method.steps import forward_photometric, views_from_batch  # noqa: E402
 from monopcc.networks.pose import poses_target_to_sources  # noqa: E402
-from monopcc.training.trainer import TrainConfig  # noqa: E402
+from monopcc.training.config import TrainConfig
 
 
 def scaled_motion(T: torch.Tensor, rotation: float, translation: float) -> torch.Tensor:

@@ -21,7 +21,8 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.common import bf16_supported, make_batch, time_steps  # noqa: E402
-from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig  # noqa: E402
+from monopcc.training.trainer import FOLLOWUP, WARMUP
+from monopcc.training.config import TrainConfig
 
 
 

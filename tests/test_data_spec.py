@@ -9,7 +9,7 @@ from torch.utils.data import ConcatDataset
 from monopcc.data.bag import COMPRESSED_IMAGE_TOPIC
 from monopcc.data.spec import DataSpec, build_dataset, dataset_K_normalised
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
-from monopcc.training.trainer import TrainConfig
+from monopcc.training.config import TrainConfig
 from training.train import build_parser
 
 

@@ -18,7 +18,8 @@ from torch.utils.data import default_collate
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
-from monopcc.training.trainer import WARMUP, ResumableSampler, SeededItems, TrainConfig, build_nets, build_optimizer
+from monopcc.training.trainer import WARMUP, ResumableSampler, SeededItems, build_nets, build_optimizer
+from monopcc.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = ["--height", "64", "--width", "64", "--warmup-steps", "2", "--followup-steps", "1", "--epoch-steps", "1",

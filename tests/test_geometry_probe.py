@@ -11,7 +11,8 @@ import torch
 
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
-from monopcc.training.trainer import TrainConfig, train
+from monopcc.training.trainer import train
+from monopcc.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -19,8 +19,9 @@ from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, loa
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.geometry import disp_to_depth
 from monopcc.method.steps import LossConfig
-from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, TrainConfig, bf16_autocast_warning, build_nets,
+from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, bf16_autocast_warning, build_nets,
                                       build_optimizer, learning_rates, train)
+from monopcc.training.config import TrainConfig
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64

@@ -27,7 +27,8 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagErro
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.networks import PoseNet
 from monopcc.networks.official import OfficialWeightsError, read_checkpoint, to_model_state
-from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer, train
+from monopcc.training.trainer import build_nets, build_optimizer, train
+from monopcc.training.config import TrainConfig
 from monopcc_ros.depth_node import DepthNode
 from training import train as train_cli
 from random_model import random_model_file

@@ -5,7 +5,7 @@
     monopcc-train --resume runs/x
     torchrun --nproc_per_node=N training/train.py ...      (DistributedDataParallel; --batch-size is per process)
 
-Every setting of `monopcc.training.trainer.TrainConfig` and of its `LossConfig` is a flag (`--batch-size`,
+Every setting of `monopcc.training.config.TrainConfig` and of its `LossConfig` is a flag (`--batch-size`,
 `--warmup-steps`, `--no-stm`, `--source-reduction`, …); the defaults are the paper's, and `--recipe release`
 takes the authors' released follow-up trainer's instead (`monopcc.training.recipes`). The resolved settings are
 printed at the start and stored in the run's config.json. `--resume` continues with the checkpoint's
@@ -42,7 +42,8 @@ from monopcc.method.steps import LossConfig
 from monopcc.training.checkpoint import CheckpointError, latest_checkpoint
 from monopcc.training.recipes import RECIPES, resolve
 from monopcc.training.run import run_training
-from monopcc.training.trainer import TrainConfig, checkpoint_config
+from monopcc.training.trainer import checkpoint_config
+from monopcc.training.config import TrainConfig
 
 HELP = {
     "height": "network input height (multiple of 32)",

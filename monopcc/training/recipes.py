@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 
-from monopcc.training.trainer import TrainConfig
+from monopcc.training.config import TrainConfig
 
 RECIPES = {
     # Wang, Zhou et al.: cycle + STM (amplitude of I_t→s, per image) + EMA every 200 steps + L_pcp (at 1e-3,

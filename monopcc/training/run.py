@@ -6,7 +6,8 @@ from pathlib import Path
 
 from monopcc.data.spec import DataSpec, build_dataset, dataset_K_normalised
 from monopcc.training.init_weights import init_depth_encoder, init_from, init_pose_encoder
-from monopcc.training.trainer import TrainConfig, TrainResult, build_nets, train
+from monopcc.training.trainer import TrainResult, build_nets, train
+from monopcc.training.config import TrainConfig
 
 
 def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, init_from_path=None,
