@@ -45,7 +45,7 @@ from monopcc.evaluation.corruption import corruption_list  # noqa: E402
 from monopcc.evaluation.scoring import (EvalSettings, degradation_test, evaluate_corruptions, evaluate_model,  # noqa: E402
                                         paired_test)
 from monopcc.inference.model_file import resolve_model  # noqa: E402
-from monopcc.method.steps import FLOW_LENGTHS, MOTIONS  # noqa: E402
+from monopcc.method.steps import FLOW_LENGTHS, MOTIONS, LossConfig  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
 from monopcc.training.config import TrainConfig
@@ -110,7 +110,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="the warps' motion in every arm: the nets', the bags' odometry (the training "
                              "bags' /ground_truth/odom), which leaves the photometric objective alone to compare, "
                              "or the two-view motion of optical flow (no pose topic read)")
-    parser.add_argument("--flow-length", default="posenet", choices=FLOW_LENGTHS,
+    parser.add_argument("--flow-length", default=LossConfig().flow_length, choices=FLOW_LENGTHS,
                         help="with --motion flow: the translation's length (monopcc.method.steps.LossConfig)")
     parser.add_argument("--odometry-scale", type=float, default=0.01,
                         help="with --motion odometry: metres per depth unit, the warm-up's (its metric_scale)")

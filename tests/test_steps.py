@@ -294,7 +294,8 @@ def test_flow_motion_takes_rotation_and_direction_from_the_batch_and_length_from
     T[:, :3, 3] /= length
     batch = {"frames": frames, "frames_aug": frames, "K": scene.K, "inv_K": scene.inv_K,
              "T_target_to_sources": T[:, None], "motion_usable": torch.tensor([[True]])}
-    config = dataclasses.replace(CONFIG, frame_offsets=(1,), automask=False, smoothness_weight=0.0, motion="flow")
+    config = dataclasses.replace(CONFIG, frame_offsets=(1,), automask=False, smoothness_weight=0.0, motion="flow",
+                                 flow_length="posenet")
     depth_net = _FixedDepth(scene.depth_target)
 
     class _Translation(torch.nn.Module):  # a PoseNet stand-in: no rotation, a translation of learnt length

@@ -102,7 +102,7 @@ class LossConfig:
     motion: str = "posenet"
     odometry_scale: float = 0.01
     flow_fallback: str = "posenet"
-    flow_length: str = "posenet"
+    flow_length: str = "triangulation"  # measured: far better than the PoseNet's length (benchmarks/RESULTS.md)
 
     def __post_init__(self):
         checks = {
