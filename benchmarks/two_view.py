@@ -2,7 +2,9 @@
 
 For each bag, every `--every`-th pair of neighbouring frames: the rotation error (degrees, the angle of
 R_true·R⁻¹) and the translation direction error (degrees) of `monopcc.data.two_view.estimate_motion` over the
-usable pairs, the true rotation for scale, the share of pairs flagged (by flag), and the time per pair. The
+usable pairs, the true rotation for scale, the share of pairs flagged (by flag), the time per pair, and, with
+`--every 1`, RE (rad) as `monopcc-evaluate` computes it for a PoseNet, over the 5-frame snippets whose pairs
+are all usable (`monopcc.evaluation.metrics.evaluate_pose_snippets`; RE sees rotations only). The
 frames are read at the bag's own size unless `--size` is given; `--perturbation` applies MonoPCC's brightness
 perturbations first, as `monopcc-train --perturbation` would.
 
@@ -27,7 +29,7 @@ from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, image_from_msg  # noqa: E
 from monopcc.data.dataset import BagTripletDataset  # noqa: E402
 from monopcc.data.synthetic import PERTURBATIONS, perturb_brightness  # noqa: E402
 from monopcc.data.two_view import estimate_motion  # noqa: E402
-from monopcc.evaluation.metrics import compute_re  # noqa: E402
+from monopcc.evaluation.metrics import TRACK_LENGTH, compute_re, evaluate_pose_snippets  # noqa: E402
 
 
 def native_size(bag: Path, topic: str) -> tuple[int, int]:
@@ -45,6 +47,7 @@ def score_bag(bag: Path, every: int, size, perturbation: str, pose_topic: str) -
     pairs = BagTripletDataset(bag, (1,), height, width, pose_topic=pose_topic, require_poses=True)
     rng = np.random.default_rng(0)
     rotation, direction, true_rotation, seconds, flags = [], [], [], [], {}
+    true_local, estimated_local, usable = [], [], []
     for index in range(0, len(pairs), every):
         item = pairs[index]
         frames = (item["frames"].numpy().transpose(0, 2, 3, 1) * 255).round().astype(np.uint8)
@@ -55,12 +58,20 @@ def score_bag(bag: Path, every: int, size, perturbation: str, pose_topic: str) -
         motion = estimate_motion(frames[0], frames[1], item["K"].numpy()[:3, :3].astype(np.float64))
         seconds.append(time.perf_counter() - start)
         flags[motion.flag or "usable"] = flags.get(motion.flag or "usable", 0) + 1
+        true_local.append(np.linalg.inv(T_true))  # T_{t+1→t}: the pose of the next frame in this one's camera
+        estimated_local.append(np.linalg.inv(motion.T_target_to_source))
+        usable.append(motion.usable)
         true_rotation.append(np.degrees(compute_re(T_true[None, :3, :3], np.eye(3)[None])))
         if motion.usable:
             rotation.append(np.degrees(compute_re(T_true[None, :3, :3], motion.T_target_to_source[None, :3, :3])))
             heading = T_true[:3, 3] / np.linalg.norm(T_true[:3, 3])
             direction.append(np.degrees(np.arccos(np.clip(heading @ motion.T_target_to_source[:3, 3], -1, 1))))
-    return {"bag": str(bag), "size": [width, height], "pairs": sum(flags.values()), "flags": flags,
+    re = None
+    if every == 1 and len(usable) > 1:
+        _, res = evaluate_pose_snippets(np.stack(true_local), np.stack(estimated_local))
+        whole = [i for i in range(len(res)) if all(usable[i:i + TRACK_LENGTH - 1])]
+        re = float(np.mean(res[whole])) if whole else None
+    return {"bag": str(bag), "size": [width, height], "pairs": sum(flags.values()), "flags": flags, "re": re,
             "true_rotation_deg_median": float(np.median(true_rotation)),
             "rotation_error_deg_median": float(np.median(rotation)) if rotation else None,
             "rotation_error_deg_p90": float(np.percentile(rotation, 90)) if rotation else None,
@@ -82,15 +93,16 @@ def main(argv=None) -> int:
     print(f"machine: {machine()}")
     rows = [score_bag(bag, args.every, args.size, args.perturbation, args.pose_topic) for bag in args.bags]
     print("| bag | size | pairs | usable | true rotation ° | rotation error ° median (p90) | "
-          "direction error ° median (p90) | ms/pair |")
-    print("|---|---|---|---|---|---|---|---|")
+          "direction error ° median (p90) | RE (rad) | ms/pair |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         def pair(name):
             median, p90 = row[f"{name}_deg_median"], row[f"{name}_deg_p90"]
             return "n/a" if median is None else f"{median:.3f} ({p90:.3f})"
         print(f"| {Path(row['bag']).name} | {row['size'][0]}×{row['size'][1]} | {row['pairs']} | "
               f"{row['flags'].get('usable', 0)} | {row['true_rotation_deg_median']:.2f} | {pair('rotation_error')} | "
-              f"{pair('direction_error')} | {row['ms_per_pair_median']:.1f} |")
+              f"{pair('direction_error')} | {'n/a' if row['re'] is None else format(row['re'], '.4f')} | "
+              f"{row['ms_per_pair_median']:.1f} |")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1) + "\n")
     return 0

@@ -183,9 +183,10 @@ def test_triangulated_inliers_give_the_translation_length_against_the_true_depth
 def test_two_view_benchmark_runs_as_a_user_would(tmp_path):
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "benchmarks.two_view", str(SAMPLE_BAG), "--every", "20", "--json",
-                          str(tmp_path / "rows.json")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-m", "benchmarks.two_view", str(SAMPLE_BAG), "--size", "160", "128",
+                          "--json", str(tmp_path / "rows.json")], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert "| synthetic_colon | 320×256 | 5 |" in out.stdout
+    assert "| synthetic_colon | 160×128 | 99 |" in out.stdout
     row, = json.loads((tmp_path / "rows.json").read_text())
-    assert row["pairs"] == 5 and 0 <= row["rotation_error_deg_median"] < row["true_rotation_deg_median"]
+    assert row["pairs"] == 99 and 0 <= row["rotation_error_deg_median"] < row["true_rotation_deg_median"]
+    assert 0 < row["re"] < np.radians(row["true_rotation_deg_median"])  # snippet RE below one frame's rotation
