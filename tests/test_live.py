@@ -101,3 +101,62 @@ def test_message_helpers_read_both_message_families(family):
     np.testing.assert_allclose(got_K, K)
     assert (width, height) == (64, 48)
     np.testing.assert_allclose(K_normalised_from_camera_info(info), MODEL_K)
+
+
+def _recorded_trajectory():
+    """The sample bag's recorded camera poses (100 frames, 30 Hz) and their stamps."""
+    from pathlib import Path
+    from monopcc.evaluation.scoring import EvalSettings, read_sequence
+    frames = read_sequence(Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon", EvalSettings())
+    return [f.stamp_ns for f in frames], [f.odom_T_cam for f in frames]
+
+
+def test_odometry_scale_converges_to_the_ratio_of_recorded_to_predicted_motion():
+    """PoseNet motions = the recorded ones in units of 0.23 m, with ±10 % noise on each length: the estimate
+    (a ratio of path lengths over the window) comes within 5 % of 0.23 m per unit, from the stored 0.5."""
+    from monopcc.inference.live import OdometryScale
+    stamps, poses = _recorded_trajectory()
+    rng = np.random.default_rng(0)
+    scale = OdometryScale(stored_scale=0.5)
+    assert scale.estimate(stamps[0]).source == "stored"
+    for index, (stamp, pose) in enumerate(zip(stamps, poses)):
+        scale.add_pose(stamp, pose)
+        if index:
+            motion = np.linalg.inv(poses[index - 1]) @ pose
+            motion[:3, 3] *= rng.uniform(0.9, 1.1) / 0.23
+            assert scale.add_motion(stamps[index - 1], stamp, motion)
+    estimate = scale.estimate(stamps[-1])
+    assert estimate.source == "estimated" and estimate.frames_used == 30 and estimate.age_s == 0
+    assert estimate.value == pytest.approx(0.23, rel=0.05)
+
+
+def test_odometry_scale_falls_back_when_the_poses_fall_silent_or_stop_moving():
+    from monopcc.inference.live import OdometryScale
+    stamps, poses = _recorded_trajectory()
+    scale = OdometryScale(stored_scale=0.5, max_age_s=1.0)
+    scale.add_pose(stamps[0], poses[0])
+    for index in range(1, 40):
+        scale.add_pose(stamps[index], poses[index])
+        scale.add_motion(stamps[index - 1], stamps[index], np.linalg.inv(poses[index - 1]) @ poses[index])
+    good = scale.estimate(stamps[39])
+    assert good.source == "estimated" and good.value == pytest.approx(1.0)
+    silent = scale.estimate(stamps[39] + 2_000_000_000)  # no pose for 2 s
+    assert (silent.source, silent.value, silent.age_s) == ("last good", good.value, pytest.approx(2.0))
+    assert not scale.add_motion(stamps[39], stamps[39] + 2_000_000_000, np.eye(4))  # no pose at that stamp
+    still = stamps[39] + 2_100_000_000
+    scale.add_pose(still - 33_000_000, poses[39])
+    scale.add_pose(still, poses[39])  # the camera stands: no ratio, the last good scale stays
+    assert not scale.add_motion(still - 33_000_000, still, np.eye(4))
+    assert scale.estimate(still).source == "last good"
+    scale.reset()
+    assert scale.estimate(still).source == "stored" and scale.estimate(still).value == 0.5
+
+
+def test_odometry_scale_refuses_stamps_that_go_back_and_poses_that_are_not_rigid_matrices():
+    from monopcc.inference.live import OdometryScale
+    scale = OdometryScale(stored_scale=1.0)
+    scale.add_pose(2_000, np.eye(4))
+    with pytest.raises(ValueError, match="increasing stamps"):
+        scale.add_pose(1_000, np.eye(4))
+    with pytest.raises(ValueError, match="finite 4×4"):
+        scale.add_pose(3_000, np.full((4, 4), np.nan))

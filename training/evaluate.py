@@ -45,6 +45,7 @@ from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluati
 from monopcc.evaluation.visualize import colorize_depth, colorize_error
 from monopcc.inference.model_file import resolve_model
 
+SETTLED_FRAMES = 30  # --scale-from-odometry: frames the live scale gets before it is scored on its own
 # Ground-truth caps (metres) of the public datasets; bags hold metres.
 DATASET_CAPS = {"scared": 0.150, "simcol3d": 0.200, "servct": 0.180, "hamlyn": 0.300}
 
@@ -196,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="two models on the same frames, with a paired t-test per metric")
     parser.add_argument("--report", type=Path, default=Path("out/evaluation"), help="report folder")
     parser.add_argument("--no-median-scaling", action="store_true", help="metric models: no per-frame scaling")
+    parser.add_argument("--scale-from-odometry", action="store_true",
+                        help="metric depth at the scale measured live from the bag's recorded camera poses and the "
+                             "PoseNet's motion, as depth_node's scale_topic does (implies --no-median-scaling); the "
+                             f"summary adds the metric Abs Rel from frame {SETTLED_FRAMES} on")
     parser.add_argument("--dataset", choices=sorted(DATASET_CAPS), help="use that dataset's ground-truth cap")
     parser.add_argument("--gt-max-depth", type=float, help="ground-truth cap in metres (overrides --dataset)")
     parser.add_argument("--gt-min-depth", type=float, default=1e-3, help="ground-truth minimum in metres")
@@ -215,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cap = args.gt_max_depth if args.gt_max_depth is not None else DATASET_CAPS.get(args.dataset, float("inf"))
-    settings = EvalSettings(median_scaling=not args.no_median_scaling, gt_min_depth=args.gt_min_depth,
+    settings = EvalSettings(median_scaling=not (args.no_median_scaling or args.scale_from_odometry),
+                            scale_from_odometry=args.scale_from_odometry, gt_min_depth=args.gt_min_depth,
                             gt_max_depth=cap, frame_step=args.frame_step, max_frames=args.max_frames,
                             pictures=args.pictures, image_topic=args.image_topic, depth_topic=args.depth_topic,
                             pose_topic=args.pose_topic, device=args.device)
@@ -229,6 +235,13 @@ def main(argv: list[str] | None = None) -> int:
     comparison = paired_test(*evaluations) if len(evaluations) == 2 else None
     document = write_report(args.report, evaluations, settings, comparison)
     print(summary_markdown(document["models"], comparison, settings), end="")
+    if args.scale_from_odometry:
+        for evaluation in evaluations:
+            settled = [r["abs_rel"] for r in evaluation.rows if r["frame_index"] >= SETTLED_FRAMES]
+            sources = sorted({r["scale_source"] for r in evaluation.rows if r["frame_index"] >= SETTLED_FRAMES})
+            print(f"{evaluation.model}: metric Abs Rel from frame {SETTLED_FRAMES} on, at the scale from the "
+                  f"recorded poses: {np.mean(settled):.4f} over {len(settled)} frames (scale: {', '.join(sources)})"
+                  if settled else f"{evaluation.model}: no frame from {SETTLED_FRAMES} on")
     if corruptions:
         quiet = dataclasses.replace(settings, pictures=0)
         corrupted = [evaluate_corruptions(m, args.bags, quiet, corruptions, name=str(p))

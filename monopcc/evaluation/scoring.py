@@ -25,6 +25,7 @@ from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,
                               image_from_msg)
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
+from monopcc.inference.live import OdometryScale
 from monopcc.messages import pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
                                         evaluate_pose_snippets, local_motions, path_length_ratios, range_saturation)
@@ -108,6 +109,7 @@ class EvalSettings:
     depth_topic: str | None = None
     pose_topic: str | None = None
     device: str = "cpu"
+    scale_from_odometry: bool = False  # metric depth at the scale `OdometryScale` measures live from the poses
 
 
 @dataclass
@@ -186,12 +188,37 @@ def network_input(images: list, model, device) -> torch.Tensor:
     return torch.from_numpy(batch).permute(0, 3, 1, 2).float().div(255.0).to(device)
 
 
+def odometry_scales(model, frames: list, settings: EvalSettings) -> list[tuple[float, str]]:
+    """Per frame, the metric scale (metres per model unit) and its source that `OdometryScale` gives a node fed
+    the bag's recorded poses and the model's PoseNet motion up to that frame (causal: as live)."""
+    if any(f.odom_T_cam is None for f in frames):
+        raise ValueError("scale_from_odometry needs a recorded pose for every frame (the bag's odometry topic)")
+    images = torch.cat([network_input([f.image for f in frames[i:i + settings.batch_size]], model, "cpu")
+                        for i in range(0, len(frames), settings.batch_size)])
+    local = np.concatenate([predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1]
+                                                .to(settings.device))
+                            for i in range(0, len(images) - 1, settings.batch_size)]) if len(frames) > 1 else []
+    estimator = OdometryScale(metres_per_model_unit(model))
+    scales = []
+    for index, frame in enumerate(frames):
+        estimator.add_pose(frame.stamp_ns, frame.odom_T_cam)
+        if index > 0:
+            estimator.add_motion(frames[index - 1].stamp_ns, frame.stamp_ns, local[index - 1])
+        estimate = estimator.estimate(frame.stamp_ns)
+        scales.append((estimate.value, estimate.source))
+    return scales
+
+
 def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None = None,
                    corruption: tuple[str, int] | None = None, seed: int = 0) -> Evaluation:
     """Depth errors per frame and pose errors per snippet over all bags, for a `LoadedModel`; with
-    `corruption` (kind, severity) the images are corrupted first (drawn from `seed` per bag and frame)."""
+    `corruption` (kind, severity) the images are corrupted first (drawn from `seed` per bag and frame).
+    With `settings.scale_from_odometry` each frame's depth is metric at `odometry_scales`' scale (rows then
+    carry `frame_index`, `scale` and `scale_source`)."""
     result = Evaluation(name or str(model.path))
     to_metres = metres_per_model_unit(model)
+    if settings.scale_from_odometry and settings.median_scaling:
+        raise ValueError("scale_from_odometry scores metric depth: switch median scaling off")
     for bag_index, bag in enumerate(bags):
         frames = read_sequence(bag, settings)
         if corruption is not None:
@@ -199,6 +226,7 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                 frame.image = corrupt(frame.image, *corruption, np.random.default_rng([seed, bag_index, i]))
         picture_at = set(np.linspace(0, len(frames) - 1, settings.pictures).round().astype(int).tolist()) \
             if settings.pictures and frames else set()
+        scales = odometry_scales(model, frames, settings) if settings.scale_from_odometry else None
         inputs = []
         for start in range(0, len(frames), settings.batch_size):
             chunk = frames[start:start + settings.batch_size]
@@ -208,17 +236,21 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
             for offset, (frame, disp) in enumerate(zip(chunk, disparities)):
                 if frame.depth is None:
                     continue
+                scale = 1.0 if settings.median_scaling else to_metres
+                extra = {}
+                if scales is not None:
+                    scale, source = scales[start + offset]
+                    extra = {"frame_index": start + offset, "scale": scale, "scale_source": source}
                 errors, ratio = evaluate_depth_image(frame.depth, disp, settings.gt_min_depth, settings.gt_max_depth,
-                                                     settings.median_scaling,
-                                                     1.0 if settings.median_scaling else to_metres)
-                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio,
+                                                     settings.median_scaling, scale)
+                result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio, **extra,
                                     **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
                                                            settings.gt_max_depth),
                                     **range_saturation(frame.depth, disp, model.min_depth, model.max_depth,
                                                        settings.gt_min_depth, settings.gt_max_depth)})
                 if start + offset in picture_at:
                     pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
-                    pred = pred * (ratio if settings.median_scaling else to_metres)
+                    pred = pred * (ratio if settings.median_scaling else scale)
                     result.pictures.append((f"{Path(bag).name}_{start + offset:05d}", frame.image, pred, frame.depth))
         if len(frames) >= 2 and all(f.odom_T_cam is not None for f in frames):
             images = torch.cat(inputs)

@@ -134,3 +134,82 @@ class OdometryChain:
                 step.angular = Rotation.from_matrix(prev_T_curr[:3, :3]).as_rotvec() / dt
         self.last_stamp_ns = stamp_ns
         return step
+
+
+@dataclass
+class ScaleEstimate:
+    """Metres per model depth unit, and where the value comes from: "estimated" (from the recorded
+    trajectory's last `frames_used` moving frames, the newest `age_s` seconds before now), "last good" (the
+    last estimate, kept while the trajectory is silent or still) or "stored" (the model's metric_scale)."""
+
+    value: float
+    source: str
+    frames_used: int = 0
+    age_s: float | None = None
+
+
+class OdometryScale:
+    """The metric scale of a model's depth and odometry, measured live from a recorded camera trajectory (robot
+    kinematics with a hand-eye calibration, or a tracker): over the last `window` moving frames, the distance
+    the recorded poses travelled ÷ the distance the PoseNet's translations travelled between the same stamps
+    (the depth and the PoseNet's translation share one unit). A ratio of path lengths, not a median of
+    per-frame ratios: one frame's PoseNet translation is noisy, and dividing by it biases the ratio. Recorded poses are matched to the frames' stamps within `tolerance_s`;
+    frames whose recorded translation is below `min_motion` metres are left out (their ratio is noise).
+    With fewer than `min_frames` ratios, or none newer than `max_age_s`, the last good estimate stands, or
+    else the model's stored scale."""
+
+    def __init__(self, stored_scale: float, window: int = 30, min_frames: int = 5, min_motion: float = 2e-4,
+                 tolerance_s: float = 0.02, max_age_s: float = 2.0, history: int = 600):
+        self.stored = ScaleEstimate(float(stored_scale), "stored")
+        self.window, self.min_frames, self.min_motion = window, min_frames, min_motion
+        self.tolerance_ns, self.max_age_ns = int(tolerance_s * NS_PER_S), int(max_age_s * NS_PER_S)
+        self.history = history
+        self.reset()
+
+    def reset(self) -> None:
+        self.pose_stamps: list[int] = []
+        self.poses: list[np.ndarray] = []
+        self.ratios: list[tuple[int, float, float]] = []   # (frame stamp, recorded m, predicted units)
+        self.last_good: ScaleEstimate | None = None
+
+    def add_pose(self, stamp_ns: int, odom_T_cam: np.ndarray) -> None:
+        """A recorded camera pose (4, 4) in a fixed frame, metres. Stamps must move forward (ValueError)."""
+        if self.pose_stamps and stamp_ns <= self.pose_stamps[-1]:
+            raise ValueError(f"scale poses must have increasing stamps: {stamp_ns} ns after {self.pose_stamps[-1]} ns")
+        pose = np.asarray(odom_T_cam, dtype=np.float64)
+        if pose.shape != (4, 4) or not np.isfinite(pose).all():
+            raise ValueError("a scale pose must be a finite 4×4 matrix")
+        self.pose_stamps.append(int(stamp_ns))
+        self.poses.append(pose)
+        del self.pose_stamps[:-self.history], self.poses[:-self.history]
+
+    def _pose_at(self, stamp_ns: int) -> np.ndarray | None:
+        if not self.pose_stamps:
+            return None
+        index = int(np.argmin(np.abs(np.asarray(self.pose_stamps) - stamp_ns)))
+        return self.poses[index] if abs(self.pose_stamps[index] - stamp_ns) <= self.tolerance_ns else None
+
+    def add_motion(self, previous_stamp_ns: int, stamp_ns: int, T_prev_to_curr: np.ndarray) -> bool:
+        """The PoseNet's motion (4, 4), model units, between two frames; True when it gave a ratio."""
+        previous, current = self._pose_at(previous_stamp_ns), self._pose_at(stamp_ns)
+        predicted = float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
+        if previous is None or current is None or predicted <= 0:
+            return False
+        recorded = float(np.linalg.norm((np.linalg.inv(previous) @ current)[:3, 3]))
+        if recorded < self.min_motion:
+            return False
+        self.ratios.append((int(stamp_ns), recorded, predicted))
+        del self.ratios[:-self.window]
+        return True
+
+    def estimate(self, now_ns: int) -> ScaleEstimate:
+        """The scale to apply at `now_ns` (the newest frame's stamp, on the recorded poses' clock)."""
+        if len(self.ratios) >= self.min_frames and now_ns - self.ratios[-1][0] <= self.max_age_ns:
+            recorded, predicted = np.sum([r[1:] for r in self.ratios], axis=0)
+            self.last_good = ScaleEstimate(float(recorded / predicted), "estimated",
+                                           len(self.ratios), (now_ns - self.ratios[-1][0]) / NS_PER_S)
+            return self.last_good
+        if self.last_good is not None:
+            return ScaleEstimate(self.last_good.value, "last good", self.last_good.frames_used,
+                                 (now_ns - self.ratios[-1][0]) / NS_PER_S)
+        return self.stored
