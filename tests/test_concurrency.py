@@ -1,4 +1,4 @@
-"""benchmarks/concurrency.py at a tiny size, as a user runs it."""
+"""benchmarks/probes/concurrency.py at a tiny size, as a user runs it."""
 import re
 import subprocess
 import sys
@@ -8,7 +8,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def test_both_schedules_run_for_both_networks():
-    run = subprocess.run([sys.executable, "-m", "benchmarks.concurrency", "--sizes", "64x64", "--threads", "2", "1",
+    run = subprocess.run([sys.executable, "-m", "benchmarks.probes.concurrency", "--sizes", "64x64", "--threads", "2", "1",
                           "--repeats", "2"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert run.returncode == 0, run.stderr
     rows = re.findall(r"^  (sequential|two threads)\s+threads (\d)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)×$", run.stdout, re.M)

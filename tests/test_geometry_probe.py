@@ -1,4 +1,4 @@
-"""benchmarks/geometry_probe.py, rotation_probe.py, pose_fit.py and depth_fit.py on a real bag and a real one-step
+"""benchmarks/probes/geometry_probe.py, rotation_probe.py, pose_fit.py and depth_fit.py on a real bag and a real one-step
 run."""
 import json
 import re
@@ -18,7 +18,7 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def benchmark(name: str, *argv: str) -> subprocess.CompletedProcess:
-    run = subprocess.run([sys.executable, "-m", f"benchmarks.{name}", *argv], cwd=REPO, capture_output=True,
+    run = subprocess.run([sys.executable, "-m", f"benchmarks.probes.{name}", *argv], cwd=REPO, capture_output=True,
                          text=True, timeout=300)
     assert run.returncode == 0, run.stderr[-3000:]
     return run
@@ -99,7 +99,7 @@ def test_depth_fit_trains_the_depth_net_with_the_true_motion_and_with_the_pose_n
 
 
 def test_perturbed_motion_composes_a_rigid_error_of_the_given_spread():
-    from benchmarks.depth_fit import perturbed_motion
+    from benchmarks.probes.depth_fit import perturbed_motion
     from monopcc.geometry import transformation_from_parameters
     count = 4000
     T = transformation_from_parameters(torch.randn(count, 1, 3, dtype=torch.float64) * 0.1,

@@ -1,4 +1,5 @@
 """Is the rotation in the warm-up's photometric term, and where does a checkpoint's PoseNet put it?
+Answer: benchmarks/RESULTS.md, "Where the rotation goes".
 
 On fixed training triplets (no augmentation) with ground-truth depth and odometry, the finest scale's
 forward photometric term without the auto-mask:
@@ -10,7 +11,7 @@ forward photometric term without the auto-mask:
    rotation vector and with its translation (columns x, y, z), and the mean sizes. A true pitch (x) that
    correlates with a predicted vertical translation (y) says the translation has taken the rotation's part.
 
-    .venv/bin/python -m benchmarks.rotation_probe --data data/varied/data.yaml \\
+    .venv/bin/python -m benchmarks.probes.rotation_probe --data data/varied/data.yaml \\
         --checkpoints runs/no_automask/checkpoints/step_00000150.pt
 """
 from __future__ import annotations
@@ -25,7 +26,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import nets_from_checkpoint, rotation_vectors, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.geometry import transformation_from_parameters  # noqa: E402

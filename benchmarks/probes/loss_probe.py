@@ -1,4 +1,5 @@
-"""Probe the two objectives with exact geometry: how much brightness hurts them, and how much depth they see.
+"""How much depth do the forward and cycle objectives see at the exact geometry, and what does brightness cost?
+Answer: benchmarks/RESULTS.md, "What the two objectives see at the exact geometry".
 
 On synthetic triplets (I_s−, I_t, I_s+) with ground-truth depth and poses, evaluate
 - **forward**: Monodepth2's min over sources of L_pht(I_t, I_s→t) (no auto-mask), and
@@ -13,8 +14,8 @@ the median, depth ×0.5 translation, identity pose). Two figures per objective a
 Renders each (speed, noise) pair once per perturbation with the same per-frame noise and perturbation
 draws, so the rows differ only in what the flags say.
 
-    .venv/bin/python -m benchmarks.loss_probe                           # the ablation's settings
-    .venv/bin/python -m benchmarks.loss_probe --speed 0.04 --noise-std 0.008
+    .venv/bin/python -m benchmarks.probes.loss_probe                           # the ablation's settings
+    .venv/bin/python -m benchmarks.probes.loss_probe --speed 0.04 --noise-std 0.008
 """
 import argparse
 

@@ -1,6 +1,9 @@
-"""EfficientNet-Lite0 DepthNet: inference time and size for several decoder widths, beside the ResNet18 lite net.
+"""Which decoder widths should the EfficientNet-Lite0 DepthNet have, for its inference time and size?
+Answer: benchmarks/RESULTS.md, "Depth worth publishing: ImageNet encoder, varied scenes, the bundled model".
 
-    .venv/bin/python -m benchmarks.decoder_widths --size 256x320 --repeats 15
+Inference time and size for several decoder widths, beside the ResNet18 lite net.
+
+    .venv/bin/python -m benchmarks.probes.decoder_widths --size 256x320 --repeats 15
 
 Each network runs in eval mode, channels_last, with bf16 weights and activations where the CPU has native
 bf16 (else fp32), on one random frame; printed: median and minimum ms of the forward (interleaved rounds,
@@ -17,7 +20,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from monopcc.inference.backends import cpu_supports_bf16  # noqa: E402
 from monopcc.networks import build_depth_net  # noqa: E402

@@ -1,5 +1,8 @@
-"""Does the DepthNet keep improving when the motion is right? The warm-up's own step with the true motion
-in place of the PoseNet's, against the same step with the PoseNet, from one model file.
+"""Does the DepthNet keep improving when the motion is right, and how precise must that motion be?
+Answer: benchmarks/RESULTS.md, "Where the rotation goes" and "How precise the recorded motion must be".
+
+The warm-up's own step with the true motion in place of the PoseNet's, against the same step with the
+PoseNet, from one model file.
 
 Both arms start from `--init` (a model file) and train its DepthNet with the trainer's warm-up objective
 (`monopcc.method.steps.warmup_losses`, the trainer's optimiser groups and rates) on the unaugmented training
@@ -14,9 +17,9 @@ Every `--every` steps each arm's DepthNet is scored on the validation bags (medi
 `monopcc.evaluation.scoring.evaluate_depth`). If the `true` arm keeps improving where `networks` collapses,
 the motion is what limits the depth.
 
-    .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \\
+    .venv/bin/python -m benchmarks.probes.depth_fit --data data/varied/data.yaml \\
         --init models/monopcc_efficientnet_synthetic.pt --motion true networks --steps 150
-    .venv/bin/python -m benchmarks.depth_fit --data data/varied/data.yaml \\
+    .venv/bin/python -m benchmarks.probes.depth_fit --data data/varied/data.yaml \\
         --init models/monopcc_efficientnet_synthetic.pt --motion noisy --noise-mm 0.3 --noise-deg 0.3
 """
 from __future__ import annotations
@@ -32,7 +35,7 @@ import torch
 from torch.utils.data import DataLoader
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import numbered_batches, true_motion_dataset  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402

@@ -1,4 +1,5 @@
 """Does running the DepthNet and the PoseNet of one frame at the same time pay on this CPU?
+Answer: benchmarks/RESULTS.md, "Released-weights speed: MonoViT, lite and EfficientNet-Lite0 at 256×320 on the CPU".
 
 Per frame the node runs the DepthNet on the frame and the PoseNet on (previous, frame), one after the other.
 Timed here, side by side in one run, channels_last fp32 at batch 1 under `torch.inference_mode`:
@@ -8,7 +9,7 @@ Timed here, side by side in one run, channels_last fp32 at batch 1 under `torch.
 The networks are the bundled model's (or `--model`'s), and the ResNet18 lite nets with random weights. Printed:
 median and p95 ms per frame and each figure's ratio against `sequential` at the most threads.
 
-    .venv/bin/python -m benchmarks.concurrency --sizes 256x320 --threads 2 1
+    .venv/bin/python -m benchmarks.probes.concurrency --sizes 256x320 --threads 2 1
 """
 from __future__ import annotations
 
@@ -23,7 +24,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import machine  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path, load_model  # noqa: E402

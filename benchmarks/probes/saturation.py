@@ -1,4 +1,7 @@
-"""Where a warm-up collapses: the DepthNet's sigmoid disparity along a training run, checkpoint by checkpoint.
+"""Where and how does a warm-up collapse: does the DepthNet's sigmoid disparity saturate along the run?
+Answer: benchmarks/RESULTS.md, "Why the warm-up collapses".
+
+The DepthNet's sigmoid disparity along a training run, checkpoint by checkpoint.
 
 For each checkpoint of a run directory (every `--every` steps) on the validation bags: the sigmoid's 1st,
 50th and 99th percentiles and the share of pixels saturated (above 0.98 or below 0.02), the median predicted
@@ -7,7 +10,7 @@ and the PoseNet's median frame-to-frame translation (model units) with its corre
 A scale that drifts towards `min_depth` shows as a rising sigmoid, a falling median depth and a growing
 saturated share; the near half of the scene is then clamped and the depth flattens.
 
-    .venv/bin/python -m benchmarks.saturation runs/effnet_warmup_fp32 data/varied/val/seq_2000 data/varied/val/seq_2001
+    .venv/bin/python -m benchmarks.probes.saturation runs/effnet_warmup_fp32 data/varied/val/seq_2000 data/varied/val/seq_2001
 """
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import nets_from_checkpoint  # noqa: E402
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image  # noqa: E402

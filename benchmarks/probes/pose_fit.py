@@ -1,5 +1,7 @@
-"""How fast a PoseNet learns rotation when the depth is not in question: a fresh PoseNet trained alone on
-the warm-up's photometric term with the true depth in place of a DepthNet's.
+"""Does a PoseNet learn the rotation when the depth is not in question, and how fast?
+Answer: benchmarks/RESULTS.md, "What the warm-up has not learnt: rotation" and "Where the rotation goes".
+
+A fresh PoseNet trained alone on the warm-up's photometric term with the true depth in place of a DepthNet's.
 
 Batches of training triplets (no augmentation unless `--augment`, shuffled with `--seed`) with ground-truth
 depth; the depth is divided by its median over the batch (the units a DepthNet starts near), the PoseNet is
@@ -9,8 +11,8 @@ rotation that stays near zero with the depth exact is the PoseNet's own difficul
 `--depth constant` gives it a flat depth instead (1 everywhere, the same units), the depth a collapsed
 DepthNet offers.
 
-    .venv/bin/python -m benchmarks.pose_fit --data data/varied/data.yaml --lr 5e-5 5e-4 --steps 200
-    .venv/bin/python -m benchmarks.pose_fit --data data/varied/data.yaml --lr 1e-3 --steps 200 --no-automask \
+    .venv/bin/python -m benchmarks.probes.pose_fit --data data/varied/data.yaml --lr 5e-5 5e-4 --steps 200
+    .venv/bin/python -m benchmarks.probes.pose_fit --data data/varied/data.yaml --lr 1e-3 --steps 200 --no-automask \
         --depth true constant
 """
 from __future__ import annotations
@@ -26,7 +28,7 @@ import torch
 from torch.utils.data import DataLoader
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import numbered_batches, rotation_agreement, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.data.dataset import collate_triplets  # noqa: E402

@@ -1,4 +1,7 @@
-"""Time one warm-up step and one follow-up step (forward + backward + optimizer step) side by side.
+"""Does a follow-up step cost at most 1.6× a warm-up step (forward + backward + optimizer step each)?
+Answer: benchmarks/RESULTS.md, "Rerun on the idle machine".
+
+One warm-up step and one follow-up step timed side by side.
 
 Both use the lite DepthNet and PoseNet on the same random batch; the follow-up step runs the full
 method (cycle + STM + EMA first warp + L_pcp). Steps alternate so that load on the machine hits
@@ -7,8 +10,8 @@ on a shared machine the CPU time is the steadier figure, since waiting for a cor
 When the machine has more runnable threads than cores, PyTorch's worker threads also spin at their
 barriers, which inflates both clocks; `--threads 1` then gives the cleanest figure.
 
-    .venv/bin/python -m benchmarks.step_ratio                      # 128×160, batch 4, 2 threads
-    .venv/bin/python -m benchmarks.step_ratio --repeats 10 --threads 1
+    .venv/bin/python -m benchmarks.probes.step_ratio                      # 128×160, batch 4, 2 threads
+    .venv/bin/python -m benchmarks.probes.step_ratio --repeats 10 --threads 1
 """
 import argparse
 import statistics
@@ -19,7 +22,7 @@ from pathlib import Path
 import torch
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import make_batch  # noqa: E402
 from monopcc.method.ema import EMA  # noqa: E402

@@ -1,5 +1,8 @@
-"""Which half of the geometry a warm-up lacks: the warm-up's photometric term with the networks' depth and
-motion swapped, part by part, for the ground truth's.
+"""Which part of the geometry (depth, rotation, translation) has a warm-up not learnt?
+Answer: benchmarks/RESULTS.md, "What the warm-up has not learnt: rotation".
+
+The warm-up's photometric term with the networks' depth and motion swapped, part by part, for the ground
+truth's.
 
 On fixed training triplets (no augmentation) with ground-truth depth and odometry, the finest scale's
 forward photometric term (auto-masked when the run's settings say so) of
@@ -11,7 +14,7 @@ and the PoseNet's rotation and translation against the truth: mean rotation angl
 the rotation vectors, cosine between translation directions. A term far above the truth's that falls to
 near it when one part is swapped for the truth names the part the networks have not learned.
 
-    .venv/bin/python -m benchmarks.geometry_probe runs/effnet_warmup_fp32 150 300 --data data/varied/data.yaml
+    .venv/bin/python -m benchmarks.probes.geometry_probe runs/effnet_warmup_fp32 150 300 --data data/varied/data.yaml
 """
 from __future__ import annotations
 
@@ -23,7 +26,7 @@ import numpy as np
 import torch
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import nets_from_checkpoint, rotation_agreement, true_depth, true_motion_triplets  # noqa: E402
 from monopcc.method.steps import forward_photometric, full_resolution_depths, views_from_batch  # noqa: E402
