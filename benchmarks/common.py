@@ -234,7 +234,7 @@ def numbered_batches(loader, steps: int):
 
 def true_motion_dataset(data: Path, config: TrainConfig):
     """The training bags of a data description, unaugmented, with ground-truth depth and the odometry's motion."""
-    return build_dataset(DataSpec.from_yaml(data).train, config, augment=False, ground_truth=True, motion=True)
+    return build_dataset(DataSpec.from_yaml(data).train, config, augment=False, ground_truth=True, motion="odometry")
 
 
 def true_motion_triplets(data: Path, config: TrainConfig, count: int, batch_size: int = 8) -> list:
