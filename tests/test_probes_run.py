@@ -1,0 +1,195 @@
+"""Every probe of benchmarks/probes/ run as a user runs it (`python -m`), at toy size: on a real bag and a real
+two-step run where it reads training triplets or checkpoints."""
+import json
+import math
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from monopcc.data.dataset import BagTripletDataset
+from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
+from monopcc.training.trainer import train
+from monopcc.training.config import TrainConfig
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def probe(name: str, *argv: str) -> subprocess.CompletedProcess:
+    run = subprocess.run([sys.executable, "-m", f"benchmarks.probes.{name}", *argv], cwd=REPO, capture_output=True,
+                         text=True, timeout=300)
+    assert run.returncode == 0, run.stderr[-3000:]
+    return run
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("probe")
+    bag = write_synthetic_bag(root / "bag", SyntheticConfig(width=64, height=64, frames=8, seed=4, speed=0.08))
+    (root / "data.yaml").write_text(json.dumps({"train": [str(bag)]}))
+    return root
+
+
+@pytest.fixture(scope="module")
+def tiny_run(data, tmp_path_factory):
+    torch.set_num_threads(1)
+    config = TrainConfig(height=64, width=64, batch_size=2, depth_net_kwargs={"width": 8},
+                         pose_net_kwargs={"width": 8}, warmup_steps=2, followup_steps=0, checkpoint_every=1,
+                         progress=False)
+    dataset = BagTripletDataset([data / "bag"], height=64, width=64)
+    run_dir = tmp_path_factory.mktemp("run")
+    train(config, dataset, run_dir, K_normalised=dataset.bags[0].K_normalised[0])
+    return run_dir
+
+
+def test_probe_ranks_the_truth_first_and_reports_the_true_motion(data, tiny_run):
+    run = probe("geometry_probe", str(tiny_run), "1", "--data", str(data / "data.yaml"), "--triplets", "4")
+    terms = {m[1].strip(): float(m[2]) for m in re.finditer(r"^([a-z ,]+?)\s+(\d\.\d{5})$", run.stdout, re.M)}
+    assert set(terms) == {"truth", "constant depth, true motion", "networks", "their depth, true motion",
+                          "their translation, true rotation", "their rotation, true translation"}
+    # a one-step network is nearly flat and nearly still: the true motion must explain the frames better
+    assert terms["truth"] < terms["constant depth, true motion"] < terms["networks"]
+    assert terms["their depth, true motion"] < terms["networks"]
+    predicted, true = map(float, re.search(r"predicted / true \(deg\)\s+([\d.]+)/([\d.]+)", run.stdout).groups())
+    assert predicted < true and true > 0.05
+
+
+def test_pose_fit_trains_a_posenet_on_the_true_depth(data):
+    run = probe("pose_fit", "--data", str(data / "data.yaml"), "--lr", "1e-3", "--steps", "6", "--every", "3",
+                "--height", "64", "--width", "64", "--batch-size", "2", "--pose-net-kwargs", '{"width": 8}',
+                "--triplets", "4", "--depth", "true", "constant")
+    rows = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
+    assert [(r["depth"], r["step"]) for r in rows] == [("true", 3), ("true", 6), ("constant", 3), ("constant", 6)]
+    # the same seed and batches: only the depth differs, so the losses must too
+    assert rows[0]["loss"] != rows[2]["loss"]
+    assert all(r["true_rotation_deg"] > 0.05 and len(r["axis_correlation"]) == 3 for r in rows)
+    # the weights move: the predicted rotation differs between the two reports
+    assert rows[0]["rotation_deg"] != rows[1]["rotation_deg"]
+
+
+def test_rotation_probe_finds_the_true_rotation_and_reads_a_checkpoint(data, tiny_run):
+    run = probe("rotation_probe", "--data", str(data / "data.yaml"), "--triplets", "4", "--fit-triplets", "4",
+                "--iterations", "8", "--height", "64", "--width", "64", "--threads", "1",
+                "--checkpoints", str(tiny_run / "checkpoints" / "step_00000001.pt"))
+    terms = {(float(r), float(t)): float(v) for r, t, v in
+             re.findall(r"rotation ×(\S+)\s+translation ×(\S+)\s+(\d\.\d{5})", run.stdout)}
+    assert len(terms) == 9
+    # the true motion explains the frames best; reversing the rotation or dropping all motion does worse
+    assert terms[1, 1] == min(terms.values()) and terms[1, 1] < terms[-1, 1] and terms[1, 1] < terms[0, 0]
+    fitted = [float(m) for m in re.findall(r"iteration\s+\d+ (\d\.\d{5})", run.stdout)]
+    assert len(fitted) == 4 and fitted[-1] < fitted[0]  # the free rotations descend the term
+    matrices = re.findall(r"against its (rotation|translation) \(columns\)\n((?:.*\n){3})", run.stdout)
+    assert [kind for kind, _ in matrices] == ["rotation", "translation"]
+
+
+def test_depth_fit_trains_the_depth_net_with_the_true_motion_and_with_the_pose_net(data, tiny_run):
+    bag = json.loads((data / "data.yaml").read_text())["train"][0]
+    (data / "with_val.yaml").write_text(json.dumps({"train": [bag], "val": [bag]}))
+    run = probe("depth_fit", "--data", str(data / "with_val.yaml"), "--init", str(tiny_run / "model.pt"),
+                "--steps", "2", "--every", "1", "--validate-frames", "4", "--batch-size", "2")
+    rows = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
+    assert [(r["motion"], r["step"]) for r in rows] == [("true", 1), ("true", 2), ("networks", 1), ("networks", 2)]
+    # same start, same first batch: only the motion differs, so the first losses must too
+    assert rows[0]["loss"] != rows[2]["loss"]
+    # the DepthNet trains in both arms: its validation score moves
+    assert rows[0]["val_abs_rel"] != rows[1]["val_abs_rel"] and rows[2]["val_abs_rel"] != rows[3]["val_abs_rel"]
+    assert len(re.findall(r"^\s+(true|networks)\s+\d+ ", run.stdout, re.M)) == 4
+
+
+def test_perturbed_motion_composes_a_rigid_error_of_the_given_spread():
+    from benchmarks.probes.depth_fit import perturbed_motion
+    from monopcc.geometry import transformation_from_parameters
+    count = 4000
+    T = transformation_from_parameters(torch.randn(count, 1, 3, dtype=torch.float64) * 0.1,
+                                       torch.randn(count, 1, 3, dtype=torch.float64) * 1e-3)
+    T = T.reshape(count // 2, 2, 4, 4)
+    noisy = perturbed_motion(T, 3e-4, 0.005, torch.Generator().manual_seed(0))
+    error = torch.linalg.inv(T) @ noisy
+    R = error[..., :3, :3]
+    assert torch.allclose(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-12)
+    assert error[..., :3, 3].std().item() == pytest.approx(3e-4, rel=0.05)
+    # the rotation angle of N(0, σ²) per axis: a Maxwell distribution, mean 2σ·sqrt(2/π)
+    angle = torch.arccos(((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1, 1))
+    assert angle.mean().item() == pytest.approx(2 * 0.005 * (2 / torch.pi) ** 0.5, rel=0.05)
+    assert torch.equal(perturbed_motion(T, 0.0, 0.0, torch.Generator().manual_seed(0)), T)
+
+
+def test_depth_fit_noisy_arm_without_noise_is_the_true_arm(data, tiny_run):
+    bag = json.loads((data / "data.yaml").read_text())["train"][0]
+    (data / "with_val.yaml").write_text(json.dumps({"train": [bag], "val": [bag]}))
+    common = ("--data", str(data / "with_val.yaml"), "--init", str(tiny_run / "model.pt"), "--steps", "1",
+              "--every", "1", "--validate-frames", "4", "--batch-size", "2", "--motion", "true", "noisy")
+    runs = [probe("depth_fit", *common, "--noise-mm", mm, "--noise-deg", mm) for mm in ("0", "2")]
+    rows = [[json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")] for run in runs]
+    (true_0, noisy_0), (true_2, noisy_2) = rows
+    assert noisy_0["motion"] == "noisy" and noisy_0["loss"] == true_0["loss"]
+    assert true_2["loss"] == true_0["loss"] and noisy_2["loss"] != true_2["loss"]  # 2 mm, 2° per axis moves it
+    assert "noisy motion: 2 mm, 2° per axis" in runs[1].stdout
+
+
+def test_saturation_reads_every_checkpoint_of_the_run(data, tiny_run):
+    run = probe("saturation", str(tiny_run), str(data / "bag"), "--every", "1", "--frames", "8")
+    rows = [json.loads(line) for line in run.stderr.splitlines() if line.startswith("{")]
+    assert [r["step"] for r in rows] == [1, 2]
+    assert re.findall(r"^\s*(\d+)\s+[\d.]+/\s*[\d.]+/\s*[\d.]+\s+[\d.]+%", run.stdout, re.M) == ["1", "2"]
+    for r in rows:
+        p1, p50, p99 = r["sigmoid_percentiles"]
+        assert 0 < p1 <= p50 <= p99 < 1 and 0 <= r["saturated_share"] <= 1
+        assert 0.1 <= r["median_depth"] <= 100  # the model's depth range
+        assert 0 < r["abs_rel"] < 1 and 0 < r["floor_abs_rel"] < 1 and -1 <= r["correlation"] <= 1
+        assert r["translation"] > 0 and math.isfinite(r["translation_correlation"])
+    assert rows[0]["sigmoid_percentiles"] != rows[1]["sigmoid_percentiles"]  # the weights moved between them
+
+
+def test_loss_probe_prefers_the_true_geometry_in_both_objectives():
+    from monopcc.data.synthetic import PERTURBATIONS
+    run = probe("loss_probe", "--height", "32", "--width", "40", "--targets", "2")
+    rows = re.findall(r"^\| 0\.12 \| 0\.002 \| (\S+) \| (forward|cycle) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| "
+                      r"([\d.]+) \| ([\d.]+) \|$", run.stdout, re.M)
+    assert [row[:2] for row in rows] == [(p, o) for p in PERTURBATIONS for o in ("forward", "cycle")]
+    losses = {row[:2]: [float(v) for v in row[2:]] for row in rows}
+    for truth, constant, half_translation, identity, signal in losses.values():
+        assert 0 < truth < min(constant, half_translation, identity)
+        assert signal == pytest.approx(constant / truth, abs=0.006)
+    assert losses["global", "forward"][0] > losses["none", "forward"][0]  # a brightness change the warp cannot undo
+
+
+def _step_times(stdout: str) -> dict:
+    pattern = (r"^  (wall|cpu)\s+time  warm-up ([\d.]+) s \(min ([\d.]+)\), follow-up ([\d.]+) s \(min ([\d.]+)\); "
+               r"ratio ([\d.]+) \(medians\), ([\d.]+) \(minimums\)$")
+    return {m[0]: [float(v) for v in m[1:]] for m in re.findall(pattern, stdout, re.M)}
+
+
+def test_step_ratio_times_both_steps_on_both_clocks():
+    run = probe("step_ratio", "--height", "64", "--width", "64", "--batch-size", "1", "--repeats", "2",
+                "--threads", "1")
+    times = _step_times(run.stdout)
+    assert set(times) == {"wall", "cpu"}
+    for warm, warm_min, follow, follow_min, ratio, ratio_min in times.values():
+        assert 0 < warm_min <= warm and 0 < follow_min <= follow
+        assert ratio == pytest.approx(follow / warm, abs=0.006 + 0.001 * (1 + ratio) / warm)  # printed rounded
+    assert "target: follow-up <= 1.6 x warm-up" in run.stdout
+
+
+def test_decoder_widths_times_every_width_beside_the_lite_net():
+    from benchmarks.probes.decoder_widths import WIDTHS
+    run = probe("decoder_widths", "--size", "64x64", "--repeats", "1", "--threads", "1")
+    rows = re.findall(r"^\| (.+?) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$", run.stdout, re.M)
+    assert [name for name, *_ in rows] == ["lite (ResNet18)"] + [f"efficientnet_lite0 {w}" for w in WIDTHS]
+    median, _, parameters, ratio = (list(map(float, column)) for column in list(zip(*rows))[1:])
+    assert all(m > 0 for m in median) and ratio[0] == 1.0
+    assert ratio == pytest.approx([m / median[0] for m in median], abs=0.01 + 0.1 / median[0])
+    assert parameters[1:] == sorted(parameters[1:], reverse=True)  # WIDTHS runs from the widest decoder down
+
+
+def test_concurrency_runs_both_schedules_for_both_networks():
+    run = probe("concurrency", "--sizes", "64x64", "--threads", "2", "1", "--repeats", "2")
+    rows = re.findall(r"^  (sequential|two threads)\s+threads (\d)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)×$", run.stdout, re.M)
+    assert [(r[0], r[1]) for r in rows] == [("sequential", "2"), ("two threads", "2"),
+                                            ("sequential", "1"), ("two threads", "1")] * 2
+    assert all(float(r[2]) > 0 for r in rows)
+    assert [float(r[4]) for r in rows][::4] == [1.0, 1.0]  # each network's first row is its reference
+    assert "efficientnet_lite0 DepthNet" in run.stdout and "lite (random) DepthNet" in run.stdout
