@@ -1,5 +1,6 @@
 """Every probe of benchmarks/probes/ run as a user runs it (`python -m`), at toy size: on a real bag and a real
 two-step run where it reads training triplets or checkpoints."""
+import ast
 import json
 import math
 import re
@@ -193,3 +194,13 @@ def test_concurrency_runs_both_schedules_for_both_networks():
     assert all(float(r[2]) > 0 for r in rows)
     assert [float(r[4]) for r in rows][::4] == [1.0, 1.0]  # each network's first row is its reference
     assert "efficientnet_lite0 DepthNet" in run.stdout and "lite (random) DepthNet" in run.stdout
+
+
+@pytest.mark.parametrize("path", sorted((REPO / "benchmarks" / "probes").glob("*.py")), ids=lambda path: path.stem)
+def test_each_probe_names_its_question_and_the_results_section_with_the_answer(path):
+    question, answer = ast.get_docstring(ast.parse(path.read_text())).splitlines()[:2]
+    assert question.endswith("?") and answer.startswith("Answer: benchmarks/RESULTS.md, ")
+    headings = [line.lstrip("#").strip().lower() for line in (REPO / "benchmarks" / "RESULTS.md").read_text().splitlines()
+                if line.startswith("#")]
+    titles = re.findall(r'"([^"]+)"', answer)
+    assert titles and all(any(title.lower() in heading for heading in headings) for title in titles), titles
