@@ -65,7 +65,7 @@ def test_train_throughput_times_both_phases():
 def test_ddp_scaling_runs_torchrun_on_the_sample_bag():
     """One process (the two-process run on gloo is tests/test_distributed.py's)."""
     run = benchmark("ddp_scaling", "--procs", "1", "--steps", "2", "--skip", "1", "--height", "64", "--width", "64",
-                    "--batch-size", "2")
+                    "--batch-size", "2", timeout=600)  # torchrun's start-up is slow on a loaded machine
     row = re.search(r"^\| 1 \| 2 \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \|$", run.stdout, re.M)
     assert row and float(row[1]) > 0 and (row[2], row[3]) == ("1.00", "1.00")
 
