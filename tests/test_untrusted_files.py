@@ -25,6 +25,7 @@ from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, che
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, IMAGE_TOPIC, TYPESTORE, BagError, RecordingWriter,
                               camera_info_msg, image_msg)
 from monopcc.data.dataset import BagTripletDataset
+from monopcc.inference.model_file import ModelFileError, resolve_model
 from monopcc.networks import PoseNet
 from monopcc.networks.official import OfficialWeightsError, read_checkpoint, to_model_state
 from monopcc.training.trainer import TrainConfig, build_nets, build_optimizer, train
@@ -180,6 +181,44 @@ def test_official_file_carrying_code_never_runs_it(pose_decoder_state, tmp_path,
     with pytest.raises(OfficialWeightsError, match=message):
         read_checkpoint(path)
     assert not marker.exists()
+
+
+# ---------------------------------------------------------------------------- files that are no torch files
+NOT_TORCH_FILES = {"notes.txt": b"some notes\nline two\n",  # torch.load: IndexError: pop from empty list
+                   "README.md": "# a heading\n\nProse – with UTF-8.\n".encode(),  # torch.load: its weights_only text
+                   "model.pt": bytes(range(256)) * 4}
+
+
+@pytest.mark.parametrize("name", sorted(NOT_TORCH_FILES))
+@pytest.mark.parametrize("load, error, kind", [
+    (load_checkpoint, CheckpointError, "checkpoint"),
+    (read_checkpoint, OfficialWeightsError, "torch checkpoint"),
+    (resolve_model, ModelFileError, "model file"),
+])
+def test_a_file_that_is_no_torch_file_is_named_in_one_sentence(tmp_path, name, load, error, kind):
+    path = tmp_path / name
+    path.write_bytes(NOT_TORCH_FILES[name])
+    with pytest.raises(error) as raised:
+        load(path)
+    holds = "it is text" if name != "model.pt" else "it is neither a zip archive nor a pickle"
+    assert str(raised.value).startswith(f"{path}: not a readable {kind}: {holds}"), raised.value
+    assert str(raised.value).endswith("not a file written by torch.save") and "weights_only" not in str(raised.value)
+
+
+def test_installed_node_given_a_text_file_as_model_exits_naming_it(ros_domain, tmp_path):
+    """`ros2 run monopcc_ros depth_node --ros-args -p model:=notes.txt`: one FATAL line about the file."""
+    import subprocess
+    from monopcc_ros.demo import executable
+    command = executable("depth_node")
+    assert len(command) == 1, command  # the installed executable (make install)
+    (tmp_path / "notes.txt").write_bytes(NOT_TORCH_FILES["README.md"])
+    done = subprocess.run(command + ["--ros-args", "-p", "model:=notes.txt"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120)
+    output = done.stdout + done.stderr
+    assert done.returncode == 2, output
+    assert "[FATAL]" in output and "notes.txt: not a readable model file: it is text, not a file written by " \
+                                   "torch.save" in output, output
+    assert "weights_only" not in output and "Traceback" not in output, output
 
 
 # ---------------------------------------------------------------------------------------------------- bags
