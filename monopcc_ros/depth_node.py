@@ -5,12 +5,16 @@ image_transport convention, when `image_transport` is "compressed") and `camera_
 QoS. Publishes, reliable, with the input image's header: `depth/image_rect` (32FC1 metres, NaN invalid)
 and its sibling `depth/camera_info` (the layout depth_image_proc and image_transport camera subscribers
 expect), `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, only while subscribed),
-`odom` (nav_msgs/Odometry) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, about 1 Hz). Service
-`reset_odom` (std_srvs/Trigger).
+`odom` (nav_msgs/Odometry) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, about 1 Hz). Its own
+service `~/reset_odom` (std_srvs/Trigger), e.g. `/depth_node/reset_odom`.
 
 The image callback only keeps the newest message; one worker thread decodes it, runs the inference
 engine and publishes. A frame that arrives while the worker is busy replaces the pending one and is
 counted as dropped, so the node never queues stale frames.
+
+SIGINT or SIGTERM stops it in order: the frame in hand is finished and published, the summary logged, the
+node destroyed, then the context shut down; exit status 0. Further signals while it stops change nothing
+(under `ros2 launch`, Ctrl-C reaches the node twice: the terminal's SIGINT and the one launch forwards).
 
 `depth_node --managed` (or the `managed_depth_node` executable) is the same node as a managed (lifecycle)
 node: configure loads the model (a failure is logged and the node stays unconfigured), activate subscribes
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import gc
 import math
+import signal
 import sys
 import threading
 import time
@@ -32,11 +37,12 @@ from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
@@ -58,6 +64,8 @@ INPUT_QOS = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
                        history=qos_profile_sensor_data.history, durability=qos_profile_sensor_data.durability)
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 LOG_THROTTLE_S = 2.0
+SIGNAL_CHECK_S = 0.1  # the spin loop looks for a stop request this often
+STOP_TIMEOUT_S = 30.0  # longest wait for the frame in hand when stopping
 DEPTH_TOPIC, DEPTH_INFO_TOPIC, COLORED_TOPIC = "depth/image_rect", "depth/camera_info", "depth/colored"
 POINTS_TOPIC, ODOM_TOPIC, DIAGNOSTICS_TOPIC = "points", "odom", "/diagnostics"
 
@@ -241,7 +249,7 @@ class DepthNodeCore:
         self.points_pub = self._create_output(PointCloud2, POINTS_TOPIC)
         self.odom_pub = self._create_output(Odometry, ODOM_TOPIC)
         self.diagnostics_pub = self._create_output(DiagnosticArray, DIAGNOSTICS_TOPIC, DIAGNOSTICS_QOS)
-        self._reset_service = self.create_service(Trigger, "reset_odom", self._on_reset)
+        self._reset_service = self.create_service(Trigger, "~/reset_odom", self._on_reset)
 
     def _activate(self) -> None:
         self.stats.restart_window()
@@ -376,9 +384,11 @@ class DepthNodeCore:
                 "input topic": self._input_topic, "image transport": self.param("image_transport"),
                 "clock": "sim time (/clock)" if self.get_parameter("use_sim_time").value else "ROS time",
                 "ignored camera_info": str(self.problems.counts["camera_info"])}
+        limits = self._depth_limits_problem()
         status = diagnostics.diagnostic_status(
             f"{self.get_fully_qualified_name()}: depth", self.stats, time.monotonic(),
-            expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info)
+            expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info,
+            settings=[limits] if limits else ())
         self.diagnostics_pub.publish(diagnostics.diagnostic_array(status, self.get_clock().now().to_msg()))
 
     # -------------------------------------------------------------------------------------------- worker
@@ -397,6 +407,8 @@ class DepthNodeCore:
             try:
                 self._process(msg, received)
             except Exception as error:  # nothing one frame provokes may end the worker
+                if self._stopping:  # the outputs are going away under the frame in hand
+                    return
                 kind, severity = _frame_problem_kind(error)
                 self.stats.record_error(time.monotonic(), kind)
                 detail = str(error) if severity == "warning" else f"{type(error).__name__}: {error}"
@@ -410,13 +422,16 @@ class DepthNodeCore:
             camera_info = (K_normalised, info.width, info.height)
         return frame_intrinsics(height, width, self.model.K_normalised, list(self.param("intrinsics")), camera_info)
 
+    def _depth_limits_problem(self) -> str | None:
+        """Why min_depth/max_depth are not applied (they contradict each other), or None."""
+        reason = check_depth_range(self.param("min_depth"), self.param("max_depth"))
+        return None if reason is None else f"{reason}: depth limits not applied until that is fixed"
+
     def _depth_limits(self) -> tuple[float, float]:
-        low, high = self.param("min_depth"), self.param("max_depth")
-        if (reason := check_depth_range(low, high)) is not None:
-            self._log.warning(f"{reason}: depth limits not applied until that is fixed",
-                              throttle_duration_sec=LOG_THROTTLE_S)
+        if (problem := self._depth_limits_problem()) is not None:
+            self._log.warning(problem, throttle_duration_sec=LOG_THROTTLE_S)
             return 0.0, 0.0
-        return low, high
+        return self.param("min_depth"), self.param("max_depth")
 
     def _process(self, msg, received: float) -> None:
         started = time.monotonic()
@@ -465,12 +480,14 @@ class DepthNodeCore:
         return f"{self.stats.summary()}; bad input by kind: {self.problems.summary()}"
 
     def stop(self) -> None:
-        """Stop the worker (after the frame in hand, if any) and wait for it briefly."""
+        """Stop the worker after the frame in hand, if any, and wait for it."""
         with self._condition:
             self._stopping = True
             self._condition.notify_all()
         if self._worker is not None:
-            self._worker.join(timeout=5.0)
+            self._worker.join(timeout=STOP_TIMEOUT_S)
+            if self._worker.is_alive():
+                self._log.warning(f"the frame in hand did not finish in {STOP_TIMEOUT_S:g} s; stopping without it")
 
 
 class DepthNode(DepthNodeCore, Node):
@@ -551,6 +568,24 @@ def help_text() -> str:
     return "\n".join(lines)
 
 
+class StopRequest:
+    """SIGINT and SIGTERM as one request to stop, in place of rclpy's handlers (which shut the context down
+    at once, under the frame in hand). Before the node spins, the first signal abandons the start-up
+    (KeyboardInterrupt); while it spins, it sets `requested`, which the spin loop checks; any later signal
+    changes nothing, so that a stop in progress is never broken off."""
+
+    def __init__(self):
+        self.requested = False
+        self.spinning = False
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, self._on_signal)
+
+    def _on_signal(self, signum, frame) -> None:
+        first, self.requested = not self.requested, True
+        if first and not self.spinning:
+            raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None, managed: bool = False) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     user_args = argv[:argv.index("--ros-args")] if "--ros-args" in argv else argv
@@ -560,30 +595,30 @@ def main(argv: list[str] | None = None, managed: bool = False) -> int:
     if "--managed" in user_args:
         managed = True
         argv.remove("--managed")
-    try:
-        rclpy.init(args=["depth_node", *argv])
-    except RuntimeError as error:  # rcl's own argument errors (RCLError), e.g. `-p name:=` without a value
-        print(f"depth_node: bad command line: {error}", file=sys.stderr)
-        return 2
+    stop = StopRequest()
     node = None
     try:
+        try:
+            rclpy.init(args=["depth_node", *argv], signal_handler_options=SignalHandlerOptions.NO)
+        except RuntimeError as error:  # rcl's own argument errors (RCLError), e.g. `-p name:=` without a value
+            print(f"depth_node: bad command line: {error}", file=sys.stderr)
+            return 2
         node = ManagedDepthNode() if managed else DepthNode()
         executor = SingleThreadedExecutor()
         executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
+        stop.spinning = True
+        while not stop.requested:
+            executor.spin_once(timeout_sec=SIGNAL_CHECK_S)
+    except KeyboardInterrupt:  # a signal during start-up
         pass
     except (ValueError, FileNotFoundError, RuntimeError, ParameterException) as error:
-        if not rclpy.ok():  # SIGINT/SIGTERM during start-up shut the context down under us
-            return 0
         rclpy.logging.get_logger("depth_node").fatal(str(error))
         return 2
     finally:
-        if node is not None:
+        if node is not None:  # in this order, so that the last frame and the summary still reach their topics
             node.stop()
-            summary = node.summary()
-            node.destroy_node()  # first: after a signal its rosout publisher is dead and would complain
-            rclpy.logging.get_logger("depth_node").info(summary)
+            node.get_logger().info(node.summary())
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

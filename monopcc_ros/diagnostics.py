@@ -12,6 +12,7 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -170,24 +171,29 @@ def age_text(ages_ms) -> str:
     return f"{figures[0]:.1f}/{figures[1]:.1f} ms"
 
 
-def assess(window: Window, expected_rate: float, max_drop_share: float) -> tuple[bytes, str]:
+def assess(window: Window, expected_rate: float, max_drop_share: float,
+           settings: Sequence[str] = ()) -> tuple[bytes, str]:
     """(level, message) of the node's health over `window`.
 
     ERROR: no frames received, nothing published from the frames received, or model errors (non-finite
     outputs, internal failures). WARN: output below `expected_rate` (when > 0), more than `max_drop_share`
-    of the frames dropped while busy, or bad input. OK otherwise.
+    of the frames dropped while busy, bad input, or `settings`: problems with the node's parameters (such
+    as depth limits that contradict each other), which the message names at any level. OK otherwise.
     """
     span = f"in the last {window.seconds:.0f} s"
     model_errors = sum(window.errors[k] for k in MODEL_ERROR_KINDS)
+    error = None
     if window.received == 0:
-        return DiagnosticStatus.ERROR, f"no frames received {span}"
-    if model_errors:
+        error = f"no frames received {span}"
+    elif model_errors:
         kinds = ", ".join(f"{k} {window.errors[k]}" for k in MODEL_ERROR_KINDS if window.errors[k])
-        return DiagnosticStatus.ERROR, f"{model_errors} frames failed in the model {span} ({kinds})"
-    if window.processed == 0:
+        error = f"{model_errors} frames failed in the model {span} ({kinds})"
+    elif window.processed == 0:
         bad = ", ".join(f"{k} {n}" for k, n in sorted(window.errors.items())) or "none failed"
-        return DiagnosticStatus.ERROR, f"{window.received} frames received but none published {span} ({bad})"
-    warnings = []
+        error = f"{window.received} frames received but none published {span} ({bad})"
+    if error is not None:
+        return DiagnosticStatus.ERROR, "; ".join([error, *settings])
+    warnings = list(settings)
     if expected_rate > 0 and window.output_rate < expected_rate:
         warnings.append(f"output {window.output_rate:.1f} Hz is below expected_rate {expected_rate:g} Hz")
     if window.drop_share > max_drop_share:
@@ -205,11 +211,11 @@ def _ms(value: float | None) -> str:
 
 
 def diagnostic_status(name: str, stats: Stats, now: float, *, expected_rate: float, max_drop_share: float,
-                      info: dict[str, str]) -> DiagnosticStatus:
-    """One DiagnosticStatus: the level from `assess`, the counters, rates and latencies as values, and
-    `info` (backend, device, model, sizes, …) appended as given."""
+                      info: dict[str, str], settings: Sequence[str] = ()) -> DiagnosticStatus:
+    """One DiagnosticStatus: the level from `assess` (`settings`: its problems with parameters), the counters,
+    rates and latencies as values, and `info` (backend, device, model, sizes, …) appended as given."""
     window = stats.window(now)
-    level, message = assess(window, expected_rate, max_drop_share)
+    level, message = assess(window, expected_rate, max_drop_share, settings)
     s = stats.snapshot()
     latency, age = median_p95(s["receive_to_publish"]), median_p95(s["stamp_age"])
     plausible = age_is_plausible(s["stamp_age"])

@@ -1,5 +1,6 @@
 """depth_node on a real rclpy graph on loopback: bag_play → depth_node → bag_record, bad input, parameters."""
 import re
+import signal
 import time
 from pathlib import Path
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 import rclpy
 import torch
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -192,7 +194,7 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     client.create_subscription(CameraInfo, "depth/camera_info", got["info"].append, 10)
     from nav_msgs.msg import Odometry
     client.create_subscription(Odometry, "odom", got["odom"].append, 10)
-    reset = client.create_client(Trigger, "reset_odom")
+    reset = client.create_client(Trigger, "/depth_node/reset_odom")  # the node's own: ~/reset_odom
     assert wait_for(lambda: images.get_subscription_count() and node.points_pub.get_subscription_count()
                  and node.colored_pub.get_subscription_count() and node.odom_pub.get_subscription_count(), 10.0)
     for second in (1, 2, 3):
@@ -272,16 +274,22 @@ def test_parameters_are_validated_with_reasons(graph, random_model):
         ("cpu", "fp32")
 
 
-def test_config_file_documents_every_parameter_with_its_default():
+def test_config_files_document_every_parameter_with_its_default():
+    """depth_node_startup.yaml holds the start-up parameters, depth_node.yaml the live ones, which a running
+    node takes (`ros2 param load`); together, every parameter with its default."""
     import yaml
-    from monopcc_ros.depth_node import PARAMETERS
-    values = yaml.safe_load((REPO / "config" / "depth_node.yaml").read_text())["/**"]["ros__parameters"]
-    assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
+    from monopcc_ros.depth_node import PARAMETERS, STARTUP
+
+    def values(name):
+        return yaml.safe_load((REPO / "config" / name).read_text())["/**"]["ros__parameters"]
+
+    startup, live = values("depth_node_startup.yaml"), values("depth_node.yaml")
+    assert list(startup) == list(STARTUP) and not set(live) & set(STARTUP)
+    assert {**startup, **live} == {name: default for name, (default, _, _) in PARAMETERS.items()}
 
 
 def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
     import os
-    import signal
     import subprocess
     import sys
     process = subprocess.Popen([sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p",
@@ -290,7 +298,7 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
-        reset = rclpy.create_node("probe", context=context).create_client(Trigger, "/reset_odom")
+        reset = rclpy.create_node("probe", context=context).create_client(Trigger, "/depth_node/reset_odom")
         assert reset.wait_for_service(timeout_sec=60.0), "depth_node did not come up"
         signalled = time.monotonic()
         process.send_signal(signal.SIGTERM)
@@ -298,9 +306,51 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
         stopped_in = time.monotonic() - signalled
     finally:
         rclpy.try_shutdown(context=context)
+        if process.poll() is None:
+            process.kill()
     assert process.returncode == 0, output
     assert "frames in 0, out 0" in output
     print(f"depth_node stopped {stopped_in:.2f} s after SIGTERM")
+
+
+def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain, tmp_path):
+    """Ctrl-C under `ros2 launch`: the node gets the terminal's SIGINT, then the one launch forwards, while it
+    finishes the frame in hand (a large network input: about a second a frame). The installed node, fed by
+    the installed player, exits 0 with the frame published and no traceback."""
+    from monopcc_ros.demo import Process, executable
+    model = random_model_file(tmp_path / "slow.pt", input_height=256, input_width=352)
+    commands = {name: executable(name) for name in ("depth_node", "bag_play")}
+    assert all(len(c) == 1 for c in commands.values()), commands  # the installed executables (make install)
+    node = Process("depth_node", commands["depth_node"] + [
+        "--ros-args", "-p", f"model:={model}", "-p", "backend:=fp32", "-p", "image_transport:=compressed",
+        "-r", "image:=/endoscope/image_raw", "-r", f"camera_info:={CAMERA_INFO_TOPIC}"], tmp_path)
+    player = Process("bag_play", commands["bag_play"] + [str(SAMPLE_BAG), "--loop"], tmp_path)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        listener = rclpy.create_node("listener", context=context)
+        depth = []
+        listener.create_subscription(Image, "/depth/image_rect", depth.append, 10)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(listener)
+        deadline = time.monotonic() + 120.0
+        while len(depth) < 2 and time.monotonic() < deadline and node.running():
+            executor.spin_once(timeout_sec=0.1)
+        assert len(depth) == 2, node.tail()  # frames keep coming: the worker is in the middle of the next one
+        node.popen.send_signal(signal.SIGINT)  # the terminal's
+        time.sleep(0.1)
+        assert node.running(), node.tail()  # still stopping
+        node.popen.send_signal(signal.SIGINT)  # launch's
+        status = node.popen.wait(timeout=60.0)
+    finally:
+        node.stop()
+        player.stop()
+        rclpy.try_shutdown(context=context)
+    output = node.log_path.read_text()
+    assert status == 0, output[-3000:]
+    assert "Traceback" not in output and "terminate called" not in output, output[-3000:]
+    assert "Failed to publish" not in output and "[ERROR]" not in output, output[-3000:]
+    assert re.search(r"frames in \d+, out [1-9]", output), output[-3000:]
 
 
 def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recording(ros_domain, tmp_path, capsys):
