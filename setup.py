@@ -23,7 +23,8 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", [str(p.relative_to(ROOT)) for p in sorted((ROOT / "launch").glob("*.py"))]),
-        (f"share/{PACKAGE}/config", [str(p.relative_to(ROOT)) for p in sorted((ROOT / "config").glob("*.yaml"))]),
+        (f"share/{PACKAGE}/config", [str(p.relative_to(ROOT)) for p in sorted((ROOT / "config").iterdir())
+                                     if p.is_file()]),
         (f"share/{PACKAGE}/models", [str(p.relative_to(ROOT)) for p in sorted((ROOT / "models").glob("*.pt"))]),
         (f"lib/{PACKAGE}", ROS_EXECUTABLES),
     ],

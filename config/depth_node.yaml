@@ -1,22 +1,16 @@
-# depth_node parameters (`ros2 run monopcc_ros depth_node --help` lists them too).
-# `/**` applies to the node under any name and namespace (the launch file runs it as /endoscope/depth_node):
+# depth_node's live parameters: each can be changed while the node runs, so the whole file loads into it
+# at any time (`ros2 run monopcc_ros depth_node --help` lists every parameter; the start-up ones are in
+# depth_node_startup.yaml). `/**` applies to the node under any name and namespace (the launch file,
+# whose default params_file this is, runs it as /endoscope/depth_node). From the share directory
+# (`ros2 pkg prefix --share monopcc_ros`), or the package's source:
+#   ros2 param load /depth_node config/depth_node.yaml
 #   ros2 run monopcc_ros depth_node --ros-args --params-file config/depth_node.yaml
-#   ros2 param load /endoscope/depth_node config/depth_node.yaml --use-wildcard
-# The read-only ones are fixed while the engine exists (setting one to its current value is accepted);
-# the others can be changed live with `ros2 param set` or `ros2 param load`.
 /**:
   ros__parameters:
-    model: ""                # exported model file (.pt) or official MonoPCC weights folder; "" = bundled model (read-only)
-    device: auto             # auto | cpu | cuda | cuda:N (read-only; resolved_device says what it resolved to)
-    backend: auto            # auto | fp32 | channels_last | bf16 | compile | cuda | onnx (read-only; see resolved_backend)
-    input_width: 0           # network input size, multiples of 32, both 0 or both set; 0 = the model's (read-only)
-    input_height: 0
-    depth_unit: auto         # the model's depth unit: auto (from the model file) | m | mm; output is metres (read-only)
-    image_transport: raw     # raw: sensor_msgs/Image on `image`; compressed: CompressedImage on `image/compressed` (read-only)
     output_width: 0          # depth output size; 0 = the input image's; only one set: the image's aspect ratio for the other
     output_height: 0
-    min_depth: 0.0           # metres; depth outside [min_depth, max_depth] is published as NaN; 0 = no limit
-    max_depth: 0.0
+    min_depth: 0.0           # metres; depth outside [min_depth, max_depth] is published as NaN; 0 = no limit;
+    max_depth: 0.0           # a min_depth not below max_depth applies neither (a WARN on /diagnostics)
     intrinsics: [0.0]        # [fx/W, fy/H, cx/W, cy/H] when no camera_info arrives; [0.0] = the model's
     use_camera_info: true    # take intrinsics from `camera_info` (must match the image size)
     odom_frame: odom         # frame_id of `odom`

@@ -1,18 +1,21 @@
-"""depth_node beside an endoscope driver, as /endoscope/depth_node.
+"""depth_node beside an endoscope driver, as /endoscope/depth_node; with rviz:=true, RViz2 beside it.
 
     ros2 launch monopcc_ros depth.launch.py image:=/endoscope/image_raw camera_info:=/endoscope/camera_info
     ros2 launch monopcc_ros depth.launch.py image:=/endoscope/image_raw image_transport:=compressed \
-        model:=/path/to/model.pt params_file:=/path/to/my_depth_node.yaml
+        use_sim_time:=true rviz:=true          # with `ros2 run monopcc_ros bag_play BAG --clock`
 
-The parameters file's keys must match the node's name in its namespace: the shipped
-config/depth_node.yaml uses `/**:`, which does (tests/test_ros_user.py starts the node the way this file
-does, with that file, and checks that its values apply).
+The start-up parameters that are arguments here (model, image_transport, device, backend) override the
+parameters file. `params_file` (default config/depth_node.yaml: the live parameters, which
+`ros2 param load` also takes) may hold any parameter, the other start-up ones (input size, depth_unit)
+included; its keys must match the node's name in its namespace, and the shipped files' `/**:` does
+(tests/test_ros_user.py reads this file and starts the node the way it does).
 """
 from pathlib import Path
 
 from ament_index_python.packages import get_package_share_directory
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument
+from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
@@ -22,17 +25,22 @@ NAMESPACE = "endoscope"
 
 
 def generate_launch_description():
-    default_params = str(Path(get_package_share_directory("monopcc_ros")) / "config" / "depth_node.yaml")
+    config = Path(get_package_share_directory("monopcc_ros")) / "config"
     arguments = [
         DeclareLaunchArgument("image", default_value="/camera/image_raw", description="the driver's image topic"),
         DeclareLaunchArgument("camera_info", default_value="/camera/camera_info", description="its CameraInfo topic"),
         DeclareLaunchArgument("image_transport", default_value="raw", description="raw | compressed"),
         DeclareLaunchArgument("model", default_value="", description="model file or official weights folder; "
                                                                       "empty = the bundled model"),
-        DeclareLaunchArgument("params_file", default_value=default_params, description="depth_node parameters"),
+        DeclareLaunchArgument("device", default_value="auto", description="auto | cpu | cuda | cuda:N"),
+        DeclareLaunchArgument("backend", default_value="auto", description="inference backend (depth_node --help)"),
+        DeclareLaunchArgument("params_file", default_value=str(config / "depth_node.yaml"),
+                              description="depth_node parameters file"),
         DeclareLaunchArgument("namespace", default_value=NAMESPACE, description="namespace of the outputs"),
         DeclareLaunchArgument("use_sim_time", default_value="false", description="follow /clock (a bag with --clock)"),
+        DeclareLaunchArgument("rviz", default_value="false", description="start RViz2 with config/depth.rviz"),
     ]
+    use_sim_time = ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)
     node = Node(
         package="monopcc_ros",
         executable="depth_node",
@@ -42,8 +50,18 @@ def generate_launch_description():
         parameters=[LaunchConfiguration("params_file"),
                     {"model": ParameterValue(LaunchConfiguration("model"), value_type=str),
                      "image_transport": ParameterValue(LaunchConfiguration("image_transport"), value_type=str),
-                     "use_sim_time": ParameterValue(LaunchConfiguration("use_sim_time"), value_type=bool)}],
+                     "device": ParameterValue(LaunchConfiguration("device"), value_type=str),
+                     "backend": ParameterValue(LaunchConfiguration("backend"), value_type=str),
+                     "use_sim_time": use_sim_time}],
         remappings=[("image", LaunchConfiguration("image")),
                     ("camera_info", LaunchConfiguration("camera_info"))],
     )
-    return LaunchDescription([*arguments, node])
+    rviz = Node(
+        package="rviz2",
+        executable="rviz2",
+        arguments=["-d", str(config / "depth.rviz")],
+        parameters=[{"use_sim_time": use_sim_time}],
+        condition=IfCondition(LaunchConfiguration("rviz")),
+        output="screen",
+    )
+    return LaunchDescription([*arguments, node, rviz])

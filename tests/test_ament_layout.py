@@ -18,5 +18,6 @@ def test_executable_is_installed_and_answers_help(name, option):
 
 def test_share_holds_launch_config_and_package_xml():
     share = get_package_share_directory("monopcc_ros")
-    for relative in ("package.xml", "launch/depth.launch.py", "config/depth_node.yaml"):
+    for relative in ("package.xml", "launch/depth.launch.py", "config/depth_node.yaml",
+                     "config/depth_node_startup.yaml", "config/depth.rviz"):
         assert os.path.isfile(os.path.join(share, relative)), f"{relative} not installed under {share}"

@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
+from readme import readme_command
+
 REPO = Path(__file__).resolve().parents[1]
 ROS_EXECUTABLES = sorted(p.name for p in (REPO / "scripts").iterdir())
 
@@ -45,15 +47,6 @@ def test_pip_install_ships_launch_and_config():
     assert (share / "package.xml").is_file()
     assert list((share / "launch").glob("*.launch.py"))
     assert (share / "config" / "depth_node.yaml").is_file()
-
-
-def readme_command(prefix: str) -> str:
-    """The first command line in README.md's bash blocks that starts with `prefix`."""
-    text = (REPO / "README.md").read_text()
-    lines = [line.strip() for block in re.findall(r"```bash\n(.*?)```", text, re.S) for line in block.splitlines()]
-    found = [line for line in lines if line.startswith(prefix)]
-    assert found, f"README.md has no command line starting with {prefix!r}"
-    return found[0]
 
 
 @pytest.fixture(scope="module")
