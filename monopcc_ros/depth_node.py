@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 import signal
 import sys
 import threading
@@ -627,5 +628,14 @@ def managed_main(argv: list[str] | None = None) -> int:
     return main(argv, managed=True)
 
 
+def exit_at_once(status: int) -> None:
+    """End the process with `status` once `main` has stopped the node and shut the context down, skipping
+    the interpreter's teardown: collecting torch's heap takes seconds on a loaded machine, longer than the
+    5 s that `ros2 launch` waits after SIGINT before it sends SIGTERM."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    exit_at_once(main())
