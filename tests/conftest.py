@@ -1,6 +1,9 @@
 """Shared fixtures: reference data, a per-test ROS domain, the sample bag."""
+import atexit
 import os
+import shutil
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -11,6 +14,11 @@ REFERENCE = Path(__file__).resolve().parent / "reference" / "official_monopcc"
 EFFICIENTNET_REFERENCE = REFERENCE.parent / "efficientnet_lite0"
 
 torch.set_num_threads(2)
+
+# The engine keeps ONNX exports, compiled models and `auto`'s races in the user's cache folder: the tests,
+# and the nodes they start, keep theirs in one folder of this session instead.
+os.environ["XDG_CACHE_HOME"] = tempfile.mkdtemp(prefix="monopcc-test-cache-")
+atexit.register(shutil.rmtree, os.environ["XDG_CACHE_HOME"], True)
 
 # `ros2 run` finds packages through the ament index; a pip install puts this package's index entry under
 # the interpreter's prefix, so that prefix must be searched (as `make test` arranges, and as here when

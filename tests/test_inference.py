@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from monopcc.geometry import SCARED_K_NORMALISED, disp_to_depth
-from monopcc.inference.backends import BackendUnavailable, cpu_supports_bf16, resolve_backend
+from monopcc.inference.backends import (BackendUnavailable, cpu_supports_bf16, default_backend, race_candidates,
+                                        resolve_backend)
 from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity, warmup_frames
 from monopcc.networks import PoseNet, build_depth_net, pose_target_to_source
 
@@ -87,7 +88,8 @@ def test_parity_refuses_a_one_percent_departure(nets):
 
 
 def test_auto_backend_resolves_to_this_machine():
-    assert resolve_backend("auto", "cpu") == ("bf16" if cpu_supports_bf16() else "channels_last")
+    assert resolve_backend("auto", "cpu") == default_backend("cpu")
+    assert default_backend("cpu") == ("bf16" if cpu_supports_bf16() else "channels_last")
     with pytest.raises(ValueError, match="unknown backend"):
         resolve_backend("tpu", "cpu")
     if not torch.cuda.is_available():
@@ -235,7 +237,7 @@ def test_batch_norm_folds_into_every_convolution(name):
 def test_engine_resolves_device_auto(nets):
     engine = _engine(nets, backend="auto", device="auto", check_parity=False)
     assert engine.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
-    assert engine.backend == resolve_backend("auto", "auto") and engine.startup_seconds > 0
+    assert engine.backend in race_candidates("auto") and engine.startup_seconds > 0
 
 
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime not installed")
@@ -247,10 +249,10 @@ def test_onnx_cache_is_keyed_by_model_and_size(nets, tmp_path):
         next(other.parameters()).mul_(1.5)
     frame = _frames(1)[0]
     for depth, height in ((depth_net, H), (other, H), (depth_net, 2 * H)):
-        engine = _engine((depth, pose_net), backend="onnx", onnx_dir=tmp_path, input_height=height)
+        engine = _engine((depth, pose_net), backend="onnx", cache_dir=tmp_path, input_height=height)
         reference = _engine((depth, pose_net), input_height=height)
         assert abs_rel(engine.infer(frame).depth, reference.infer(frame).depth) < 1e-5
     assert len(list(tmp_path.glob("depth-*.onnx"))) == 3 and len(list(tmp_path.glob("pose-*.onnx"))) == 2
     assert sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".onnx")) == []
-    _engine(nets, backend="onnx", onnx_dir=tmp_path)  # a cache hit: no new file
+    _engine(nets, backend="onnx", cache_dir=tmp_path)  # a cache hit: no new file
     assert len(list(tmp_path.iterdir())) == 5

@@ -3,8 +3,10 @@
 "fp32" eager (the reference); "channels_last" (Conv+BatchNorm folded, NHWC); "bf16" (that, in bf16 weights
 and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best CPU setting under `torch.compile`
 with frozen weights: the fastest here, minutes at start-up); "cuda" (fp32, fp16 or bf16 on an NVIDIA GPU);
-"onnx" (onnxruntime, when installed). "auto" takes cuda on a GPU, else bf16 where the CPU has it, else
-channels_last (`resolve_backend`).
+"onnx" (onnxruntime) and "openvino" (OpenVINO's CPU plugin, fp32), both on the same ONNX export, when
+installed. "auto" takes cuda on a GPU; on a CPU it races `race_candidates` (the engine measures them at
+start-up and keeps the result), of which `default_backend` (bf16 where the CPU has it, else channels_last)
+is always one.
 """
 from __future__ import annotations
 
@@ -14,11 +16,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from monopcc.inference.onnx import missing_package, onnx_runner
+from monopcc.inference.onnx import missing_package, onnx_runner, openvino_runner
 
 
 class BackendUnavailable(RuntimeError):
-    """The requested backend cannot run here (no GPU, no bf16 CPU, onnxruntime not installed)."""
+    """The requested backend cannot run here (no GPU, no bf16 CPU, onnxruntime or openvino not installed)."""
 
 
 class BackendRejected(RuntimeError):
@@ -132,27 +134,56 @@ class _Onnx(Backend):
     """onnxruntime's CPU provider on a float32 export of the head (exported once per model and size)."""
 
     name, fold, layout = "onnx", False, torch.contiguous_format
+    runtime = "onnxruntime"
 
     def unavailable(self):
-        if (package := missing_package()) is not None:
-            return f"backend 'onnx' needs {package}, which is not installed: pip install 'monopcc_ros[onnx]'"
+        if (package := missing_package(self.runtime)) is not None:
+            return (f"backend {self.name!r} needs {package}, which is not installed: "
+                    f"pip install 'monopcc_ros[{self.name}]'")
         return None
 
     def build(self, head, example, cache_dir):
-        return onnx_runner(head, example, cache_dir)
+        return onnx_runner(head, example, cache_dir, torch.get_num_threads())
 
 
-STRATEGIES = {backend.name: backend for backend in (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx())}
+class _OpenVino(_Onnx):
+    """OpenVINO's CPU plugin in fp32 on the same export as "onnx", compiled at the input size and cached."""
+
+    name = runtime = "openvino"
+
+    def build(self, head, example, cache_dir):
+        return openvino_runner(head, example, cache_dir, torch.get_num_threads())
+
+
+STRATEGIES = {backend.name: backend for backend in
+              (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx(), _OpenVino())}
 BACKENDS = ("auto",) + tuple(STRATEGIES)
+RACED_RUNTIMES = ("openvino", "onnx")  # what `auto` races against the default on a CPU, where installed
+
+
+def default_backend(device: str) -> str:
+    """The backend chosen without measuring: cuda on a GPU, else bf16 where the CPU has it, else channels_last."""
+    if resolve_device(device).startswith("cuda"):
+        return "cuda"
+    return "bf16" if cpu_supports_bf16() else "channels_last"
+
+
+def race_candidates(device: str) -> tuple[str, ...]:
+    """What `auto` chooses among on `device`, `default_backend` first: on a GPU cuda alone; on a CPU also
+    the runtimes of `RACED_RUNTIMES` that are installed. ("compile" is left out: minutes to start.)"""
+    default = default_backend(device)
+    if default == "cuda":
+        return (default,)
+    return (default,) + tuple(name for name in RACED_RUNTIMES if STRATEGIES[name].unavailable() is None)
 
 
 def resolve_backend(backend: str, device: str) -> str:
-    """"auto" → cuda | bf16 | channels_last for this device; other names are checked for availability."""
+    """"auto" → `default_backend` for this device; other names are checked for availability."""
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; choose one of {', '.join(BACKENDS)}")
     on_gpu = resolve_device(device).startswith("cuda")
     if backend == "auto":
-        backend = "cuda" if on_gpu else ("bf16" if cpu_supports_bf16() else "channels_last")
+        backend = default_backend(device)
     strategy = STRATEGIES[backend]
     if strategy.on_gpu != on_gpu:
         raise BackendUnavailable(f"backend {backend!r} does not run on device {device!r}: "

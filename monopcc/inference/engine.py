@@ -8,15 +8,20 @@ one network input size:
     → PoseNet on (previous, current), where the previous frame's prepared tensor is kept, not redone.
 
 Every backend but fp32 is checked against fp32 eager when built (`Engine.check_parity`), and refused when
-its depth departs by more than 1 % Abs Rel.
+its depth departs by more than 1 % Abs Rel. Backend "auto" on a CPU races the candidates of
+`backends.race_candidates` at start-up (`Race`): each is parity-checked, then all are timed in interleaved
+rounds for about `RACE_SECONDS`, and the fastest that passed is taken. The result is kept per CPU, model,
+input size and library versions in the cache folder (`monopcc.inference.cache`): the next start reads it.
 """
 from __future__ import annotations
 
 import copy
+import importlib.metadata
+import json
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import cv2
@@ -25,11 +30,15 @@ import torch
 from torch import nn
 
 from monopcc.geometry import disp_to_depth, transformation_from_parameters
-from monopcc.inference.backends import STRATEGIES, BackendRejected, resolve_backend, resolve_device, fold_batch_norm_in_place
+from monopcc.inference.backends import (STRATEGIES, BackendRejected, fold_batch_norm_in_place, race_candidates,
+                                        resolve_backend, resolve_device)
+from monopcc.inference.cache import cpu_fingerprint, digest, user_cache_dir, weights_digest, write_atomically
 from monopcc.inference.heads import DepthHead, PoseHead
 
 DEPTH_UNIT_METRES = {"m": 1.0, "mm": 1e-3}
 PARITY_MAX_ABS_REL = 0.01
+RACE_SECONDS = 3.0  # timed rounds of the `auto` race, after building and parity
+RACE_ROUNDS = (3, 30)  # at least, at most
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +98,47 @@ def warmup_frames(height: int, width: int, count: int = 2, seed: int = 0) -> lis
 
 
 @dataclass
+class Race:
+    """What backend "auto" measured at start-up: the median ms per frame (`Engine.infer` with depth and pose)
+    of each candidate that passed parity, why each other one was refused, the choice (the fastest of them),
+    the seconds the race took, and whether it was read from the cache instead of run."""
+
+    choice: str
+    milliseconds: dict[str, float]
+    refused: dict[str, str]
+    seconds: float
+    cached: bool = False
+
+    def __str__(self) -> str:
+        timings = ", ".join(f"{name} {ms:.1f}" for name, ms in sorted(self.milliseconds.items(), key=lambda i: i[1]))
+        refused = "".join(f"; {name} refused: {why}" for name, why in self.refused.items())
+        source = "read from the cache" if self.cached else f"raced in {self.seconds:.1f} s"
+        return f"auto chose {self.choice} ({timings} ms per frame{refused}; {source})"
+
+
+def _read_race(path: Path, candidates: tuple[str, ...]) -> Race | None:
+    """The race cached at `path`, or None when there is none or it does not fit `candidates`."""
+    try:
+        data = json.loads(path.read_text())
+        race = Race(str(data["choice"]), {str(k): float(v) for k, v in data["milliseconds"].items()},
+                    {str(k): str(v) for k, v in data["refused"].items()}, float(data["seconds"]), cached=True)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):  # absent, unreadable or not a race
+        return None
+    return race if race.choice in candidates + ("fp32",) else None
+
+
+def _versions() -> str:
+    """The versions of the runtimes a timing depends on, those installed."""
+    found = []
+    for package in ("torch", "onnxruntime", "openvino"):
+        try:
+            found.append(f"{package} {importlib.metadata.version(package)}")
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return ", ".join(found)
+
+
+@dataclass
 class Prediction:
     """One frame's result.
 
@@ -119,12 +169,14 @@ class Engine:
     (multiples of 32). Depth in metres = depth from `disp_to_depth(disp, min_depth, max_depth)` ×
     `metric_scale` (model units) × the unit's metres (`depth_unit` "m" or "mm"). device: "cpu", "cuda[:N]"
     or "auto" (`resolve_device`). `startup_seconds`: building, compiling and warming up, parity excluded.
+    cache_dir: where ONNX exports, compiled models and `auto`'s races are kept (default
+    `monopcc.inference.cache.user_cache_dir()`). `race`: what `auto` measured (a `Race`), else None.
     """
 
     def __init__(self, depth_net: nn.Module, pose_net: nn.Module, *, input_height: int, input_width: int,
                  min_depth: float, max_depth: float, metric_scale: float = 1.0, depth_unit: str = "m",
                  backend: str = "auto", device: str = "cpu", cuda_dtype: torch.dtype = torch.float16,
-                 warmup: int = 2, check_parity: bool = True, onnx_dir: str | Path | None = None):
+                 warmup: int = 2, check_parity: bool = True, cache_dir: str | Path | None = None):
         if input_height <= 0 or input_width <= 0 or input_height % 32 or input_width % 32:
             raise ValueError(f"network input size must be positive multiples of 32, got {input_height}×{input_width}")
         if depth_unit not in DEPTH_UNIT_METRES:
@@ -139,10 +191,15 @@ class Engine:
         self._source_nets = (depth_net, pose_net)
         self._settings = dict(input_height=input_height, input_width=input_width, min_depth=min_depth,
                               max_depth=max_depth, metric_scale=metric_scale, depth_unit=depth_unit)
-        self._cuda_dtype, self._onnx_dir = cuda_dtype, onnx_dir
+        self._cuda_dtype = cuda_dtype
+        self._cache_dir = Path(cache_dir) if cache_dir is not None else user_cache_dir()
         self._frames_for_checks = warmup_frames(self.height, self.width, count=max(warmup, 2))
         self._warmup = warmup
-        self._start(resolve_backend(backend, device), device)
+        self.race = None
+        if backend == "auto" and len(candidates := race_candidates(device)) > 1:
+            self.race = self._race(candidates)
+            log.info("%s", self.race)
+        self._start(self.race.choice if self.race else resolve_backend(backend, device), device)
         self.parity = self.check_parity() if check_parity and self.backend != "fp32" else None
 
     def _start(self, backend: str, device: str) -> None:
@@ -168,8 +225,7 @@ class Engine:
     def check_parity(self) -> Parity:
         """Compare this engine's depth with fp32 eager's on the warm-up frames. A departure above
         `PARITY_MAX_ABS_REL` raises `BackendRejected`, or with backend "auto" falls back to fp32 eager."""
-        reference = Engine(*self._source_nets, **self._settings, backend="fp32", warmup=0, check_parity=False)
-        report = parity(self, reference, self._frames_for_checks)
+        report = parity(self, self._reference(), self._frames_for_checks)
         log.info("%s", report)
         if not report.accepted:
             if self.requested != "auto":
@@ -177,6 +233,49 @@ class Engine:
             log.warning("%s: falling back to fp32 eager", report)
             self._start("fp32", "cpu")
         return report
+
+    def _reference(self) -> "Engine":
+        return Engine(*self._source_nets, **self._settings, backend="fp32", warmup=0, check_parity=False)
+
+    def _race(self, candidates: tuple[str, ...]) -> Race:
+        """Build and parity-check each candidate, time those that pass in interleaved rounds, take the fastest
+        (fp32 eager if none passes); read from the cache folder when this race was run before."""
+        key = digest(cpu_fingerprint(), weights_digest(*self._source_nets), f"{self.height}x{self.width}",
+                     ",".join(candidates), f"{torch.get_num_threads()} threads", _versions())
+        path = self._cache_dir / f"auto-{key}.json"
+        if (cached := _read_race(path, candidates)) is not None:
+            return cached
+        started = time.perf_counter()
+        reference, engines, refused = self._reference(), {}, {}
+        for name in candidates:
+            try:
+                engine = Engine(*self._source_nets, **self._settings, backend=name, warmup=1, check_parity=False,
+                                cache_dir=self._cache_dir)
+                report = parity(engine, reference, self._frames_for_checks)
+            except Exception as error:  # a candidate that cannot be built or run here is refused, with the reason
+                refused[name] = f"{type(error).__name__}: {error}"
+                continue
+            if report.accepted:
+                engines[name] = engine
+                engine.infer(self._frames_for_checks[0])  # the next frames have a previous one: pose runs
+            else:
+                refused[name] = str(report)
+        names, times = list(engines), {name: [] for name in engines}
+        timed_from = time.perf_counter()
+        for i in range(RACE_ROUNDS[1] if names else 0):
+            if i >= RACE_ROUNDS[0] and time.perf_counter() - timed_from > RACE_SECONDS:
+                break
+            frame = self._frames_for_checks[i % len(self._frames_for_checks)]
+            for name in names[i % len(names):] + names[:i % len(names)]:  # each goes first in turn
+                begun = time.perf_counter()
+                engines[name].infer(frame)
+                times[name].append(time.perf_counter() - begun)
+        milliseconds = {name: round(1e3 * float(np.median(t)), 2) for name, t in times.items()}
+        race = Race(min(milliseconds, key=milliseconds.get) if milliseconds else "fp32", milliseconds, refused,
+                    round(time.perf_counter() - started, 2))
+        payload = json.dumps({k: v for k, v in asdict(race).items() if k != "cached"}, indent=1).encode()
+        write_atomically(path, lambda f: f.write(payload))
+        return race
 
     @classmethod
     def from_model(cls, model, **kwargs) -> "Engine":
@@ -196,7 +295,7 @@ class Engine:
             if self.strategy.fold:
                 head = fold_batch_norm_in_place(head)
             head = head.to(self.device, self.dtype).to(memory_format=self.memory_format)
-            heads.append(self.strategy.build(head, torch.rand_like(example), self._onnx_dir))
+            heads.append(self.strategy.build(head, torch.rand_like(example), self._cache_dir))
         return tuple(heads)
 
     def _allocate(self) -> None:

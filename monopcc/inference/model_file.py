@@ -7,11 +7,9 @@ Layout (see docs/ARCHITECTURE.md): `format`, `version`, `depth_net`, `depth_net_
 """
 from __future__ import annotations
 
-import glob
 import math
 import os
 import sys
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -20,6 +18,7 @@ import torch
 from torch import nn
 
 from monopcc.geometry import SCARED_K_NORMALISED
+from monopcc.inference.cache import write_atomically
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.safe_load import load_weights_only
 
@@ -62,25 +61,8 @@ class LoadedModel:
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> None:
-    """`torch.save` to a temporary file beside `path`, fsync, then `os.replace`: never half-written."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file the usual permissions
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    for stale in path.parent.glob(f".{glob.escape(path.name)}.*.tmp"):  # left by a writer killed mid-write
-        stale.unlink(missing_ok=True)
+    """`torch.save` written atomically (`monopcc.inference.cache.write_atomically`): never half-written."""
+    write_atomically(path, lambda f: torch.save(obj, f))
 
 
 def _state_dict_for_file(module: nn.Module, weights_dtype: torch.dtype) -> dict[str, torch.Tensor]:

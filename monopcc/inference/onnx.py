@@ -1,9 +1,9 @@
-"""ONNX export of the two heads, and the onnxruntime runner of the "onnx" backend with its cache keyed by
-the model's weights and the input size."""
+"""ONNX export of the two heads, and the two runtimes that run that one exported graph: onnxruntime (the
+"onnx" backend) and OpenVINO (the "openvino" backend). Both keep what they build in a cache folder
+(`monopcc.inference.cache`) under a key of the model's weights, the input size and the versions."""
 from __future__ import annotations
 
 import copy
-import hashlib
 import importlib.util
 import os
 import tempfile
@@ -12,22 +12,26 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from monopcc.inference.cache import cpu_fingerprint, digest, weights_digest, write_atomically
 from monopcc.inference.heads import DepthHead, PoseHead
 
+OPSET = 17
+_PIP_NAMES = {"onnx": "onnx", "onnxruntime": "onnxruntime", "openvino": "openvino"}
 
 
-def missing_package() -> str | None:
-    """Which of the two ONNX packages (export: onnx; running: onnxruntime) is not installed, or None."""
-    for package in ("onnx", "onnxruntime"):
+def missing_package(runtime: str) -> str | None:
+    """Which of the packages needed to export (onnx) and run (`runtime`: onnxruntime or openvino) is not
+    installed, or None."""
+    for package in ("onnx", runtime):
         if importlib.util.find_spec(package) is None:
-            return package
+            return _PIP_NAMES[package]
     return None
 
 
-_ONNX_HEADS = {DepthHead: ("depth.onnx", ["disp"]), PoseHead: ("pose.onnx", ["axisangle", "translation"])}
+_ONNX_HEADS = {DepthHead: ("depth", ["disp"]), PoseHead: ("pose", ["axisangle", "translation"])}
 
 
-def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int) -> None:
+def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int = OPSET) -> None:
     """One head to ONNX at `path`, dynamic H and W; written beside it first, then renamed into place."""
     if importlib.util.find_spec("onnx") is None:
         raise ModuleNotFoundError("ONNX export needs the 'onnx' package, which is not installed: "
@@ -42,26 +46,36 @@ def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int)
 
 
 def export_onnx(depth_net: nn.Module, pose_net: nn.Module, out_dir: str | Path, height: int, width: int,
-                opset: int = 17) -> tuple[Path, Path]:
+                opset: int = OPSET) -> tuple[Path, Path]:
     """Write `depth.onnx` ((1,3,H,W) → scale-0 disparity) and `pose.onnx` ((1,6,H,W) → axisangle,
     translation (1,1,3)) with dynamic H and W; returns their paths."""
     paths = []
     for head, channels in ((DepthHead(copy.deepcopy(depth_net).float().eval()), 3),
                            (PoseHead(copy.deepcopy(pose_net).float().eval()), 6)):
-        path = Path(out_dir) / _ONNX_HEADS[type(head)][0]
+        path = Path(out_dir) / f"{_ONNX_HEADS[type(head)][0]}.onnx"
         _export_head(head, torch.rand(1, channels, height, width), path, opset)
         paths.append(path)
     return paths[0], paths[1]
 
 
 def onnx_cache_key(head: nn.Module, example: torch.Tensor) -> str:
-    """A digest of the head's class, its weights, the input shape and the torch version: the name its
+    """The digest of the head's weights, the input shape, the torch version and the opset: the name its
     export is cached under, so that another model or input size never reuses a stale file."""
-    digest = hashlib.sha256(f"{type(head).__name__} {tuple(example.shape)} {torch.__version__}".encode())
-    for name, value in head.state_dict().items():
-        digest.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
-        digest.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()[:16]
+    return digest(weights_digest(head), str(tuple(example.shape)), torch.__version__, str(OPSET))
+
+
+def _cached_export(head: nn.Module, example: torch.Tensor, cache_dir: Path) -> Path:
+    """The head's ONNX file in `cache_dir`, exported there first unless it already is."""
+    path = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{onnx_cache_key(head, example)}.onnx"
+    if not path.is_file():
+        _export_head(head, example, path)
+    return path
+
+
+def _head_outputs(arrays):
+    """A runtime's numpy outputs as the torch heads return them: one tensor, or a tuple of them."""
+    outputs = [torch.from_numpy(a) for a in arrays]
+    return outputs[0] if len(outputs) == 1 else tuple(outputs)
 
 
 class _OnnxRunner:
@@ -72,21 +86,44 @@ class _OnnxRunner:
         self.input = session.get_inputs()[0].name
 
     def __call__(self, x: torch.Tensor):
-        outputs = [torch.from_numpy(o) for o in self.session.run(None, {self.input: x.numpy()})]
-        return outputs[0] if len(outputs) == 1 else tuple(outputs)
+        return _head_outputs(self.session.run(None, {self.input: x.numpy()}))
 
 
-def onnx_runner(head: nn.Module, example: torch.Tensor, cache_dir) -> _OnnxRunner:
-    """An onnxruntime session of `head`: exported into `cache_dir` under `onnx_cache_key` and reused from
-    there, or, without `cache_dir`, exported into a temporary folder that is removed once loaded."""
+def onnx_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int) -> _OnnxRunner:
+    """An onnxruntime session (CPU provider, `threads` intra-op threads that sleep, not spin, between runs)
+    of the head's export in `cache_dir`."""
     import onnxruntime
     options = onnxruntime.SessionOptions()
-    options.intra_op_num_threads = torch.get_num_threads()
-    stem, suffix = _ONNX_HEADS[type(head)][0].split(".")
-    with tempfile.TemporaryDirectory(prefix="monopcc-onnx-") as scratch:
-        folder = Path(cache_dir) if cache_dir is not None else Path(scratch)
-        path = folder / f"{stem}-{onnx_cache_key(head, example)}.{suffix}"
-        if not path.is_file():
-            _export_head(head, example, path, opset=17)
-        session = onnxruntime.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
-    return _OnnxRunner(session)
+    options.intra_op_num_threads = threads
+    options.add_session_config_entry("session.intra_op.allow_spinning", "0")  # cores are shared: wait passively
+    return _OnnxRunner(onnxruntime.InferenceSession(str(_cached_export(head, example, cache_dir)), options,
+                                                    providers=["CPUExecutionProvider"]))
+
+
+class _OpenVinoRunner:
+    """An OpenVINO compiled model called like the torch heads: tensors in, tensors out."""
+
+    def __init__(self, compiled):
+        self.request = compiled.create_infer_request()
+
+    def __call__(self, x: torch.Tensor):
+        return _head_outputs(self.request.infer({0: x.numpy()}, share_inputs=True).values())
+
+
+def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int) -> _OpenVinoRunner:
+    """OpenVINO's CPU plugin in fp32, `threads` threads, on the head's ONNX export (the file the "onnx"
+    backend runs), compiled for the example's fixed shape. The compiled model is kept in `cache_dir`
+    under the export's key, the OpenVINO version and this CPU: the next build loads it and compiles nothing."""
+    import openvino
+    core = openvino.Core()
+    runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1}
+    key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint())
+    blob = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{key}.openvino"
+    if blob.is_file():
+        return _OpenVinoRunner(core.import_model(blob.read_bytes(), "CPU", runtime))
+    model = core.read_model(str(_cached_export(head, example, cache_dir)))
+    model.reshape(list(example.shape))
+    compiled = core.compile_model(model, "CPU", {**runtime, "PERFORMANCE_HINT": "LATENCY",
+                                                 "INFERENCE_PRECISION_HINT": "f32"})
+    write_atomically(blob, lambda f: f.write(compiled.export_model().getvalue()))
+    return _OpenVinoRunner(compiled)

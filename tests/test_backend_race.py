@@ -1,0 +1,129 @@
+"""The openvino backend (parity on the bundled model, its cache) and backend `auto`'s race (parity decides who
+may run, the fastest of those is taken, the result is cached per model and size)."""
+import copy
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from benchmarks.common import SAMPLE_BAG, sample_frames
+from monopcc.inference.backends import BackendUnavailable, default_backend, race_candidates
+from monopcc.inference.engine import Engine, abs_rel
+from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.networks import PoseNet, build_depth_net
+
+H, W = 64, 96
+
+
+@pytest.fixture(scope="module")
+def nets():
+    torch.manual_seed(0)
+    return build_depth_net("lite", width=16).eval(), PoseNet(width=16).eval()
+
+
+@pytest.fixture(scope="module")
+def race_dir(tmp_path_factory):
+    """One cache folder for the race tests, so that a later test reads what an earlier one raced."""
+    return tmp_path_factory.mktemp("races")
+
+
+def _engine(nets, **kwargs):
+    settings = dict(input_height=H, input_width=W, min_depth=0.1, max_depth=100.0, backend="fp32", warmup=1)
+    settings.update(kwargs)
+    return Engine(*nets, **settings)
+
+
+def test_openvino_matches_torch_fp32_on_the_bundled_model(tmp_path):
+    model = resolve_model(bundled_model_path())
+    engine = Engine.from_model(model, backend="openvino", cache_dir=tmp_path)
+    reference = Engine.from_model(model, backend="fp32")
+    assert engine.backend == "openvino" and engine.parity.accepted and engine.parity.abs_rel < 1e-5, engine.parity
+    for frame in sample_frames(SAMPLE_BAG, 3):
+        got, want = engine.infer(frame), reference.infer(frame)
+        assert abs_rel(got.depth, want.depth) < 1e-5
+    np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-5)
+
+
+def test_openvino_cache_is_reused_and_keyed_by_weights_and_size(nets, tmp_path):
+    """The second build loads the compiled model (the file is not written again); other weights or another
+    input size compile their own."""
+    _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    compiled = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")}
+    assert len(compiled) == 2  # depth and pose
+    _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")} == compiled
+    other = copy.deepcopy(nets[0])
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.5)
+    _engine((other, nets[1]), backend="openvino", cache_dir=tmp_path, check_parity=False)
+    assert len(list(tmp_path.glob("depth-*.openvino"))) == 2 and len(list(tmp_path.glob("pose-*.openvino"))) == 1
+    _engine(nets, backend="openvino", cache_dir=tmp_path, input_height=2 * H, check_parity=False)
+    assert len(list(tmp_path.glob("*.openvino"))) == 5
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no scratch files left
+
+
+def test_openvino_asked_for_but_not_installed_says_how_to_install(nets, monkeypatch):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "openvino" else find_spec(name, *a))
+    with pytest.raises(BackendUnavailable, match=r"needs openvino, which is not installed: pip install"):
+        _engine(nets, backend="openvino")
+    assert "openvino" not in race_candidates("cpu")
+
+
+def test_auto_takes_the_fastest_of_the_backends_that_pass_parity(nets, race_dir):
+    engine = _engine(nets, backend="auto", cache_dir=race_dir)
+    race = engine.race
+    assert not race.cached and race.refused == {}, race
+    assert set(race.milliseconds) == set(race_candidates("cpu")) and default_backend("cpu") in race.milliseconds
+    assert race.choice == engine.backend == min(race.milliseconds, key=race.milliseconds.get)
+    assert engine.parity.accepted
+    stored = json.loads(next(race_dir.glob("auto-*.json")).read_text())
+    assert stored["choice"] == race.choice and stored["milliseconds"] == race.milliseconds
+
+
+def test_auto_reads_its_race_back_per_model_and_size(nets, race_dir):
+    """Run after the test above: the same model and size read its race (no new race, the file untouched);
+    another size or other weights race anew, each into its own file."""
+    raced = {p: p.stat().st_mtime_ns for p in race_dir.glob("auto-*.json")}
+    assert len(raced) == 1, "run with test_auto_takes_the_fastest_of_the_backends_that_pass_parity"
+    again = _engine(nets, backend="auto", cache_dir=race_dir)
+    assert again.race.cached and again.backend == again.race.choice and again.race.milliseconds
+    assert {p: p.stat().st_mtime_ns for p in race_dir.glob("auto-*.json")} == raced
+    assert not _engine(nets, backend="auto", cache_dir=race_dir, input_width=2 * W).race.cached
+    other = copy.deepcopy(nets[0])
+    with torch.no_grad():
+        next(other.parameters()).mul_(1.5)
+    assert not _engine((other, nets[1]), backend="auto", cache_dir=race_dir).race.cached
+    assert len(list(race_dir.glob("auto-*.json"))) == 3
+
+
+class NoiseGatedDepthNet(nn.Module):
+    """A DepthNet that halves its disparity when the image is pixel noise. The ONNX export traces it on a
+    random example, so the exported graph keeps the halving for every image: onnx and openvino then give
+    twice torch's depth on smooth frames, a real departure that their parity check must catch."""
+
+    def __init__(self, net: nn.Module):
+        super().__init__()
+        self.net = net
+
+    def forward(self, image):
+        outputs = self.net(image)
+        if (image[..., 1:] - image[..., :-1]).abs().mean() > 0.2:  # uniform noise: 1/3; smooth frames: ~0.02
+            outputs = [0.5 * disp for disp in outputs]
+        return outputs
+
+
+def test_auto_never_takes_a_backend_that_fails_parity(nets, tmp_path):
+    engine = _engine((NoiseGatedDepthNet(nets[0]), nets[1]), backend="auto", cache_dir=tmp_path)
+    runtimes = set(race_candidates("cpu")) - {default_backend("cpu")}
+    assert runtimes, "no ONNX runtime installed to race"
+    assert set(engine.race.refused) == runtimes, engine.race
+    assert all("Abs Rel" in why and "refused" in why for why in engine.race.refused.values())
+    assert engine.backend == engine.race.choice == default_backend("cpu")
+    exported = _engine((NoiseGatedDepthNet(nets[0]), nets[1]), backend="openvino", cache_dir=tmp_path,
+                       check_parity=False)
+    frame = engine._frames_for_checks[0]
+    assert abs_rel(exported.infer(frame).depth, engine.infer(frame).depth) > 0.5  # about twice the depth
