@@ -33,7 +33,7 @@ sys.path.insert(0, str(REPO))
 
 from benchmarks.common import (SAMPLE_BAG, bf16_supported, machine, make_batch, random_model, run_rate,  # noqa: E402
                                sample_frames, time_steps)
-from monopcc.inference.backends import BackendRejected, BackendUnavailable, cpu_supports_bf16  # noqa: E402
+from monopcc.inference.backends import BackendRejected, BackendUnavailable, default_backend  # noqa: E402
 from monopcc.inference.engine import Engine  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
 from monopcc.training.trainer import FOLLOWUP, WARMUP, TrainConfig  # noqa: E402
@@ -44,7 +44,7 @@ NETS = ("lite", "monovit")
 def engine_modes(device: str) -> dict:
     """{mode: Engine keyword arguments}; the first mode is the fp32 eager baseline of the ratios."""
     if device == "cpu":
-        return {"fp32": dict(backend="fp32"), "bf16" if cpu_supports_bf16() else "channels_last": dict(backend="auto")}
+        return {"fp32": dict(backend="fp32"), default_backend("cpu"): dict(backend=default_backend("cpu"))}
     return {name: dict(backend="cuda", cuda_dtype=dtype)
             for name, dtype in (("fp32", torch.float32), ("fp16", torch.float16), ("bf16", torch.bfloat16))}
 

@@ -2,11 +2,15 @@
 
     .venv/bin/python benchmarks/inference.py                       # everything (several minutes on 2 cores)
     .venv/bin/python benchmarks/inference.py --nets lite --sizes 256x320 --repeats 20
+    .venv/bin/python benchmarks/inference.py --model models/monopcc_efficientnet_synthetic.pt --sizes 256x320 \
+        --backends fp32,channels_last,onnx,openvino,auto
 
-For each DepthNet (lite, efficientnet_lite0 with the EfficientNet PoseNet, monovit) and each network
-input size, one engine per backend is built on the same (randomly initialised, or `--model`) weights;
-the backends then run in interleaved rounds on frames of the sample bag, so that a noisy shared machine
-slows them alike. Printed per backend: median and p95
+For each DepthNet (lite, efficientnet_lite0 with the EfficientNet PoseNet, monovit; or, with `--model`, the
+model's own networks, labelled by the model's DepthNet) and each network input size, one engine per backend
+is built on the same weights (random, or the model's); the backends then run in interleaved rounds on
+frames of the sample bag, so that a noisy shared machine slows them alike. Backend `auto` races the others
+at start-up (or reads its race from the cache) and runs as the one it chose. OpenMP's workers wait
+passively (`monopcc.inference.threads`), as in depth_node. Printed per backend: median and p95
 of the DepthNet forward, the PoseNet forward, the engine's own overhead (prepare + postprocess, i.e.
 everything except the forwards) and the whole frame; then the parity of each backend's depth against fp32
 eager on the same frames (max and median |Δdepth|, Abs Rel; refused above 1 %). Times are median, p95
@@ -15,21 +19,27 @@ and minimum: where other jobs share the cores, the minimum is the best estimate 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from monopcc.inference.threads import wait_passively  # noqa: E402
+
+wait_passively()  # before torch is loaded, as depth_node does
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
 
 from benchmarks.common import SAMPLE_BAG, machine, sample_frames  # noqa: E402
 from monopcc.inference.backends import BackendRejected, BackendUnavailable  # noqa: E402
 from monopcc.inference.engine import Engine, abs_rel  # noqa: E402
 from monopcc.inference.model_file import resolve_model  # noqa: E402
 from monopcc.networks import PoseNet, build_depth_net  # noqa: E402
+
 
 def percentiles(values) -> str:
     """median, p95 and minimum in ms: on a shared machine the minimum is the closest to the uncontended time."""
@@ -51,6 +61,8 @@ def bench_size(nets, name: str, height: int, width: int, backends: list[str], fr
             continue
         if backend == "compile":
             print(f"  compile: built and warmed up in {time.perf_counter() - started:.1f} s")
+        if engines[backend].race is not None:
+            print(f"  {engines[backend].race}")
     timings = {b: {"depth": [], "pose": [], "overhead": [], "total": []} for b in engines}
     depths = {b: [] for b in engines}
     for i in range(repeats):
@@ -66,11 +78,14 @@ def bench_size(nets, name: str, height: int, width: int, backends: list[str], fr
             timings[backend]["total"].append(total)
             depths[backend].append(result.depth)
     print(f"  {'backend':14s} {name + ' DepthNet':>20s} {'PoseNet':>20s} {'engine overhead':>20s} {'whole frame':>20s}"
-          "   (median p95 min, ms)")
-    for backend in engines:
+          "   (median p95 min, ms)   whole frame ÷ the fastest named backend's (medians)")
+    medians = {backend: float(np.median(t["total"])) for backend, t in timings.items()}
+    fastest = min((m for backend, m in medians.items() if backend != "auto"), default=math.nan)
+    for backend, engine in engines.items():
         t = timings[backend]
-        print(f"  {backend:14s} {percentiles(t['depth'])} {percentiles(t['pose'])} {percentiles(t['overhead'])} "
-              f"{percentiles(t['total'])}")
+        label = f"auto→{engine.backend}" if backend == "auto" else backend
+        print(f"  {label:14s} {percentiles(t['depth'])} {percentiles(t['pose'])} {percentiles(t['overhead'])} "
+              f"{percentiles(t['total'])}   {medians[backend] / fastest:5.2f}")
     if "fp32" in depths:
         for backend in engines:
             if backend == "fp32":
@@ -82,16 +97,31 @@ def bench_size(nets, name: str, height: int, width: int, backends: list[str], fr
                   f"Abs Rel vs fp32 {rel:.2e} ({verdict})")
 
 
+def networks(args):
+    """(DepthNet name, where the weights come from, (depth_net, pose_net)) for each network pair to time: the
+    model's one pair with `--model`, else each of `--nets` with random weights."""
+    if args.model:
+        model = resolve_model(args.model)
+        yield model.depth_net_name, f"weights of {Path(args.model).name}", (model.depth_net, model.pose_net)
+        return
+    torch.manual_seed(0)
+    for name in args.nets.split(","):
+        pose_encoder = "efficientnet_lite0" if name == "efficientnet_lite0" else "resnet18"
+        yield name, "random weights", (build_depth_net(name).eval(), PoseNet(encoder=pose_encoder).eval())
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--nets", default="lite,efficientnet_lite0,monovit",
                         help="DepthNets to time (lite, efficientnet_lite0 with its PoseNet, monovit)")
     parser.add_argument("--sizes", default="128x160,192x256,256x320", help="HxW network input sizes")
-    parser.add_argument("--backends", default="fp32,channels_last,bf16" + (",cuda" if torch.cuda.is_available() else ""),
-                        help="backends to compare (add compile, onnx to try them)")
+    parser.add_argument("--backends", default="fp32,channels_last,bf16,onnx,openvino,auto"
+                        + (",cuda" if torch.cuda.is_available() else ""),
+                        help="backends to compare (add compile to try it)")
     parser.add_argument("--repeats", type=int, default=12, help="frames per backend and size (lite)")
     parser.add_argument("--monovit-repeats", type=int, default=5, help="frames per backend and size (monovit)")
-    parser.add_argument("--model", help="model file or official folder for the weights (default: random init)")
+    parser.add_argument("--model", help="model file or official folder: time its networks instead of --nets' "
+                        "(default: random init)")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -99,17 +129,10 @@ def main(argv: list[str] | None = None) -> int:
     frames = sample_frames(SAMPLE_BAG, 8)
     print(f"frames: {len(frames)} of {SAMPLE_BAG.name}, {frames[0].shape[1]}×{frames[0].shape[0]}; "
           f"load average before: {os.getloadavg()[0]:.2f}")
-    torch.manual_seed(0)
-    for name in args.nets.split(","):
-        if args.model:
-            model = resolve_model(args.model)
-            nets = (model.depth_net, model.pose_net)
-        else:
-            pose_encoder = "efficientnet_lite0" if name == "efficientnet_lite0" else "resnet18"
-            nets = (build_depth_net(name).eval(), PoseNet(encoder=pose_encoder).eval())
+    for name, what, nets in networks(args):
         for size in args.sizes.split(","):
             height, width = (int(v) for v in size.split("x"))
-            print(f"\n{name} DepthNet + PoseNet at {height}×{width}, batch 1:")
+            print(f"\n{name} DepthNet + PoseNet ({what}) at {height}×{width}, batch 1:")
             bench_size(nets, name, height, width, args.backends.split(","), frames,
                        (args.monovit_repeats if name == "monovit" else args.repeats) + 1)
     print(f"\nload average after: {os.getloadavg()[0]:.2f}")
