@@ -318,7 +318,8 @@ class DepthNodeCore:
         self._log.info(f"model {path}: {model.depth_net_name} DepthNet, network input "
                        f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}, "
                        f"start-up {self.engine.startup_seconds:.1f} s"
-                       + (f" ({self.engine.parity})" if self.engine.parity else ""))
+                       + (f" ({self.engine.parity})" if self.engine.parity else "")
+                       + (f"; {self.engine.race}" if self.engine.race else ""))
 
     # -------------------------------------------------------------------------------------- parameters
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -375,7 +376,8 @@ class DepthNodeCore:
                 "network input": f"{self.engine.width}×{self.engine.height}", **self._sizes,
                 "input topic": self._input_topic, "image transport": self.param("image_transport"),
                 "clock": "sim time (/clock)" if self.get_parameter("use_sim_time").value else "ROS time",
-                "ignored camera_info": str(self.problems.counts["camera_info"])}
+                "ignored camera_info": str(self.problems.counts["camera_info"]),
+                "backend race": str(self.engine.race or "none (backend named)")}
         status = diagnostics.diagnostic_status(
             f"{self.get_fully_qualified_name()}: depth", self.stats, time.monotonic(),
             expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info)

@@ -7,7 +7,12 @@ import tempfile
 from pathlib import Path
 
 import pytest
-import torch
+
+from monopcc.inference.threads import wait_passively
+
+wait_passively()  # as depth_node does, before torch loads: the suite's runtimes share two cores
+
+import torch  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 REFERENCE = Path(__file__).resolve().parent / "reference" / "official_monopcc"

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import rclpy
 import torch
+from diagnostic_msgs.msg import DiagnosticArray
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -18,6 +19,7 @@ from monopcc.inference.model_file import bundled_model_path
 from monopcc.messages import pose_from_odometry, stamp_to_ns
 from monopcc.networks import build_depth_net
 from monopcc_ros import conversions as cv
+from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
@@ -72,6 +74,8 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
                                                   ("camera_info", CAMERA_INFO_TOPIC)],
                            image_transport="compressed", backend="auto"))
     recorder_node = add(rclpy.create_node("recorder", context=context))
+    statuses = []
+    recorder_node.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.extend(m.status), 10)
     recorder = BagRecorder(recorder_node, tmp_path / "out", ["/depth/image_rect", "/odom", "/depth/camera_info"],
                            types={"/depth/image_rect": "sensor_msgs/msg/Image", "/odom": "nav_msgs/msg/Odometry",
                                   "/depth/camera_info": "sensor_msgs/msg/CameraInfo"})
@@ -99,6 +103,10 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
     # best-effort depth-1 input: a frame may also be replaced before the callback sees it
     assert stats.errors == 0 and stats.received >= 0.8 * len(input_stamps), stats.summary()
     assert stats.processed >= 0.5 * len(input_stamps), stats.summary()
+    # what `auto` measured, and chose, in the parameter and in /diagnostics
+    race = node.engine.race
+    assert node.get_parameter("resolved_backend").value == node.engine.backend == race.choice
+    assert statuses and diagnostics.status_values(statuses[-1])["backend race"] == str(race)
 
     with BagReader(tmp_path / "out") as out:
         depth = [m for _, _, m in out.messages(["/depth/image_rect"])]

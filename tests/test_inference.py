@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from monopcc.geometry import SCARED_K_NORMALISED, disp_to_depth
-from monopcc.inference.backends import (BackendUnavailable, cpu_supports_bf16, default_backend, race_candidates,
-                                        resolve_backend)
+from monopcc.inference.backends import BackendUnavailable, cpu_supports_bf16, default_backend, resolve_backend
 from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity, warmup_frames
 from monopcc.networks import PoseNet, build_depth_net, pose_target_to_source
 
@@ -235,9 +234,9 @@ def test_batch_norm_folds_into_every_convolution(name):
 
 
 def test_engine_resolves_device_auto(nets):
-    engine = _engine(nets, backend="auto", device="auto", check_parity=False)
+    engine = _engine(nets, backend=default_backend("auto"), device="auto", check_parity=False)
     assert engine.device.type == ("cuda" if torch.cuda.is_available() else "cpu")
-    assert engine.backend in race_candidates("auto") and engine.startup_seconds > 0
+    assert engine.backend == resolve_backend("auto", "auto") and engine.startup_seconds > 0
 
 
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime not installed")

@@ -15,6 +15,8 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
+from monopcc.inference.backends import race_candidates
+
 REPO = Path(__file__).resolve().parents[1]
 ROS_EXECUTABLES = sorted(p.name for p in (REPO / "scripts").iterdir())
 
@@ -166,8 +168,9 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     assert status == {"node": 0, "player": 0}, f"{status}\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
     assert "[ERROR]" not in player_log and "Failed to publish" not in player_log, player_log
     assert parameters.get("backend") == "auto" and parameters.get("resolved_device") == "cpu", parameters
-    assert parameters["resolved_backend"] in ("bf16", "channels_last", "fp32")  # what `auto` chose
+    assert parameters["resolved_backend"] in race_candidates("cpu") + ("fp32",)  # what `auto` chose
     assert f"backend {parameters['resolved_backend']} on cpu" in node_log
+    assert f"auto chose {parameters['resolved_backend']} (" in node_log  # with the race's timings
     age = re.findall(r"stamp age ([^,;]+)", node_log)[-1]
     assert re.fullmatch(r"-?[\d.]+/-?[\d.]+ ms", age), age  # not "n/a": the node follows the bag's /clock
 

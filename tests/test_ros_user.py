@@ -174,6 +174,7 @@ def test_diagnostics_levels_and_values_on_a_real_graph(graph, model):
     assert "below expected_rate 200 Hz" in status.message
     values = diagnostics.status_values(status)
     assert values["backend"] == "fp32" and values["device"] == "cpu" and values["model"] == str(model)
+    assert values["backend race"] == "none (backend named)"
     assert values["network input"] == "96×64" and values["input size"] == "64×48" and values["output size"] == "64×48"
     assert int(values["frames in"]) >= 1 and float(values["receive→publish p95 (ms)"]) > 0
     node.set_parameters([Parameter("expected_rate", value=0.0)])
