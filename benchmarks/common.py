@@ -109,15 +109,17 @@ def random_model(height: int, width: int, depth_net: str = "lite") -> Path:
                         K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
 
 
-def run_rate(model: Path, rate: float, seconds: float, frames, args) -> dict:
-    """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll)."""
+def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict | None = None) -> dict:
+    """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll); `env`: the node's
+    environment (default this process's)."""
     command = [sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p", f"model:={model}",
                "-p", "summary_period:=0.0", "-p", f"backend:={args.backend}", "-p", f"device:={args.device}",
                "-r", "image:=/bench/image", "-r", "depth/image_rect:=/bench/depth", "-r", "odom:=/bench/odom"]
     if args.input_size:
         height, width = args.input_size.split("x")
         command += ["-p", f"input_height:={height}", "-p", f"input_width:={width}"]
-    node_process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO)
+    node_process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=REPO,
+                                    env=env)
     messages = []
     for rgb in frames:
         encoding, step, data = encode_rgb8(rgb)

@@ -1,0 +1,130 @@
+"""OpenVINO int8 (NNCF post-training quantisation) of a DepthNet against OpenVINO fp32: depth parity on
+held-out frames, and speed side by side in one process.
+
+    .venv/bin/pip install nncf==3.4.0    # not one of the project's requirements: int8 was measured, not kept
+    .venv/bin/python -m training.make_synthetic_set out/heldout --train 0 --val 0 --test 1 --eval-frames 40 \\
+        --image-size 320 256             # a scene that calibration never sees
+    .venv/bin/python -m benchmarks.int8 --held-out out/heldout/test/seq_3000 --sizes 128x160,256x320
+
+The DepthNet head (the model's, default the bundled one) is exported to ONNX as the openvino backend exports
+it, read by OpenVINO at each size and compiled twice with the same settings: fp32 as the backend runs it,
+and int8 after `nncf.quantize` with `--calibration-frames` frames of the sample bag (bags/synthetic_colon),
+prepared as the engine prepares them. On the held-out bag's frames it prints the int8 depth's Abs Rel against
+the fp32 depth (the parity bound is 1 %) and each one's median-scaled Abs Rel against ground truth; then both
+run in alternating rounds of `--repeats` frames: median and minimum ms of the DepthNet forward, and the ratio.
+"""
+from __future__ import annotations
+
+import argparse
+import copy
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from monopcc.inference.threads import wait_passively  # noqa: E402
+
+wait_passively()  # before torch is loaded, as depth_node does
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from benchmarks.common import SAMPLE_BAG, machine, sample_frames  # noqa: E402
+from monopcc.data.bag import BagReader, depth_from_msg, image_from_msg  # noqa: E402
+from monopcc.evaluation.metrics import evaluate_depth_map  # noqa: E402
+from monopcc.geometry import disp_to_depth  # noqa: E402
+from monopcc.inference.engine import abs_rel  # noqa: E402
+from monopcc.inference.model_file import bundled_model_path, resolve_model  # noqa: E402
+from monopcc.inference.onnx import export_onnx  # noqa: E402
+
+
+def held_out(bag: Path, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(RGB frame, ground-truth depth in metres) pairs of a bag with ground truth, evenly spaced."""
+    with BagReader(bag) as reader:
+        topics = reader.topics
+        image = next(t for t in topics if t.startswith("/endoscope/image_raw"))
+        depth = next(t for t in topics if t.startswith("/ground_truth/depth"))
+        images = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: image_from_msg(m)
+                  for _, _, m in reader.messages([image])}
+        depths = {m.header.stamp.sec * 10**9 + m.header.stamp.nanosec: depth_from_msg(m)
+                  for _, _, m in reader.messages([depth])}
+    stamps = sorted(set(images) & set(depths))
+    chosen = np.linspace(0, len(stamps) - 1, min(count, len(stamps))).astype(int)
+    return [(images[stamps[i]], depths[stamps[i]]) for i in chosen]
+
+
+def prepared(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(1,3,h,w) float32 in [0, 1], resized as the engine resizes."""
+    interpolation = cv2.INTER_AREA if rgb.shape[0] > height else cv2.INTER_LINEAR
+    small = cv2.resize(rgb, (width, height), interpolation=interpolation)
+    return np.ascontiguousarray(small.transpose(2, 0, 1)[None], dtype=np.float32) / 255.0
+
+
+def depth_of(compiled, image: np.ndarray, model, size: tuple[int, int]) -> np.ndarray:
+    """Metric depth (H, W) of one prepared image, resized to `size` as the engine resizes disparity."""
+    disp = torch.from_numpy(next(iter(compiled(image).values())))
+    scaled, _ = disp_to_depth(disp[0, 0], model.min_depth, model.max_depth)
+    return model.metric_scale / cv2.resize(scaled.numpy(), (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", help="model file (default: the bundled model)")
+    parser.add_argument("--held-out", type=Path, required=True, help="bag with ground truth that calibration never sees")
+    parser.add_argument("--sizes", default="256x320", help="HxW network input sizes")
+    parser.add_argument("--calibration-frames", type=int, default=100, help="sample-bag frames to calibrate on")
+    parser.add_argument("--held-out-frames", type=int, default=40)
+    parser.add_argument("--repeats", type=int, default=40, help="timed frames per variant")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args(argv)
+    import nncf
+    import openvino
+    torch.set_num_threads(args.threads)
+    model = resolve_model(args.model or bundled_model_path())
+    calibration_rgb = sample_frames(SAMPLE_BAG, args.calibration_frames)
+    pairs = held_out(args.held_out, args.held_out_frames)
+    print(f"machine: {machine()}; OpenVINO {openvino.get_version()}, NNCF {nncf.__version__}, {args.threads} threads")
+    print(f"{model.depth_net_name} DepthNet of {model.path.name}; calibration: {len(calibration_rgb)} frames of "
+          f"{SAMPLE_BAG.name}; held out: {len(pairs)} frames of {args.held_out}")
+    core = openvino.Core()
+    config = {"INFERENCE_NUM_THREADS": args.threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+              "INFERENCE_PRECISION_HINT": "f32"}
+    for size in args.sizes.split(","):
+        height, width = (int(v) for v in size.split("x"))
+        with tempfile.TemporaryDirectory() as scratch:
+            depth_path, _ = export_onnx(copy.deepcopy(model.depth_net), model.pose_net, scratch, height, width)
+            graph = core.read_model(str(depth_path))
+        graph.reshape([1, 3, height, width])
+        started = time.perf_counter()
+        dataset = nncf.Dataset([prepared(rgb, height, width) for rgb in calibration_rgb])
+        quantised = nncf.quantize(graph, dataset, subset_size=len(calibration_rgb))
+        print(f"\n{height}×{width}: quantised in {time.perf_counter() - started:.1f} s")
+        variants = {"fp32": core.compile_model(graph, "CPU", config), "int8": core.compile_model(quantised, "CPU", config)}
+        images = [prepared(rgb, height, width) for rgb, _ in pairs]
+        depths = {name: [depth_of(c, x, model, gt.shape) for x, (_, gt) in zip(images, pairs)]
+                  for name, c in variants.items()}
+        change = float(np.mean([abs_rel(q, f) for q, f in zip(depths["int8"], depths["fp32"])]))
+        truth = {name: float(np.mean([evaluate_depth_map(gt, d)[0]["abs_rel"] for d, (_, gt) in zip(ds, pairs)]))
+                 for name, ds in depths.items()}
+        print(f"  int8 depth vs fp32 depth on the held-out frames: Abs Rel {change:.4f} "
+              f"({'within' if change <= 0.01 else 'ABOVE'} the 1 % parity bound)")
+        print(f"  median-scaled Abs Rel vs ground truth: fp32 {truth['fp32']:.4f}, int8 {truth['int8']:.4f}")
+        times = {name: [] for name in variants}
+        for i in range(args.repeats + 1):
+            for name, compiled in variants.items():
+                begun = time.perf_counter()
+                compiled(images[i % len(images)])
+                if i:  # the first round warms up
+                    times[name].append(time.perf_counter() - begun)
+        median = {name: 1e3 * float(np.median(t)) for name, t in times.items()}
+        for name, t in times.items():
+            print(f"  {name}: DepthNet forward median {median[name]:.1f} ms, min {1e3 * min(t):.1f} ms, "
+                  f"{median[name] / median['fp32']:.2f}× fp32")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

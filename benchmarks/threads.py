@@ -1,0 +1,112 @@
+"""depth_node's thread policy, measured: the network time inside the node against the same engine in a
+process of its own, per backend and policy, side by side in alternating blocks.
+
+    .venv/bin/python -m benchmarks.threads                     # bundled model, 256×320, 30 Hz, 3 blocks
+    .venv/bin/python -m benchmarks.threads --backends openvino --policies spinning,passive --blocks 2
+
+A policy is the environment of the node's process and of the engine's own process:
+- `spinning`: GOMP_SPINCOUNT=300000, which is what libgomp (torch's OpenMP) does when no wait policy is set:
+  idle workers spin that long before they sleep. depth_node ran so before issue 27.
+- `passive`: OMP_WAIT_POLICY=PASSIVE, idle workers sleep at once: depth_node's policy now
+  (`monopcc.inference.threads`).
+- `passive-1`: passive with one thread (OMP_NUM_THREADS=1; the runtimes take torch's thread count), which
+  leaves the other core to the executor and the other processes.
+
+In each block, each (backend, policy) in turn: (1) the engine alone in a fresh process, `--frames` frames of
+the sample bag: median DepthNet + PoseNet forward ("own process"); (2) depth_node as its own process fed the
+sample bag's frames at `--rate` Hz for `--seconds` (`benchmarks.common.run_rate`): output rate, drops,
+receive→publish and the network time inside the node. The gap is (2)'s network time ÷ (1)'s. This process,
+the publisher, shares the cores as a camera driver or a bag player would.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+POLICIES = {
+    "spinning": {"GOMP_SPINCOUNT": "300000"},
+    "passive": {"OMP_WAIT_POLICY": "PASSIVE"},
+    "passive-1": {"OMP_WAIT_POLICY": "PASSIVE", "OMP_NUM_THREADS": "1"},
+}
+SET_BY_POLICIES = ("OMP_WAIT_POLICY", "GOMP_SPINCOUNT", "OMP_NUM_THREADS")
+
+
+def environment(policy: str) -> dict:
+    """This process's environment with `policy`'s settings in place of any of SET_BY_POLICIES."""
+    env = {name: value for name, value in os.environ.items() if name not in SET_BY_POLICIES}
+    return {**env, **POLICIES[policy]}
+
+
+def engine_alone(model: str, backend: str, input_size: str, frames: int) -> None:
+    """Print {"network_ms": median forward} of the engine on the sample bag's frames: the "own process" time."""
+    from benchmarks.common import SAMPLE_BAG, sample_frames
+    from monopcc.inference.engine import Engine
+    from monopcc.inference.model_file import resolve_model
+    height, width = (int(v) for v in input_size.split("x"))
+    engine = Engine.from_model(resolve_model(model), backend=backend, input_height=height, input_width=width)
+    images = sample_frames(SAMPLE_BAG, 16)
+    forwards = [engine.infer(images[i % len(images)]).forward for i in range(frames + 1)][1:]  # the first: no pose
+    print(json.dumps({"network_ms": 1e3 * float(np.median(forwards)), "backend": engine.backend}))
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", help="model file (default: the bundled model)")
+    parser.add_argument("--backends", default="openvino,channels_last")
+    parser.add_argument("--policies", default="spinning,passive,passive-1", help=", ".join(POLICIES))
+    parser.add_argument("--input-size", default="256x320", help="network input HxW")
+    parser.add_argument("--rate", type=float, default=30.0, help="input rate, Hz")
+    parser.add_argument("--seconds", type=float, default=8.0, help="measured seconds per node run")
+    parser.add_argument("--frames", type=int, default=40, help="frames of the engine alone")
+    parser.add_argument("--blocks", type=int, default=3, help="alternating blocks of every (backend, policy)")
+    parser.add_argument("--engine-alone", action="store_true", help=argparse.SUPPRESS)  # (1), in its own process
+    args = parser.parse_args(argv)
+    from monopcc.inference.model_file import bundled_model_path
+    model = str(args.model or bundled_model_path())
+    if args.engine_alone:
+        engine_alone(model, args.backends, args.input_size, args.frames)
+        return 0
+    os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
+    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    from benchmarks.common import SAMPLE_BAG, machine, run_rate, sample_frames
+    frames = sample_frames(SAMPLE_BAG, 16)
+    print(f"machine: {machine()}; load average {os.getloadavg()[0]:.2f}")
+    print(f"model {model}, network input {args.input_size}, {args.rate:g} Hz in for {args.seconds:g} s per run")
+    print(f"{'block':>5s} {'backend':>14s} {'policy':>10s} {'out Hz':>7s} {'dropped':>9s} {'receive→publish':>16s} "
+          f"{'network in node':>16s} {'own process':>12s} {'gap':>6s}")
+    gaps = {}
+    for block in range(args.blocks):
+        for backend in args.backends.split(","):
+            for policy in args.policies.split(","):
+                env = environment(policy)
+                alone = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--engine-alone", "--model", model,
+                                        "--backends", backend, "--input-size", args.input_size,
+                                        "--frames", str(args.frames)],
+                                       capture_output=True, text=True, cwd=REPO, env=env, check=True)
+                own = json.loads(alone.stdout.strip().splitlines()[-1])["network_ms"]
+                options = argparse.Namespace(backend=backend, device="cpu", input_size=args.input_size)
+                r = run_rate(Path(model), args.rate, args.seconds, frames, options, env=env)
+                gap = r["network"][0] / own
+                gaps.setdefault((backend, policy), []).append((gap, r["depth_hz"], r["receive_to_publish"][1]))
+                print(f"{block:5d} {backend:>14s} {policy:>10s} {r['depth_hz']:7.1f} {r['dropped']:>4d}/{r['node_in']:<4d} "
+                      f"{r['receive_to_publish'][0]:7.1f}/{r['receive_to_publish'][1]:<7.1f} "
+                      f"{r['network'][0]:7.1f}/{r['network'][1]:<7.1f} {own:12.1f} {gap:6.2f}", flush=True)
+    print("\nmedian over blocks: backend, policy: gap (network in node ÷ own process), output Hz, receive→publish p95 ms")
+    for (backend, policy), values in gaps.items():
+        gap, hz, p95 = np.median(np.asarray(values), axis=0)
+        print(f"  {backend:>14s} {policy:>10s}: gap {gap:.2f}, {hz:.1f} Hz, p95 {p95:.1f} ms")
+    print(f"load average after: {os.getloadavg()[0]:.2f}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
