@@ -5,13 +5,16 @@ held-out frames, and speed side by side in one process.
     .venv/bin/python -m training.make_synthetic_set out/heldout --train 0 --val 0 --test 1 --eval-frames 40 \\
         --image-size 320 256             # a scene that calibration never sees
     .venv/bin/python -m benchmarks.int8 --held-out out/heldout/test/seq_3000 --sizes 128x160,256x320
+    .venv/bin/python -m benchmarks.int8 --held-out out/heldout/test/seq_3000 --sizes 128x160 --accuracy-control
 
 The DepthNet head (the model's, default the bundled one) is exported to ONNX as the openvino backend exports
-it, read by OpenVINO at each size and compiled twice with the same settings: fp32 as the backend runs it,
-and int8 after `nncf.quantize` with `--calibration-frames` frames of the sample bag (bags/synthetic_colon),
-prepared as the engine prepares them. On the held-out bag's frames it prints the int8 depth's Abs Rel against
-the fp32 depth (the parity bound is 1 %) and each one's median-scaled Abs Rel against ground truth; then both
-run in alternating rounds of `--repeats` frames: median and minimum ms of the DepthNet forward, and the ratio.
+it, read by OpenVINO at each size and compiled with the same settings: fp32 as the backend runs it, and int8
+after `nncf.quantize` with `--calibration-frames` frames of the sample bag (bags/synthetic_colon), prepared
+as the engine prepares them. With `--accuracy-control`, also int8 from `nncf.quantize_with_accuracy_control`,
+which puts layers back to fp32 until the depth's Abs Rel against fp32 on every third calibration frame is
+below 0.8 % (minutes per size). On the held-out bag's frames it prints each int8 depth's Abs Rel against the
+fp32 depth (the parity bound is 1 %) and each one's median-scaled Abs Rel against ground truth; then all run
+in alternating rounds of `--repeats` frames: median and minimum ms of the DepthNet forward, and the ratio.
 """
 from __future__ import annotations
 
@@ -70,6 +73,19 @@ def depth_of(compiled, image: np.ndarray, model, size: tuple[int, int]) -> np.nd
     return model.metric_scale / cv2.resize(scaled.numpy(), (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
 
 
+def accuracy_controlled(graph, calibration, fp32, validation_rgb, model, height: int, width: int, subset: int):
+    """int8 with the layers that cost the most depth put back to fp32, until the depth's Abs Rel against fp32
+    on `validation_rgb` is within 0.8 %."""
+    import nncf
+    items = [(x, depth_of(fp32, x, model, x.shape[2:])) for x in (prepared(rgb, height, width) for rgb in validation_rgb)]
+
+    def agreement(compiled, data) -> float:  # 1 − Abs Rel against fp32: NNCF wants a non-zero metric
+        return 1.0 - float(np.mean([abs_rel(depth_of(compiled, x, model, x.shape[2:]), want) for x, want in data]))
+    return nncf.quantize_with_accuracy_control(graph, calibration, nncf.Dataset(items, lambda item: item[0]),
+                                               validation_fn=agreement, max_drop=0.008,
+                                               drop_type=nncf.DropType.ABSOLUTE, subset_size=subset)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", help="model file (default: the bundled model)")
@@ -79,6 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--held-out-frames", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=40, help="timed frames per variant")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--accuracy-control", action="store_true", help="also int8 with NNCF's accuracy control")
     args = parser.parse_args(argv)
     import nncf
     import openvino
@@ -103,15 +120,22 @@ def main(argv: list[str] | None = None) -> int:
         quantised = nncf.quantize(graph, dataset, subset_size=len(calibration_rgb))
         print(f"\n{height}×{width}: quantised in {time.perf_counter() - started:.1f} s")
         variants = {"fp32": core.compile_model(graph, "CPU", config), "int8": core.compile_model(quantised, "CPU", config)}
+        if args.accuracy_control:
+            started = time.perf_counter()
+            controlled = accuracy_controlled(graph, dataset, variants["fp32"], calibration_rgb[::3], model, height, width,
+                                             len(calibration_rgb))
+            print(f"  int8 with accuracy control: quantised in {time.perf_counter() - started:.1f} s")
+            variants["int8, accuracy control"] = core.compile_model(controlled, "CPU", config)
         images = [prepared(rgb, height, width) for rgb, _ in pairs]
         depths = {name: [depth_of(c, x, model, gt.shape) for x, (_, gt) in zip(images, pairs)]
                   for name, c in variants.items()}
-        change = float(np.mean([abs_rel(q, f) for q, f in zip(depths["int8"], depths["fp32"])]))
-        truth = {name: float(np.mean([evaluate_depth_map(gt, d)[0]["abs_rel"] for d, (_, gt) in zip(ds, pairs)]))
-                 for name, ds in depths.items()}
-        print(f"  int8 depth vs fp32 depth on the held-out frames: Abs Rel {change:.4f} "
-              f"({'within' if change <= 0.01 else 'ABOVE'} the 1 % parity bound)")
-        print(f"  median-scaled Abs Rel vs ground truth: fp32 {truth['fp32']:.4f}, int8 {truth['int8']:.4f}")
+        truth = {name: float(np.mean([evaluate_depth_map(gt, d)[0]["abs_rel"] for d, (_, gt) in zip(maps, pairs)]))
+                 for name, maps in depths.items()}
+        print(f"  median-scaled Abs Rel vs ground truth: fp32 {truth['fp32']:.4f}")
+        for name in list(variants)[1:]:
+            change = float(np.mean([abs_rel(q, f) for q, f in zip(depths[name], depths["fp32"])]))
+            print(f"  {name}: depth vs fp32 depth on the held-out frames, Abs Rel {change:.4f} "
+                  f"({'within' if change <= 0.01 else 'ABOVE'} the 1 % parity bound); vs ground truth {truth[name]:.4f}")
         times = {name: [] for name in variants}
         for i in range(args.repeats + 1):
             for name, compiled in variants.items():
