@@ -10,7 +10,8 @@ one network input size:
 Every backend but fp32 is checked against fp32 eager when built (`Engine.check_parity`), and refused when
 its depth departs by more than 1 % Abs Rel. Backend "auto" on a CPU races the candidates of
 `backends.race_candidates` at start-up (`Race`): each is parity-checked, then all are timed in interleaved
-rounds for about `RACE_SECONDS`, and the fastest that passed is taken. The result is kept per CPU, model,
+rounds for about `RACE_SECONDS`, and the one with the fastest frame of those that passed is taken (on a shared
+machine the fastest frame is the closest to the uncontended cost). The result is kept per CPU, model,
 input size and library versions in the cache folder (`monopcc.inference.cache`): the next start reads it.
 """
 from __future__ import annotations
@@ -99,7 +100,7 @@ def warmup_frames(height: int, width: int, count: int = 2, seed: int = 0) -> lis
 
 @dataclass
 class Race:
-    """What backend "auto" measured at start-up: the median ms per frame (`Engine.infer` with depth and pose)
+    """What backend "auto" measured at start-up: the fastest frame in ms (`Engine.infer` with depth and pose)
     of each candidate that passed parity, why each other one was refused, the choice (the fastest of them),
     the seconds the race took, and whether it was read from the cache instead of run."""
 
@@ -113,7 +114,7 @@ class Race:
         timings = ", ".join(f"{name} {ms:.1f}" for name, ms in sorted(self.milliseconds.items(), key=lambda i: i[1]))
         refused = "".join(f"; {name} refused: {why}" for name, why in self.refused.items())
         source = "read from the cache" if self.cached else f"raced in {self.seconds:.1f} s"
-        return f"auto chose {self.choice} ({timings} ms per frame{refused}; {source})"
+        return f"auto chose {self.choice} (fastest frame: {timings} ms{refused}; {source})"
 
 
 def _read_race(path: Path, candidates: tuple[str, ...]) -> Race | None:
@@ -270,7 +271,7 @@ class Engine:
                 begun = time.perf_counter()
                 engines[name].infer(frame)
                 times[name].append(time.perf_counter() - begun)
-        milliseconds = {name: round(1e3 * float(np.median(t)), 2) for name, t in times.items()}
+        milliseconds = {name: round(1e3 * min(t), 2) for name, t in times.items()}
         race = Race(min(milliseconds, key=milliseconds.get) if milliseconds else "fp32", milliseconds, refused,
                     round(time.perf_counter() - started, 2))
         payload = json.dumps({k: v for k, v in asdict(race).items() if k != "cached"}, indent=1).encode()
