@@ -39,7 +39,7 @@ from benchmarks.common import SAMPLE_BAG, machine, sample_frames  # noqa: E402
 from monopcc.data.bag import BagReader, depth_from_msg, image_from_msg  # noqa: E402
 from monopcc.evaluation.metrics import evaluate_depth_map  # noqa: E402
 from monopcc.geometry import disp_to_depth  # noqa: E402
-from monopcc.inference.engine import abs_rel  # noqa: E402
+from monopcc.inference.engine import Engine, abs_rel  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path, resolve_model  # noqa: E402
 from monopcc.inference.onnx import export_onnx  # noqa: E402
 
@@ -59,25 +59,19 @@ def held_out(bag: Path, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
     return [(images[stamps[i]], depths[stamps[i]]) for i in chosen]
 
 
-def prepared(rgb: np.ndarray, height: int, width: int) -> np.ndarray:
-    """(1,3,h,w) float32 in [0, 1], resized as the engine resizes."""
-    interpolation = cv2.INTER_AREA if rgb.shape[0] > height else cv2.INTER_LINEAR
-    small = cv2.resize(rgb, (width, height), interpolation=interpolation)
-    return np.ascontiguousarray(small.transpose(2, 0, 1)[None], dtype=np.float32) / 255.0
-
-
 def depth_of(compiled, image: np.ndarray, model, size: tuple[int, int]) -> np.ndarray:
-    """Metric depth (H, W) of one prepared image, resized to `size` as the engine resizes disparity."""
+    """Depth (H, W) of one prepared image (model units × metric_scale), resized to `size` as the engine resizes
+    disparity."""
     disp = torch.from_numpy(next(iter(compiled(image).values())))
     scaled, _ = disp_to_depth(disp[0, 0], model.min_depth, model.max_depth)
     return model.metric_scale / cv2.resize(scaled.numpy(), (size[1], size[0]), interpolation=cv2.INTER_LINEAR)
 
 
-def accuracy_controlled(graph, calibration, fp32, validation_rgb, model, height: int, width: int, subset: int):
+def accuracy_controlled(graph, calibration, fp32, validation: list[np.ndarray], model, subset: int):
     """int8 with the layers that cost the most depth put back to fp32, until the depth's Abs Rel against fp32
-    on `validation_rgb` is within 0.8 %."""
+    on the prepared `validation` images is within 0.8 %."""
     import nncf
-    items = [(x, depth_of(fp32, x, model, x.shape[2:])) for x in (prepared(rgb, height, width) for rgb in validation_rgb)]
+    items = [(x, depth_of(fp32, x, model, x.shape[2:])) for x in validation]
 
     def agreement(compiled, data) -> float:  # 1 − Abs Rel against fp32: NNCF wants a non-zero metric
         return 1.0 - float(np.mean([abs_rel(depth_of(compiled, x, model, x.shape[2:]), want) for x, want in data]))
@@ -116,17 +110,19 @@ def main(argv: list[str] | None = None) -> int:
             graph = core.read_model(str(depth_path))
         graph.reshape([1, 3, height, width])
         started = time.perf_counter()
-        dataset = nncf.Dataset([prepared(rgb, height, width) for rgb in calibration_rgb])
+        engine = Engine.from_model(model, input_height=height, input_width=width, backend="fp32", warmup=0,
+                                   check_parity=False)
+        calibration = [engine.prepare(rgb).numpy().copy() for rgb in calibration_rgb]  # as the engine prepares
+        dataset = nncf.Dataset(calibration)
         quantised = nncf.quantize(graph, dataset, subset_size=len(calibration_rgb))
         print(f"\n{height}×{width}: quantised in {time.perf_counter() - started:.1f} s")
         variants = {"fp32": core.compile_model(graph, "CPU", config), "int8": core.compile_model(quantised, "CPU", config)}
         if args.accuracy_control:
             started = time.perf_counter()
-            controlled = accuracy_controlled(graph, dataset, variants["fp32"], calibration_rgb[::3], model, height, width,
-                                             len(calibration_rgb))
+            controlled = accuracy_controlled(graph, dataset, variants["fp32"], calibration[::3], model, len(calibration))
             print(f"  int8 with accuracy control: quantised in {time.perf_counter() - started:.1f} s")
             variants["int8, accuracy control"] = core.compile_model(controlled, "CPU", config)
-        images = [prepared(rgb, height, width) for rgb, _ in pairs]
+        images = [engine.prepare(rgb).numpy().copy() for rgb, _ in pairs]
         depths = {name: [depth_of(c, x, model, gt.shape) for x, (_, gt) in zip(images, pairs)]
                   for name, c in variants.items()}
         truth = {name: float(np.mean([evaluate_depth_map(gt, d)[0]["abs_rel"] for d, (_, gt) in zip(maps, pairs)]))
