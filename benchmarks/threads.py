@@ -3,6 +3,7 @@ process of its own, per backend and policy, side by side in alternating blocks.
 
     .venv/bin/python -m benchmarks.threads                     # bundled model, 256×320, 30 Hz, 3 blocks
     .venv/bin/python -m benchmarks.threads --backends openvino --policies spinning,passive --blocks 2
+    .venv/bin/python -m benchmarks.threads --pinning --busy 1    # OpenVINO threads pinned or floating
 
 A policy is the environment of the node's process and of the engine's own process:
 - `spinning`: GOMP_SPINCOUNT=300000, which is what libgomp (torch's OpenMP) does when no wait policy is set:
@@ -17,6 +18,10 @@ the sample bag: median DepthNet + PoseNet forward ("own process"); (2) depth_nod
 sample bag's frames at `--rate` Hz for `--seconds` (`benchmarks.common.run_rate`): output rate, drops,
 receive→publish and the network time inside the node. The gap is (2)'s network time ÷ (1)'s. This process,
 the publisher, shares the cores as a camera driver or a bag player would.
+
+`--pinning`: the DepthNet and PoseNet heads on OpenVINO with its threads pinned to cores (its default) and
+floating (the openvino backend's setting), each in a fresh process, alternating for `--blocks` blocks, while
+`--busy` other processes each keep a core half busy in 5 ms bursts, as a player, a recorder and an executor do.
 """
 from __future__ import annotations
 
@@ -58,6 +63,53 @@ def engine_alone(model: str, backend: str, input_size: str, frames: int) -> None
     print(json.dumps({"network_ms": 1e3 * float(np.median(forwards)), "backend": engine.backend}))
 
 
+def openvino_alone(model: str, input_size: str, frames: int, pinned: bool) -> None:
+    """Print {"network_ms": median depth + pose forward} of the two heads on OpenVINO, threads `pinned` or not."""
+    import tempfile
+    import time
+
+    import torch
+
+    from monopcc.inference.heads import DepthHead, PoseHead
+    from monopcc.inference.model_file import resolve_model
+    from monopcc.inference.onnx import openvino_runner
+    height, width = (int(v) for v in input_size.split("x"))
+    loaded = resolve_model(model)
+    with tempfile.TemporaryDirectory() as cache:
+        runs = [(openvino_runner(head, x, Path(cache), torch.get_num_threads(), pinned), x)
+                for head, x in ((DepthHead(loaded.depth_net), torch.rand(1, 3, height, width)),
+                                (PoseHead(loaded.pose_net), torch.rand(1, 6, height, width)))]
+        times = []
+        for _ in range(frames + 1):
+            begun = time.perf_counter()
+            for run, x in runs:
+                run(x)
+            times.append(time.perf_counter() - begun)
+    print(json.dumps({"network_ms": 1e3 * float(np.median(times[1:]))}))
+
+
+def pinning(args, model: str) -> None:
+    """OpenVINO pinned and floating, each in a process of its own, alternating for `args.blocks` blocks, while
+    `args.busy` other processes each keep a core half busy."""
+    burst = "import time\nwhile True:\n t = time.perf_counter()\n while time.perf_counter() - t < 0.005: pass\n time.sleep(0.005)"
+    others = [subprocess.Popen([sys.executable, "-c", burst]) for _ in range(args.busy)]
+    results = {True: [], False: []}
+    try:
+        for block in range(args.blocks):
+            for pinned in results:
+                run = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--openvino-alone", str(int(pinned)),
+                                      "--model", model, "--input-size", args.input_size, "--frames", str(args.frames)],
+                                     capture_output=True, text=True, cwd=REPO, env=environment("passive"), check=True)
+                results[pinned].append(json.loads(run.stdout.strip().splitlines()[-1])["network_ms"])
+                print(f"{block:5d} {'pinned' if pinned else 'floating':>9s} {results[pinned][-1]:7.1f} ms", flush=True)
+    finally:
+        for other in others:
+            other.kill()
+    pinned, floating = (float(np.median(results[p])) for p in (True, False))
+    print(f"OpenVINO at {args.input_size}, passive waits, {args.busy} half-busy processes beside: median depth + pose "
+          f"forward pinned {pinned:.1f} ms, floating {floating:.1f} ms, floating ÷ pinned {floating / pinned:.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", help="model file (default: the bundled model)")
@@ -68,12 +120,21 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=8.0, help="measured seconds per node run")
     parser.add_argument("--frames", type=int, default=40, help="frames of the engine alone")
     parser.add_argument("--blocks", type=int, default=3, help="alternating blocks of every (backend, policy)")
+    parser.add_argument("--pinning", action="store_true", help="OpenVINO's threads pinned or floating instead")
+    parser.add_argument("--busy", type=int, default=1, help="half-busy processes beside --pinning's runs")
     parser.add_argument("--engine-alone", action="store_true", help=argparse.SUPPRESS)  # (1), in its own process
+    parser.add_argument("--openvino-alone", type=int, choices=(0, 1), help=argparse.SUPPRESS)  # pinned or not
     args = parser.parse_args(argv)
     from monopcc.inference.model_file import bundled_model_path
     model = str(args.model or bundled_model_path())
     if args.engine_alone:
         engine_alone(model, args.backends, args.input_size, args.frames)
+        return 0
+    if args.openvino_alone is not None:
+        openvino_alone(model, args.input_size, args.frames, bool(args.openvino_alone))
+        return 0
+    if args.pinning:
+        pinning(args, model)
         return 0
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"

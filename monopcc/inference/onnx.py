@@ -110,13 +110,16 @@ class _OpenVinoRunner:
         return _head_outputs(self.request.infer({0: x.numpy()}, share_inputs=True).values())
 
 
-def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int) -> _OpenVinoRunner:
+def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int,
+                    pinned: bool = False) -> _OpenVinoRunner:
     """OpenVINO's CPU plugin in fp32, `threads` threads, on the head's ONNX export (the file the "onnx"
     backend runs), compiled for the example's fixed shape. The compiled model is kept in `cache_dir`
-    under the export's key, the OpenVINO version and this CPU: the next build loads it and compiles nothing."""
+    under the export's key, the OpenVINO version and this CPU: the next build loads it and compiles nothing.
+    `pinned`: each thread bound to a core (OpenVINO's own default); off, they float, which was faster where
+    other processes share the cores (benchmarks/threads.py --pinning)."""
     import openvino
     core = openvino.Core()
-    runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1}
+    runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": pinned}
     key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint())
     blob = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{key}.openvino"
     if blob.is_file():
