@@ -8,7 +8,8 @@
 For each DepthNet (lite, efficientnet_lite0 with the EfficientNet PoseNet, monovit; or, with `--model`, the
 model's own networks, labelled by the model's DepthNet) and each network input size, one engine per backend
 is built on the same weights (random, or the model's); the backends then run in interleaved rounds on
-frames of the sample bag, so that a noisy shared machine slows them alike. Backend `auto` races the others
+frames of the sample bag, each first in turn, so that a noisy shared machine (and a runtime whose threads
+linger after it) slows them alike. Backend `auto` races the others
 at start-up (or reads its race from the cache) and runs as the one it chose. OpenMP's workers wait
 passively (`monopcc.inference.threads`), as in depth_node. Printed per backend: median and p95
 of the DepthNet forward, the PoseNet forward, the engine's own overhead (prepare + postprocess, i.e.
@@ -65,8 +66,10 @@ def bench_size(nets, name: str, height: int, width: int, backends: list[str], fr
             print(f"  {engines[backend].race}")
     timings = {b: {"depth": [], "pose": [], "overhead": [], "total": []} for b in engines}
     depths = {b: [] for b in engines}
+    names = list(engines)
     for i in range(repeats):
-        for backend, engine in engines.items():
+        for backend in names[i % len(names):] + names[:i % len(names)]:  # each goes first in turn
+            engine = engines[backend]
             started = time.perf_counter()
             result = engine.infer(frames[i % len(frames)])
             total = time.perf_counter() - started

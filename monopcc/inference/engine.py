@@ -40,6 +40,7 @@ DEPTH_UNIT_METRES = {"m": 1.0, "mm": 1e-3}
 PARITY_MAX_ABS_REL = 0.01
 RACE_SECONDS = 3.0  # timed rounds of the `auto` race, after building and parity
 RACE_ROUNDS = (3, 30)  # at least, at most
+RACE_VERSION = 2  # part of a race's cache key: raise it when the racing or a racer's settings change
 
 log = logging.getLogger(__name__)
 
@@ -242,7 +243,7 @@ class Engine:
         """Build and parity-check each candidate, time those that pass in interleaved rounds, take the fastest
         (fp32 eager if none passes); read from the cache folder when this race was run before."""
         key = digest(cpu_fingerprint(), weights_digest(*self._source_nets), f"{self.height}x{self.width}",
-                     ",".join(candidates), f"{torch.get_num_threads()} threads", _versions())
+                     ",".join(candidates), f"{torch.get_num_threads()} threads", _versions(), str(RACE_VERSION))
         path = self._cache_dir / f"auto-{key}.json"
         if (cached := _read_race(path, candidates)) is not None:
             return cached
