@@ -4,6 +4,7 @@ process of its own, per backend and policy, side by side in alternating blocks.
     .venv/bin/python -m benchmarks.threads                     # bundled model, 256×320, 30 Hz, 3 blocks
     .venv/bin/python -m benchmarks.threads --backends openvino --policies spinning,passive --blocks 2
     .venv/bin/python -m benchmarks.threads --pinning --busy 1    # OpenVINO threads pinned or floating
+    .venv/bin/python -m benchmarks.threads --demo --backends channels_last,auto --policies spinning,passive
 
 A policy is the environment of the node's process and of the engine's own process:
 - `spinning`: GOMP_SPINCOUNT=300000, which is what libgomp (torch's OpenMP) does when no wait policy is set:
@@ -18,6 +19,9 @@ the sample bag: median DepthNet + PoseNet forward ("own process"); (2) depth_nod
 sample bag's frames at `--rate` Hz for `--seconds` (`benchmarks.common.run_rate`): output rate, drops,
 receive→publish and the network time inside the node. The gap is (2)'s network time ÷ (1)'s. This process,
 the publisher, shares the cores as a camera driver or a bag player would.
+
+`--demo`: (2) is `python -m monopcc_ros.demo` instead (the sample bag played at 30 Hz by bag_play into
+depth_node and bag_record, three processes, the model at its own input size): frames processed, receive→publish p95 and the network time in the node from its summary.json.
 
 `--pinning`: the DepthNet and PoseNet heads on OpenVINO with its threads pinned to cores (its default) and
 floating (the openvino backend's setting), each in a fresh process, alternating for `--blocks` blocks, while
@@ -110,6 +114,38 @@ def pinning(args, model: str) -> None:
           f"forward pinned {pinned:.1f} ms, floating {floating:.1f} ms, floating ÷ pinned {floating / pinned:.2f}")
 
 
+def own_process(model: str, backend: str, input_size: str, frames: int, env: dict) -> dict:
+    """(1): {"network_ms", "backend"} of the engine alone in a fresh process with `env`."""
+    alone = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--engine-alone", "--model", model,
+                            "--backends", backend, "--input-size", input_size, "--frames", str(frames)],
+                           capture_output=True, text=True, cwd=REPO, env=env, check=True)
+    return json.loads(alone.stdout.strip().splitlines()[-1])
+
+
+def demo(args, model: str) -> None:
+    """`--demo`: the engine alone against depth_node between bag_play and bag_record, per backend and policy."""
+    import tempfile
+    from monopcc.inference.model_file import resolve_model
+    loaded = resolve_model(model)
+    size = f"{loaded.input_height}x{loaded.input_width}"  # the demo runs the model at its own size
+    print(f"model {model} at its input size {size}; the sample bag through `python -m monopcc_ros.demo`")
+    print(f"{'block':>5s} {'backend':>14s} {'policy':>10s} {'processed':>10s} {'receive→publish p95':>20s} "
+          f"{'network in node':>16s} {'own process':>12s} {'gap':>6s}")
+    for block in range(args.blocks):
+        for backend in args.backends.split(","):
+            for policy in args.policies.split(","):
+                env = environment(policy)
+                own = own_process(model, backend, size, args.frames, env)
+                with tempfile.TemporaryDirectory() as out:
+                    subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", out, "--model", model,
+                                    "--backend", backend], cwd=REPO, env=env, check=True, capture_output=True)
+                    summary = json.loads((Path(out) / "summary.json").read_text())
+                network = summary["network_ms_median"]
+                print(f"{block:5d} {backend + '→' + summary['backend']:>14s} {policy:>10s} "
+                      f"{summary['processed_share']:10.0%} {summary['latency_ms_p95']:20.1f} {network:16.1f} "
+                      f"{own['network_ms']:12.1f} {network / own['network_ms']:6.2f}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", help="model file (default: the bundled model)")
@@ -120,6 +156,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=8.0, help="measured seconds per node run")
     parser.add_argument("--frames", type=int, default=40, help="frames of the engine alone")
     parser.add_argument("--blocks", type=int, default=3, help="alternating blocks of every (backend, policy)")
+    parser.add_argument("--demo", action="store_true", help="run the node as `make demo` does (player, recorder)")
     parser.add_argument("--pinning", action="store_true", help="OpenVINO's threads pinned or floating instead")
     parser.add_argument("--busy", type=int, default=1, help="half-busy processes beside --pinning's runs")
     parser.add_argument("--engine-alone", action="store_true", help=argparse.SUPPRESS)  # (1), in its own process
@@ -136,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.pinning:
         pinning(args, model)
         return 0
+    if args.demo:
+        demo(args, model)
+        return 0
     os.environ.setdefault("ROS_DOMAIN_ID", str(100 + os.getpid() % 100))
     os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
     from benchmarks.common import SAMPLE_BAG, machine, run_rate, sample_frames
@@ -149,11 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         for backend in args.backends.split(","):
             for policy in args.policies.split(","):
                 env = environment(policy)
-                alone = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--engine-alone", "--model", model,
-                                        "--backends", backend, "--input-size", args.input_size,
-                                        "--frames", str(args.frames)],
-                                       capture_output=True, text=True, cwd=REPO, env=env, check=True)
-                own = json.loads(alone.stdout.strip().splitlines()[-1])["network_ms"]
+                own = own_process(model, backend, args.input_size, args.frames, env)["network_ms"]
                 options = argparse.Namespace(backend=backend, device="cpu", input_size=args.input_size)
                 r = run_rate(Path(model), args.rate, args.seconds, frames, options, env=env)
                 gap = r["network"][0] / own
