@@ -76,14 +76,20 @@ def test_augment_and_perturbation_flags_apply_over_the_data_file(bags):
     assert (bare.augment, bare.perturbation) == (True, "none")
 
 
-def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path):
-    """build_dataset(motion="odometry"): the recording layout's odometry by default, or the topic a bag's entry names."""
-    from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter, MissingTopicError
-    folder, (a, _) = bags
-    robot = tmp_path / "robot"
-    with BagReader(a) as reader, BagWriter(robot) as writer:  # the same recording, its odometry renamed
+def with_renamed_odometry(bag, out):
+    """A copy of `bag` at `out` whose odometry is on /robot/endoscope_pose instead."""
+    from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter
+    with BagReader(bag) as reader, BagWriter(out) as writer:
         for topic, _, msg in reader.messages(list(reader.topics)):
             writer.write("/robot/endoscope_pose" if topic == ODOM_GT_TOPIC else topic, msg)
+    return out
+
+
+def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path):
+    """build_dataset(motion="odometry"): the recording layout's odometry by default, or the topic a bag's entry names."""
+    from monopcc.data.bag import ODOM_GT_TOPIC, MissingTopicError
+    folder, (a, _) = bags
+    robot = with_renamed_odometry(a, tmp_path / "robot")
     (tmp_path / "data.yaml").write_text(f"train: [{a}, {{bag: {robot}, topics: {{pose: /robot/endoscope_pose}}}}]\n")
     spec = DataSpec.from_yaml(tmp_path / "data.yaml")
     both = build_dataset(spec.train, TrainConfig(height=64, width=64), augment=False, motion="odometry")
@@ -97,12 +103,9 @@ def test_known_motion_reads_the_pose_topic_the_description_names(bags, tmp_path)
 def test_topic_flags_apply_over_the_data_file(bags, tmp_path):
     """`--data FILE --pose-topic T` trains with T (it was silently ignored): over the file's defaults and over a
     bag's own entry alike, for training and validation bags."""
-    from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter, MissingTopicError
+    from monopcc.data.bag import ODOM_GT_TOPIC, MissingTopicError
     _, (a, _) = bags
-    robot = tmp_path / "robot"
-    with BagReader(a) as reader, BagWriter(robot) as writer:  # the same recording, its odometry renamed
-        for topic, _, msg in reader.messages(list(reader.topics)):
-            writer.write("/robot/endoscope_pose" if topic == ODOM_GT_TOPIC else topic, msg)
+    robot = with_renamed_odometry(a, tmp_path / "robot")
     path = tmp_path / "data.yaml"
     path.write_text(f"topics: {{image: /nowhere}}\ntrain: [{{bag: {robot}, topics: {{pose: {ODOM_GT_TOPIC}}}}}]\n"
                     f"val: [{robot}]\n")

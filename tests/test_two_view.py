@@ -35,17 +35,22 @@ def _pair(dataset, index):
         item["T_target_to_sources"][0].numpy().astype(np.float64)
 
 
+def usable_motions(dataset, indices):
+    """(index, TwoViewMotion, true T_t→s (4, 4)) of the usable pairs among `indices`."""
+    for index in indices:
+        target, source, K, T_true = _pair(dataset, index)
+        motion = estimate_motion(target, source, K)
+        if motion.usable:
+            yield index, motion, T_true
+
+
 def test_known_motion_is_recovered_within_bounds(true_motion):
     """Rendered pairs (about 1° of true rotation a frame): median rotation error ≤ 0.3°, median direction
     error ≤ 12° over the usable pairs, and at least half of the pairs usable. Measured at this commit: 0.13°
-    and 7° (benchmarks/RESULTS.md, "Two-view motion")."""
+    and 7° (benchmarks/RESULTS.md, "Training without camera pose")."""
     rotation, direction, usable = [], [], 0
     indices = range(0, len(true_motion), 4)
-    for index in indices:
-        target, source, K, T_true = _pair(true_motion, index)
-        motion = estimate_motion(target, source, K)
-        if not motion.usable:
-            continue
+    for _, motion, T_true in usable_motions(true_motion, indices):
         usable += 1
         assert 0 < motion.inlier_share <= 1 and motion.parallax > 0
         rotation.append(rotation_angle(motion.T_target_to_source[:3, :3] @ T_true[:3, :3].T))
@@ -166,11 +171,7 @@ def test_triangulated_inliers_give_the_translation_length_against_the_true_depth
     (metres, the true depth's unit), within 25 % at the median over pairs."""
     depth = BagTripletDataset(SAMPLE_BAG, (1,), 256, 320, pose_topic=ODOM_GT_TOPIC, depth_topic="/ground_truth/depth")
     ratios = []
-    for index in range(2, len(depth), 6):
-        target, source, K, T_true = _pair(true_motion, index)
-        motion = estimate_motion(target, source, K)
-        if not motion.usable:
-            continue
+    for index, motion, T_true in usable_motions(true_motion, range(2, len(depth), 6)):
         rows = motion.points_target[np.isfinite(motion.points_target).all(axis=1)]
         assert len(rows) >= 16 and (rows[:, :2] >= 0).all() and (rows[:, :2] <= 1).all() and (rows[:, 2] > 0).all()
         truth = depth[index]["depth_gt"][0].numpy()

@@ -69,6 +69,17 @@ def evaluate_depth_map(gt_depth: np.ndarray, pred_depth: np.ndarray, min_depth: 
     return compute_depth_errors(gt, pred), ratio
 
 
+def valid_depths(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth: float, max_depth: float) -> tuple:
+    """(true, predicted) depths (N,) float64 of the pixels whose ground truth (H,W) lies in (min_depth,
+    max_depth); the prediction is 1 / the scaled disparity (h,w), resized to (H,W), in model units."""
+    gt_depth = np.asarray(gt_depth, dtype=np.float32)
+    height, width = gt_depth.shape
+    pred = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
+    with np.errstate(invalid="ignore"):
+        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
+    return gt_depth[mask].astype(np.float64), pred[mask].astype(np.float64)
+
+
 def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth: float = 1e-3,
                          max_depth: float = 150.0) -> dict:
     """What tells a learnt depth from a collapse to a constant, for one frame.
@@ -77,12 +88,7 @@ def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
     ground truth everywhere); correlation: Pearson's r between predicted and true depth over the
     valid pixels (0 for a constant prediction). Inputs as `evaluate_depth_image`.
     """
-    gt_depth = np.asarray(gt_depth, dtype=np.float32)
-    height, width = gt_depth.shape
-    pred = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
-    with np.errstate(invalid="ignore"):
-        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
-    gt, pred = gt_depth[mask].astype(np.float64), pred[mask].astype(np.float64)
+    gt, pred = valid_depths(gt_depth, pred_disp, min_depth, max_depth)
     floor = float(np.mean(np.abs(gt - np.median(gt)) / gt))
     spread = gt.std() * pred.std()
     correlation = float(np.mean((gt - gt.mean()) * (pred - pred.mean())) / spread) if spread > 0 else 0.0
@@ -97,12 +103,7 @@ def range_saturation(gt_depth: np.ndarray, pred_disp: np.ndarray, model_min_dept
     `model_max_depth` (model units, the bounds of `disp_to_depth`): depths the model cannot express, clipped
     there. Valid pixels as `collapse_diagnostics`; pred_disp (h,w) the scaled disparity, resized to (H,W).
     """
-    gt_depth = np.asarray(gt_depth, dtype=np.float32)
-    height, width = gt_depth.shape
-    pred = 1.0 / cv2.resize(np.asarray(pred_disp, dtype=np.float32), (width, height))
-    with np.errstate(invalid="ignore"):
-        mask = (gt_depth > min_depth) & (gt_depth < max_depth)
-    pred = pred[mask]
+    _, pred = valid_depths(gt_depth, pred_disp, min_depth, max_depth)
     if pred.size == 0:
         return {"range_saturation_near": 0.0, "range_saturation_far": 0.0}
     return {"range_saturation_near": float(np.mean(pred <= model_min_depth * (1 + margin))),
