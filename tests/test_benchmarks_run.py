@@ -172,3 +172,15 @@ def test_rearrange_regroups_named_axes_as_reshape_and_permute_do():
     assert torch.equal(rearrange(tokens, "B h (H W) Ch -> B (h Ch) H W", H=3, W=4), x)
     with pytest.raises(ValueError, match="cannot infer"):
         rearrange(x, "B (h Ch) H W -> B h Ch H W")
+
+
+def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros_domain):
+    run = benchmark("threads", "--model", str(MODEL), "--backends", "channels_last", "--policies", "passive",
+                    "--blocks", "1", "--seconds", "2", "--frames", "3", "--input-size", "64x64", "--rate", "10")
+    row = re.search(r"^\s+0\s+channels_last\s+passive\s+([\d.]+)\s+(\d+)/(\d+)\s+([\d.]+)/([\d.]+)\s+([\d.]+)/([\d.]+)"
+                    r"\s+([\d.]+)\s+([\d.]+)$", run.stdout, re.M)
+    assert row, run.stdout
+    out_hz, dropped, received, _, p95, in_node, _, alone, gap = row.groups()
+    assert 0 < float(out_hz) <= 12 and 0 <= int(dropped) < int(received)
+    assert float(gap) == pytest.approx(float(in_node) / float(alone), abs=0.01)  # the gap is the two times' ratio
+    assert "channels_last    passive: gap" in run.stdout
