@@ -305,14 +305,16 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     context = rclpy.Context()
     rclpy.init(context=context)
+    probe = rclpy.create_node("probe", context=context)
     try:
-        reset = rclpy.create_node("probe", context=context).create_client(Trigger, "/depth_node/reset_odom")
+        reset = probe.create_client(Trigger, "/depth_node/reset_odom")
         assert reset.wait_for_service(timeout_sec=60.0), "depth_node did not come up"
         signalled = time.monotonic()
         process.send_signal(signal.SIGTERM)
         output, _ = process.communicate(timeout=15)
         stopped_in = time.monotonic() - signalled
     finally:
+        probe.destroy_node()  # before its context goes: a node collected after rclpy's shutdown can crash the process
         rclpy.try_shutdown(context=context)
         if process.poll() is None:
             process.kill()
@@ -335,11 +337,11 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
     player = Process("bag_play", commands["bag_play"] + [str(SAMPLE_BAG), "--loop"], tmp_path)
     context = rclpy.Context()
     rclpy.init(context=context)
+    listener = rclpy.create_node("listener", context=context)
+    executor = SingleThreadedExecutor(context=context)
     try:
-        listener = rclpy.create_node("listener", context=context)
         depth = []
         listener.create_subscription(Image, "/depth/image_rect", depth.append, 10)
-        executor = SingleThreadedExecutor(context=context)
         executor.add_node(listener)
         deadline = time.monotonic() + 120.0
         while len(depth) < 2 and time.monotonic() < deadline and node.running():
@@ -353,6 +355,8 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
     finally:
         node.stop()
         player.stop()
+        executor.shutdown()
+        listener.destroy_node()
         rclpy.try_shutdown(context=context)
     output = node.log_path.read_text()
     assert status == 0, output[-3000:]

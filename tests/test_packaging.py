@@ -123,8 +123,8 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     context = rclpy.Context()
     rclpy.init(context=context)
     processes = {}
+    listener = rclpy.create_node("listener", context=context)
     try:
-        listener = rclpy.create_node("listener", context=context)
         stamps = []
         listener.create_subscription(Image, "/depth/image_rect", lambda m: stamps.append(m.header.stamp.sec), 10)
         executor = SingleThreadedExecutor(context=context)
@@ -151,6 +151,7 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
         for process in processes.values():
             if process.poll() is None:
                 process.kill()
+        listener.destroy_node()
         rclpy.try_shutdown(context=context)
     node_log, player_log = (tmp_path / "node.log").read_text(), (tmp_path / "player.log").read_text()
     assert len(stamps) >= 10, f"{len(stamps)} depth messages\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
