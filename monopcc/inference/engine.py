@@ -237,6 +237,7 @@ class Engine:
         return report
 
     def _reference(self) -> "Engine":
+        """fp32 eager on the same networks and settings: what parity is measured against."""
         return Engine(*self._source_nets, **self._settings, backend="fp32", warmup=0, check_parity=False)
 
     def _race(self, candidates: tuple[str, ...]) -> Race:

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import importlib.util
 import os
 import tempfile
@@ -110,6 +111,14 @@ class _OpenVinoRunner:
         return _head_outputs(self.request.infer({0: x.numpy()}, share_inputs=True).values())
 
 
+@functools.cache
+def _openvino_core():
+    """The process's one OpenVINO Core, kept for the process's life: the CPU plugin and its thread pool are
+    loaded once, not unloaded and loaded again with every model built."""
+    import openvino
+    return openvino.Core()
+
+
 def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int,
                     pinned: bool = False) -> _OpenVinoRunner:
     """OpenVINO's CPU plugin in fp32, `threads` threads, on the head's ONNX export (the file the "onnx"
@@ -118,7 +127,7 @@ def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, thr
     `pinned`: each thread bound to a core (OpenVINO's own default); off, they float, which was faster where
     other processes share the cores (benchmarks/threads.py --pinning)."""
     import openvino
-    core = openvino.Core()
+    core = _openvino_core()
     runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": pinned}
     key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint())
     blob = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{key}.openvino"
