@@ -12,7 +12,8 @@ from sensor_msgs.msg import Image
 @contextlib.contextmanager
 def spinning_graph(make_executor):
     """Yields (context, add): `add(node)` puts a node on the executor and returns it. On exit every node
-    that has a `stop()` (depth_node's worker) is stopped, then the executor and the context shut down."""
+    that has a `stop()` (depth_node's worker) is stopped, then the executor shuts down, every node is destroyed and
+    the context shuts down (a node left to the garbage collector after its context can crash the process)."""
     context = rclpy.Context()
     rclpy.init(context=context)
     executor = make_executor(context)
@@ -32,6 +33,8 @@ def spinning_graph(make_executor):
             if hasattr(node, "stop"):
                 node.stop()
         executor.shutdown()
+        for node in nodes:
+            node.destroy_node()
         rclpy.try_shutdown(context=context)
 
 
