@@ -188,7 +188,8 @@ def test_normalised_depth_makes_the_warps_blind_to_the_depth_scale(nets, batch):
                                             ("pcp_distance", "l2"), ("pcp_features", "vgg"), ("pcp_levels", (5,)),
                                             ("pcp_weight", -1.0), ("abt", 1),
                                             ("normalise_depth", "yes"), ("motion", "imu"),
-                                            ("odometry_scale", 0.0), ("flow_fallback", "drop"), ("flow_length", "imu")])
+                                            ("odometry_scale", 0.0), ("flow_fallback", "drop"), ("flow_length", "imu"),
+                                            ("scale_anchor", -0.1)])
 def test_invalid_loss_settings_are_refused_by_name(setting, value):
     with pytest.raises(ValueError, match=setting):
         LossConfig(**{setting: value})
@@ -355,3 +356,38 @@ def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
                                scene.T_target_to_source)
     empty = dict(batch, two_view_points=torch.full_like(points[:, None], float("nan")))
     assert torch.equal(two_view_motion(predicted, empty, scene.depth_target, config)[0], predicted[0])
+
+
+def test_scale_anchor_holds_the_depth_scale_that_a_triangulated_length_leaves_free():
+    """With the triangulated length, the plane scene's photometric term is the same at D and at 1.5·D (the warp
+    scales its length with the depth): nothing in it fixes the scale. The anchor term is there only then, is
+    larger at the scale farther from √(min · max) and its gradient pulls the depth towards it."""
+    from plane_scene import make_plane_scene
+    scene = make_plane_scene()
+    length = scene.T_target_to_source[:, :3, 3].norm()
+    unit = scene.T_target_to_source.clone()
+    unit[:, :3, 3] /= length
+    height, width = scene.depth_target.shape[-2:]
+    ys, xs = torch.meshgrid(torch.arange(3, height, 7.0), torch.arange(2, width, 9.0), indexing="ij")
+    z = scene.depth_target[0, 0, ys.long(), xs.long()] / length
+    points = torch.stack([xs / (width - 1), ys / (height - 1), z], dim=-1).reshape(1, 1, -1, 3)
+    frames = torch.stack([scene.target, scene.source], dim=1)
+    batch = {"frames": frames, "frames_aug": frames, "K": scene.K, "inv_K": scene.inv_K,
+             "T_target_to_sources": unit[:, None], "motion_usable": torch.tensor([[True]]), "two_view_points": points}
+    config = dataclasses.replace(CONFIG, frame_offsets=(1,), automask=False, smoothness_weight=0.0, motion="flow",
+                                 flow_length="triangulation")
+    assert config.anchors_scale
+    pose_net = make_nets()["pose"]
+    near, far = (warmup_losses(_FixedDepth(k * scene.depth_target), pose_net, batch, config) for k in (1.0, 1.5))
+    assert near["photometric"] == pytest.approx(far["photometric"], rel=1e-3, abs=1e-4)
+    middle = (CONFIG.min_depth * CONFIG.max_depth) ** 0.5
+    assert float(scene.depth_target.mean()) < 1.5 * float(scene.depth_target.mean()) < middle
+    assert 0 < far["scale_anchor"] < near["scale_anchor"]
+    depth = scene.depth_target.clone().requires_grad_()
+    from monopcc.method.losses import scale_anchor_loss
+    (grad,) = torch.autograd.grad(scale_anchor_loss(depth, middle), depth)
+    assert (grad < 0).all()  # descending the gradient deepens every pixel, towards the anchor
+    assert float(scale_anchor_loss(torch.full((2, 1, 4, 4), middle), middle)) < 1e-12
+    for unanchored in (dataclasses.replace(config, scale_anchor=0.0), dataclasses.replace(config, flow_length="posenet")):
+        assert not unanchored.anchors_scale
+        assert "scale_anchor" not in warmup_losses(_FixedDepth(scene.depth_target), pose_net, batch, unanchored)

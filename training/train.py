@@ -74,8 +74,12 @@ HELP = {
     "pcp_levels": "L_pcp feature levels (0 = stride 2 … 4 = stride 32)",
     "motion": "the warps' motion: posenet (self-supervised), odometry (known, from the training bags' "
               "--pose-topic, e.g. robot kinematics), or flow (two-view geometry on optical flow, no pose topic "
-              "read: rotation and direction from the flow, length from the PoseNet); with odometry and flow the "
+              "read: rotation and direction from the flow, length by --flow-length); with odometry and flow the "
               "PoseNet learns the motion by regression",
+    "flow_length": "with --motion flow: the translation's length from triangulated inliers aligned to the depth "
+                   "(triangulation) or the PoseNet's (posenet)",
+    "scale_anchor": "with --motion flow --flow-length triangulation: weight of the term that holds the depth's "
+                    "global scale at √(min depth · max depth), which those warps leave free (0: none)",
     "flow_fallback": "with --motion flow: pairs the two-view geometry flags move with the PoseNet's motion "
                      "(posenet) or are left out (skip)",
     "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "

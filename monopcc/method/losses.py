@@ -1,6 +1,8 @@
 """Training losses: photometric error (paper Eq. 3), edge-aware smoothness, auto-masking, the
 perceptual loss on encoder features (Eq. 8), the affine brightness transform of the comparison
-technique ABT (Endo-SfMLearner) and the PoseNet's regression onto a known camera motion."""
+technique ABT (Endo-SfMLearner), the PoseNet's regression onto a known camera motion and the depth's scale anchor."""
+import math
+
 import torch
 import torch.nn.functional as F
 
@@ -105,6 +107,15 @@ def affine_brightness_transform(warped: torch.Tensor, target: torch.Tensor) -> t
         mean_t, std_t = target.mean(dim=(2, 3), keepdim=True), target.std(dim=(2, 3), keepdim=True)
         gain = std_t / std_w.clamp_min(1e-6)
     return (warped - mean_w) * gain + mean_t
+
+
+def scale_anchor_loss(depth: torch.Tensor, anchor: float) -> torch.Tensor:
+    """(log of the batch's mean depth − log anchor)²: holds the depth's global scale where the warps leave it free
+    (a triangulated translation length scales with the depth it is aligned to), and nothing else. Only the batch's
+    mean is held, so frames keep their relative scale.
+
+    depth (B,1,H,W) > 0; anchor > 0, in the same units -> scalar."""
+    return (depth.mean(dim=(1, 2, 3)).log().mean() - math.log(anchor)) ** 2
 
 
 def pose_regression_loss(T_predicted: list, T_known: list, points: torch.Tensor) -> torch.Tensor:

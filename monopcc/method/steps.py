@@ -35,6 +35,7 @@ Batches are dicts as `monopcc.data.dataset.BagTripletDataset` yields them, colla
 `config.frame_offsets` order, `K`, `inv_K` (B,4,4). Networks see `frames_aug`; losses compare `frames`.
 """
 import contextlib
+import math
 from dataclasses import dataclass
 
 import torch
@@ -43,7 +44,7 @@ import torch.nn.functional as F
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
 from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
-                                   pose_regression_loss, smoothness_loss)
+                                   pose_regression_loss, scale_anchor_loss, smoothness_loss)
 from monopcc.networks.pose import poses_target_to_sources
 
 
@@ -78,7 +79,9 @@ class LossConfig:
     the translation's length is the PoseNet's ("posenet"), or the scale that aligns the pair's triangulated
     inliers with the current D_t ("triangulation", as TrianFlow). flow_fallback: pairs that two-view geometry
     flagged move with the PoseNet's motion ("posenet"), or are left out of the training set ("skip", applied
-    by the dataset).
+    by the dataset). scale_anchor: with flow and a triangulated length, where the warps leave the depth's global
+    scale free, the weight of `scale_anchor_loss` towards the middle of the range, √(min_depth · max_depth) (0:
+    the scale drifts; measured in benchmarks/RESULTS.md).
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -103,6 +106,7 @@ class LossConfig:
     odometry_scale: float = 0.01
     flow_fallback: str = "posenet"
     flow_length: str = "triangulation"  # measured: far better than the PoseNet's length (benchmarks/RESULTS.md)
+    scale_anchor: float = 0.1
 
     def __post_init__(self):
         checks = {
@@ -114,6 +118,7 @@ class LossConfig:
             "stm_amplitude_mix": (_number(self.stm_amplitude_mix) and 0 <= self.stm_amplitude_mix <= 1, "in [0, 1]"),
             "source_reduction": (self.source_reduction in SOURCE_REDUCTIONS, f"one of {SOURCE_REDUCTIONS}"),
             "pcp_weight": (_number(self.pcp_weight) and self.pcp_weight >= 0, "zero or more"),
+            "scale_anchor": (_number(self.scale_anchor) and self.scale_anchor >= 0, "zero or more"),
             "pcp_distance": (self.pcp_distance in PCP_DISTANCES, f"one of {PCP_DISTANCES}"),
             "pcp_features": (self.pcp_features in PCP_FEATURES, f"one of {PCP_FEATURES}"),
             "motion": (self.motion in MOTIONS and not (self.motion == "odometry" and self.normalise_depth is True),
@@ -130,6 +135,11 @@ class LossConfig:
         for name, (valid, must_be) in checks.items():
             if not valid:
                 raise ValueError(f"loss setting {name} must be {must_be}, got {getattr(self, name)!r}")
+
+    @property
+    def anchors_scale(self) -> bool:
+        """Whether both phases add `scale_anchor_loss` (the warps leave the depth's scale free)."""
+        return self.motion == "flow" and self.flow_length == "triangulation" and self.scale_anchor > 0
 
     @property
     def pcp(self) -> bool:
@@ -292,7 +302,8 @@ def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config
     """The T_t→s (B,4,4) per source that the warps use, and the extra loss terms (tensors) this adds: the live
     PoseNet's motion and none; or, with `config.motion` "odometry", the batch's known motion and the PoseNet's
     regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached; or, with "flow", the
-    two-view motion (`two_view_motion`) and the PoseNet's regression onto it, detached (zero where flagged)."""
+    two-view motion (`two_view_motion`), the PoseNet's regression onto it, detached (zero where flagged), and,
+    with a triangulated length, the depth's `scale_anchor_loss` ("scale_anchor")."""
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     if config.motion == "posenet":
         return T_target_to_sources, {}
@@ -301,8 +312,11 @@ def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config
     else:
         T_warp = two_view_motion(T_target_to_sources, batch, depth, config)
         T_regression = [T.detach() for T in T_warp]
-    return T_warp, {"pose": pose_regression_loss(T_target_to_sources, T_regression,
-                                                 backproject(depth.detach(), views.inv_K))}
+    terms = {"pose": pose_regression_loss(T_target_to_sources, T_regression, backproject(depth.detach(), views.inv_K))}
+    if config.anchors_scale:
+        terms["scale_anchor"] = config.scale_anchor * scale_anchor_loss(
+            depth, math.sqrt(config.min_depth * config.max_depth))
+    return T_warp, terms
 
 
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
