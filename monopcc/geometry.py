@@ -131,3 +131,12 @@ def disp_to_depth(disp: torch.Tensor, min_depth: float, max_depth: float):
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     scaled_disp = min_disp + (max_disp - min_disp) * disp
     return scaled_disp, 1.0 / scaled_disp
+
+
+RANGE_MARGIN = 0.01  # a depth within 1 % of a limit of `disp_to_depth` counts as clipped there
+
+
+def saturated_shares(depth, min_depth: float, max_depth: float, margin: float = RANGE_MARGIN) -> tuple[float, float]:
+    """The shares of `depth` (a non-empty numpy array, any shape, in the limits' units) at the near and the far
+    end of a model's range [min_depth, max_depth]: depths it cannot express, clipped there."""
+    return float((depth <= min_depth * (1 + margin)).mean()), float((depth >= max_depth * (1 - margin)).mean())

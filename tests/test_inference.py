@@ -55,6 +55,19 @@ def test_depth_and_pose_match_the_networks_called_directly(nets):
     assert set(b.timings) == {"prepare", "depth_forward", "pose_forward", "postprocess"}
 
 
+@pytest.mark.parametrize("bias, near, far", [(60.0, 1.0, 0.0), (-60.0, 0.0, 1.0)])
+def test_each_prediction_reports_the_share_at_each_end_of_the_model_s_range(nets, bias, near, far):
+    """A DepthNet whose finest disparity saturates (sigmoid 1: all at min_depth; 0: all at max_depth) reports it;
+    the untouched one sits inside its range."""
+    frame = _frames(1)[0]
+    assert _engine(nets).infer(frame).range_saturation == (0.0, 0.0)
+    depth_net = copy.deepcopy(nets[0])
+    with torch.no_grad():
+        depth_net.decoder.dispconv[0].conv.weight.zero_()
+        depth_net.decoder.dispconv[0].conv.bias.fill_(bias)
+    assert _engine((depth_net, nets[1])).infer(frame).range_saturation == (near, far)
+
+
 def test_default_output_size_units_and_reset(nets):
     metres = _engine(nets, depth_unit="m")
     millimetres = _engine(nets, depth_unit="mm")

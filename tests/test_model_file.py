@@ -40,7 +40,9 @@ def test_round_trip_gives_the_same_networks_and_metadata(nets, model_path):
             assert torch.equal(a, b)
         assert all(torch.equal(a, b) for a, b in zip(nets[1](pair), loaded.pose_net(pair)))
     assert (loaded.input_height, loaded.input_width, loaded.depth_unit) == (64, 96, "m")
-    assert loaded.metric_scale == 0.05 and loaded.min_depth == 0.1 and loaded.max_depth == 100.0
+    assert loaded.metric_scale == 0.05
+    assert loaded.min_depth == pytest.approx(0.1) and loaded.max_depth == pytest.approx(100.0)
+    assert loaded.depth_range_m == pytest.approx((0.005, 5.0))
     np.testing.assert_array_equal(loaded.K_normalised, np.array(K))
     assert loaded.provenance == {"command": "monopcc-train x", "step": "7"}
     assert not [p for p in os.listdir(model_path.parent) if p != "model.pt"], "temporary file left behind"
@@ -95,12 +97,31 @@ def _nan_weight(payload):
     (lambda p: p["pose_state_dict"].update({"decoder.net.3.weight": torch.zeros(3, 256, 1, 1)}), "pose weights"),
     (_nan_weight, "NaN"),
     (lambda p: p.update(depth_net="resnet9000"), "cannot build depth network"),
+    (lambda p: p.pop("min_depth_m"), "min_depth_m"),
+    (lambda p: p.update(max_depth_m="far"), "max_depth_m"),
 ])
 def test_load_refuses_damaged_files_naming_them(model_path, tmp_path, edit, message):
     path = _rewrite(model_path, tmp_path, edit)
     with pytest.raises(ModelFileError, match=message) as error:
         load_model(path)
     assert str(path) in str(error.value)
+
+
+def test_the_file_states_its_depth_limits_in_metres_and_version_1_files_keep_loading(model_path, tmp_path):
+    """Version 2 states the limits in metres at the stored scale; a version 1 file, with the limits in model
+    units, loads to the same limits."""
+    payload = read_model_file(model_path)
+    assert payload["version"] == 2 and "min_depth" not in payload
+    assert (payload["min_depth_m"], payload["max_depth_m"]) == pytest.approx((0.1 * 0.05, 100.0 * 0.05))
+
+    def to_version_1(p):
+        p.update(version=1, min_depth=0.1, max_depth=100.0)
+        del p["min_depth_m"], p["max_depth_m"]
+
+    old = load_model(_rewrite(model_path, tmp_path, to_version_1))
+    assert (old.min_depth, old.max_depth, old.depth_range_m) == (0.1, 100.0, pytest.approx((0.005, 5.0)))
+    with pytest.raises(ModelFileError, match="'min_depth'"):
+        load_model(_rewrite(model_path, tmp_path, lambda p: p.update(version=1)))
 
 
 def test_truncated_and_missing_files_are_refused(model_path, tmp_path):

@@ -136,6 +136,7 @@ def _train_command(bag, run_dir):
 def _run(command):
     done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
+    return done.stdout
 
 
 def test_sigkill_part_way_then_resume_equals_an_uninterrupted_run(tiny_bag, tmp_path):
@@ -230,6 +231,34 @@ def test_init_depth_from_takes_the_depth_net_alone(tiny_bag, tmp_path):
     stored, trained = (torch.load(p, weights_only=True) for p in (source, tmp_path / "run" / "model.pt"))
     assert all(torch.equal(v, stored["depth_state_dict"][k]) for k, v in trained["depth_state_dict"].items())
     assert not all(torch.equal(v, stored["pose_state_dict"][k]) for k, v in trained["pose_state_dict"].items())
+
+
+def test_a_depth_net_from_a_file_of_other_depth_limits_is_refitted_to_the_run_s(tiny_bag, tmp_path):
+    """`--init-depth-from` a file stating 0.1–100 m with `--min-depth 0.01 --max-depth 20` (model units, the
+    source's): the refit is printed and the exported DepthNet gives the source's depths under the new limits,
+    where the source's weights unchanged would give other depths."""
+    from monopcc.inference.model_file import export_model
+    from monopcc.networks import build_depth_net
+    from monopcc.networks.pose import PoseNet
+    torch.manual_seed(1)
+    source = tmp_path / "source.pt"
+    export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
+                 depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=H, input_width=W,
+                 K_normalised=_dataset(tiny_bag).bags[0].K_normalised[0], min_depth=0.1, max_depth=100.0)
+    out = _run([sys.executable, "-m", "training.train", str(tiny_bag), "--run-dir", str(tmp_path / "run"),
+                "--threads", "1", "--height", str(H), "--width", str(W), "--depth-net", "lite", "--depth-net-kwargs",
+                '{"width": 8}', "--pose-net-kwargs", '{"width": 8}', "--batch-size", "2", "--warmup-steps", "0",
+                "--followup-steps", "0", "--no-progress", "--init-depth-from", str(source), "--min-depth", "0.01",
+                "--max-depth", "20"])
+    assert "DepthNet refitted from its file's depth range 0.1–100 m to this run's 0.01–20 m" in out
+    before, after = load_model(source), load_model(tmp_path / "run" / "model.pt")
+    assert after.depth_range_m == pytest.approx((0.01, 20.0))
+    image = _dataset(tiny_bag)[3]["frames"][:1]
+    with torch.no_grad():
+        wanted = disp_to_depth(before.depth_net(image)[0], 0.1, 100.0)[1]
+        refitted = disp_to_depth(after.depth_net(image)[0], 0.01, 20.0)[1]
+        unchanged = disp_to_depth(before.depth_net(image)[0], 0.01, 20.0)[1]
+    assert (refitted / wanted).log().abs().median() < 0.05 < (unchanged / wanted).log().abs().median()
 
 
 def test_training_with_the_bags_odometry_as_the_motion(tiny_bag, tmp_path):

@@ -6,6 +6,8 @@ errors; pose snippets of 5 frames aligned at their first frame with one least-sq
 import cv2
 import numpy as np
 
+from monopcc.geometry import saturated_shares
+
 DEPTH_ERROR_NAMES = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 TRACK_LENGTH = 5
 
@@ -96,18 +98,16 @@ def collapse_diagnostics(gt_depth: np.ndarray, pred_disp: np.ndarray, min_depth:
 
 
 def range_saturation(gt_depth: np.ndarray, pred_disp: np.ndarray, model_min_depth: float, model_max_depth: float,
-                     min_depth: float = 1e-3, max_depth: float = 150.0, margin: float = 0.01) -> dict:
+                     min_depth: float = 1e-3, max_depth: float = 150.0) -> dict:
     """The share of one frame's valid pixels whose prediction sits at an end of the model's depth range.
 
-    range_saturation_near / _far: predicted depth within `margin` (relative) of `model_min_depth` /
-    `model_max_depth` (model units, the bounds of `disp_to_depth`): depths the model cannot express, clipped
-    there. Valid pixels as `collapse_diagnostics`; pred_disp (h,w) the scaled disparity, resized to (H,W).
+    range_saturation_near / _far: `monopcc.geometry.saturated_shares` of the predicted depth against
+    `model_min_depth` / `model_max_depth` (model units, the bounds of `disp_to_depth`). Valid pixels as
+    `collapse_diagnostics`; pred_disp (h,w) the scaled disparity, resized to (H,W).
     """
     _, pred = valid_depths(gt_depth, pred_disp, min_depth, max_depth)
-    if pred.size == 0:
-        return {"range_saturation_near": 0.0, "range_saturation_far": 0.0}
-    return {"range_saturation_near": float(np.mean(pred <= model_min_depth * (1 + margin))),
-            "range_saturation_far": float(np.mean(pred >= model_max_depth * (1 - margin)))}
+    near, far = saturated_shares(pred, model_min_depth, model_max_depth) if pred.size else (0.0, 0.0)
+    return {"range_saturation_near": near, "range_saturation_far": far}
 
 
 def local_motions(odom_T_cam: np.ndarray) -> np.ndarray:

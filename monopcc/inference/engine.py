@@ -30,7 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from monopcc.geometry import disp_to_depth, transformation_from_parameters
+from monopcc.geometry import disp_to_depth, saturated_shares, transformation_from_parameters
 from monopcc.inference.backends import (STRATEGIES, BackendRejected, fold_batch_norm_in_place, race_candidates,
                                         resolve_backend, resolve_device)
 from monopcc.inference.cache import cpu_fingerprint, digest, user_cache_dir, weights_digest, write_atomically
@@ -146,12 +146,14 @@ class Prediction:
 
     depth: (H_out, W_out) float32 metres, NaN where invalid. T_prev_to_curr: (4, 4) float64 mapping points
     in the previous frame's camera into the current one's, None for the first frame (or `pose=False`).
-    timings: seconds per stage: prepare, depth_forward, pose_forward, postprocess.
+    timings: seconds per stage: prepare, depth_forward, pose_forward, postprocess. range_saturation: the
+    shares of the network's depth at the near and the far limit of its range (`saturated_shares`).
     """
 
     depth: np.ndarray
     T_prev_to_curr: np.ndarray | None
     timings: dict = field(default_factory=dict)
+    range_saturation: tuple = (0.0, 0.0)
 
     @property
     def overhead(self) -> float:
@@ -370,7 +372,7 @@ class Engine:
             T = T.to(torch.float64).cpu().numpy()
         self._sync()
         t3 = time.perf_counter()
-        depth = self._metric_depth(disp, out_h, out_w)
+        depth, saturation = self._metric_depth(disp, out_h, out_w)
         if not np.isfinite(depth).all() or (T is not None and not np.isfinite(T).all()):
             self._current ^= 1  # keep the last good frame as the previous one
             raise NonFiniteOutput("the model produced NaN or infinite " + ("depth" if not np.isfinite(depth).all()
@@ -378,10 +380,11 @@ class Engine:
         self._has_previous = True
         t4 = time.perf_counter()
         timings.update(prepare=t1 - t0, depth_forward=t2 - t1, pose_forward=t3 - t2, postprocess=t4 - t3)
-        return Prediction(depth, T, timings)
+        return Prediction(depth, T, timings, saturation)
 
-    def _metric_depth(self, disp, out_h: int, out_w: int) -> np.ndarray:
-        """(1,1,h,w) sigmoid disparity → (out_h, out_w) float32 metres, resized as disparity (as evaluation does)."""
+    def _metric_depth(self, disp, out_h: int, out_w: int) -> tuple[np.ndarray, tuple]:
+        """(1,1,h,w) sigmoid disparity → (out_h, out_w) float32 metres, resized as disparity (as evaluation does),
+        and the network depth's shares at its range's limits."""
         scaled_disp, _ = disp_to_depth(disp[0, 0].float(), self.min_depth, self.max_depth)
         self._host_disp.copy_(scaled_disp, non_blocking=True)
         self._sync()
@@ -390,4 +393,4 @@ class Engine:
                                                                          interpolation=cv2.INTER_LINEAR)
         depth = np.empty((out_h, out_w), np.float32)
         np.divide(np.float32(self.metres_per_depth), resized, out=depth)
-        return depth
+        return depth, saturated_shares(1 / small, self.min_depth, self.max_depth)

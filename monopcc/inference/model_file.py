@@ -1,8 +1,10 @@
 """The exported-model file: one `torch.save` of plain types and tensors that the depth node loads.
 
 Layout (see docs/ARCHITECTURE.md): `format`, `version`, `depth_net`, `depth_net_kwargs`, `input_height`,
-`input_width`, `K_normalised` (3×3 list), `min_depth`, `max_depth`, `depth_unit`, `metric_scale`,
-`depth_state_dict`, `pose_state_dict`, `provenance`, and (optional, default {}) `pose_net_kwargs`. Only plain types and tensors are stored so that
+`input_width`, `K_normalised` (3×3 list), `min_depth_m`, `max_depth_m` (the network's depth limits in metres at
+the stored scale), `depth_unit`, `metric_scale` (metres per model depth unit), `depth_state_dict`,
+`pose_state_dict`, `provenance`, and (optional, default {}) `pose_net_kwargs`. Version 1 files, which state the
+limits in model units (`min_depth`, `max_depth`), keep loading. Only plain types and tensors are stored so that
 `torch.load(..., weights_only=True)` reads it and no code from the file ever runs.
 """
 from __future__ import annotations
@@ -27,13 +29,15 @@ FORMAT = "monopcc-model"
 # SCAREDDataset's normalised K and the official evaluation depth range, in SCARED's millimetres.
 OFFICIAL_K_NORMALISED = SCARED_K_NORMALISED  # the released weights were trained on SCARED
 OFFICIAL_MIN_DEPTH, OFFICIAL_MAX_DEPTH = 0.1, 150.0
-VERSION = 1
+VERSION = 2
 DEPTH_UNITS = ("m", "mm")
 _REQUIRED = {
     "format": str, "version": int, "depth_net": str, "depth_net_kwargs": dict, "input_height": int,
-    "input_width": int, "K_normalised": list, "min_depth": float, "max_depth": float, "depth_unit": str,
+    "input_width": int, "K_normalised": list, "depth_unit": str,
     "metric_scale": float, "depth_state_dict": dict, "pose_state_dict": dict, "provenance": dict,
 }
+# The depth limits' keys by version: model units in version 1, metres since version 2.
+_LIMIT_KEYS = {1: ("min_depth", "max_depth"), 2: ("min_depth_m", "max_depth_m")}
 
 
 class ModelFileError(ValueError):
@@ -53,11 +57,16 @@ class LoadedModel:
     input_height: int
     input_width: int
     K_normalised: np.ndarray  # (3, 3) float64: fx/W, fy/H, cx/W, cy/H
-    min_depth: float
+    min_depth: float  # the network's depth limits, model units (disp_to_depth's)
     max_depth: float
     depth_unit: str
     metric_scale: float
     provenance: dict = field(default_factory=dict)
+
+    @property
+    def depth_range_m(self) -> tuple[float, float]:
+        """The nearest and farthest depth the network can give, in `depth_unit`s at the stored scale."""
+        return self.min_depth * self.metric_scale, self.max_depth * self.metric_scale
 
 
 def atomic_torch_save(obj, path: str | os.PathLike) -> None:
@@ -92,7 +101,8 @@ def export_model(path: str | os.PathLike, depth_net: nn.Module, pose_net: nn.Mod
                  max_depth: float, depth_unit: str = "m", metric_scale: float = 1.0,
                  provenance: dict | None = None, weights_dtype: torch.dtype = torch.float32,
                  pose_net_kwargs: dict | None = None) -> Path:
-    """Write a model file atomically; returns its path. `weights_dtype=torch.float16` halves the size
+    """Write a model file atomically; returns its path. min_depth, max_depth: the network's limits in model
+    units (the file states them in metres, × metric_scale). `weights_dtype=torch.float16` halves the size
     (weights are cast back to float32 when loaded)."""
     path = Path(path)
     K = _check_metadata(K_normalised, float(min_depth), float(max_depth), depth_unit, float(metric_scale),
@@ -106,8 +116,8 @@ def export_model(path: str | os.PathLike, depth_net: nn.Module, pose_net: nn.Mod
         "input_height": int(input_height),
         "input_width": int(input_width),
         "K_normalised": K.tolist(),
-        "min_depth": float(min_depth),
-        "max_depth": float(max_depth),
+        "min_depth_m": float(min_depth) * float(metric_scale),
+        "max_depth_m": float(max_depth) * float(metric_scale),
         "depth_unit": depth_unit,
         "metric_scale": float(metric_scale),
         "depth_state_dict": _state_dict_for_file(depth_net, weights_dtype),
@@ -135,6 +145,9 @@ def read_model_file(path: str | os.PathLike) -> dict:
         raise ModelFileError(f"{path}: key 'pose_net_kwargs' should be dict")
     if payload["version"] > VERSION:
         raise ModelFileError(f"{path}: version {payload['version']} is newer than this code reads ({VERSION})")
+    for key in _LIMIT_KEYS.get(payload["version"], _LIMIT_KEYS[VERSION]):
+        if not isinstance(payload.get(key), (int, float)) or isinstance(payload.get(key), bool):
+            raise ModelFileError(f"{path}: key {key!r} (a depth limit) is missing or not a number")
     for name in ("depth_state_dict", "pose_state_dict"):
         for key, tensor in payload[name].items():
             if not isinstance(tensor, torch.Tensor):
@@ -142,6 +155,14 @@ def read_model_file(path: str | os.PathLike) -> dict:
             if tensor.is_floating_point() and not torch.isfinite(tensor).all():
                 raise ModelFileError(f"{path}: {name}[{key!r}] holds NaN or infinite values")
     return payload
+
+
+def depth_limits(payload: dict) -> tuple[float, float]:
+    """A validated payload's (min_depth, max_depth) in model units, from either layout."""
+    low, high = (float(payload[key]) for key in _LIMIT_KEYS.get(payload["version"], _LIMIT_KEYS[VERSION]))
+    if payload["version"] >= 2:
+        low, high = low / float(payload["metric_scale"]), high / float(payload["metric_scale"])
+    return low, high
 
 
 def _load_weights(module: nn.Module, state_dict: dict, what: str, path: Path) -> None:
@@ -155,7 +176,8 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> L
     """Read a model file, build DepthNet and PoseNet from it and return them in eval mode on `device`."""
     path = Path(path)
     payload = read_model_file(path)
-    K = _check_metadata(payload["K_normalised"], float(payload["min_depth"]), float(payload["max_depth"]),
+    min_depth, max_depth = depth_limits(payload)
+    K = _check_metadata(payload["K_normalised"], min_depth, max_depth,
                         payload["depth_unit"], float(payload["metric_scale"]), payload["input_height"],
                         payload["input_width"], str(path))
     try:
@@ -180,8 +202,8 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> L
         input_height=payload["input_height"],
         input_width=payload["input_width"],
         K_normalised=K,
-        min_depth=float(payload["min_depth"]),
-        max_depth=float(payload["max_depth"]),
+        min_depth=min_depth,
+        max_depth=max_depth,
         depth_unit=payload["depth_unit"],
         metric_scale=float(payload["metric_scale"]),
         provenance=dict(payload["provenance"]),

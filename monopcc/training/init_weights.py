@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from monopcc.inference.model_file import read_model_file
+from monopcc.inference.model_file import depth_limits, read_model_file
 from monopcc.networks.efficientnet import EfficientNetEncoder, EfficientNetLite0, file_to_module_names
 from monopcc.networks.official import is_official_folder, load_official_folder, to_model_state
 from monopcc.safe_load import load_weights_only
@@ -142,30 +142,32 @@ def _init_if_efficientnet(encoder: nn.Module, path: str | Path, what: str) -> bo
     return False
 
 
-def _nets_state_from_run(run_dir: Path) -> tuple[dict, dict]:
+def _nets_state_from_run(run_dir: Path) -> tuple[dict, dict, tuple | None]:
     if (run_dir / "model.pt").is_file():
         return _nets_state_from_model_file(run_dir / "model.pt")
     nets = load_checkpoint(latest_checkpoint(run_dir))["nets"]
     return ({k[len("depth."):]: v for k, v in nets.items() if k.startswith("depth.")},
-            {k[len("pose."):]: v for k, v in nets.items() if k.startswith("pose.")})
+            {k[len("pose."):]: v for k, v in nets.items() if k.startswith("pose.")}, None)
 
 
-def _nets_state_from_model_file(path: Path) -> tuple[dict, dict]:
+def _nets_state_from_model_file(path: Path) -> tuple[dict, dict, tuple]:
     payload = read_model_file(path)
-    return payload["depth_state_dict"], payload["pose_state_dict"]
+    return payload["depth_state_dict"], payload["pose_state_dict"], (*depth_limits(payload), payload["metric_scale"])
 
 
-def init_from(depth_net: nn.Module | None, pose_net: nn.Module | None, path: str | Path) -> None:
+def init_from(depth_net: nn.Module | None, pose_net: nn.Module | None, path: str | Path) -> tuple | None:
     """Both networks from a run directory, an exported model file or an official MonoPCC folder (a network
-    given as None is left as it is: `init_from(None, pose_net, path)` takes the PoseNet alone)."""
+    given as None is left as it is: `init_from(None, pose_net, path)` takes the PoseNet alone). Returns the
+    source's depth limits and scale, (min_depth, max_depth, metric_scale), where a model file states them."""
     path = Path(path)
+    depth_range = None
     if is_official_folder(path):
         official = load_official_folder(path)
         depth_state, pose_state = official.depth_net.state_dict(), official.pose_net.state_dict()
     elif path.is_dir():
-        depth_state, pose_state = _nets_state_from_run(path)
+        depth_state, pose_state, depth_range = _nets_state_from_run(path)
     elif path.is_file():
-        depth_state, pose_state = _nets_state_from_model_file(path)
+        depth_state, pose_state, depth_range = _nets_state_from_model_file(path)
     else:
         raise InitWeightsError(f"{path}: neither a run directory, a model file nor an official weights folder")
     for net, state, what in ((depth_net, depth_state, "depth"), (pose_net, pose_state, "pose")):
@@ -175,3 +177,4 @@ def init_from(depth_net: nn.Module | None, pose_net: nn.Module | None, path: str
             net.load_state_dict(state)
         except RuntimeError as e:
             raise InitWeightsError(f"{path}: {what} weights do not fit the network being trained: {e}") from e
+    return depth_range

@@ -29,6 +29,7 @@ from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, che
                                          load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
 from monopcc.evaluation.scoring import evaluate_depth
+from monopcc.geometry import disp_to_depth
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.method.ema import EMA
@@ -161,17 +162,73 @@ def build_nets(config: TrainConfig) -> TrainNets:
     return TrainNets(depth_net, PoseNet(**config.pose_net_kwargs), config.loss)
 
 
-def set_initial_depth(depth_net: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
-    """Set the bias of each disparity layer (the decoder's `dispconv…`) so that, with zero input to it, the
-    sigmoid disparity maps to `depth` through `disp_to_depth(·, min_depth, max_depth)`."""
-    sigmoid = (1 / depth - 1 / max_depth) / (1 / min_depth - 1 / max_depth)
+def _disparity_layers(depth_net: nn.Module, what: str) -> list:
+    """The decoder's disparity layers (`dispconv…`, each ending in a Conv2d `conv`), whose outputs are the logits
+    of the sigmoid disparities."""
     layers = [module for name, module in depth_net.decoder.named_modules()
               if "dispconv" in name and isinstance(getattr(module, "conv", None), nn.Conv2d)]
     if not layers:
-        raise ValueError(f"initial_depth: no disparity layers found in {type(depth_net).__name__}")
+        raise ValueError(f"{what}: no disparity layers found in {type(depth_net).__name__}")
+    return layers
+
+
+def set_initial_depth(depth_net: nn.Module, depth: float, min_depth: float, max_depth: float) -> None:
+    """Set the bias of each disparity layer so that, with zero input to it, the sigmoid disparity maps to
+    `depth` through `disp_to_depth(·, min_depth, max_depth)`."""
+    sigmoid = (1 / depth - 1 / max_depth) / (1 / min_depth - 1 / max_depth)
     with torch.no_grad():
-        for layer in layers:
+        for layer in _disparity_layers(depth_net, "initial_depth"):
             layer.conv.bias.fill_(math.log(sigmoid / (1 - sigmoid)))
+
+
+def _fit_logit_map(logits: torch.Tensor, log_depth: torch.Tensor, depth_range: tuple) -> tuple[float, float]:
+    """(slope, offset) of the affine map of `logits` whose depths under `depth_range` best match `log_depth`
+    (same shape), least squares in log depth (L-BFGS from the identity)."""
+    z, wanted = logits.flatten().double(), log_depth.flatten().double()
+    params = torch.tensor([1.0, 0.0], dtype=torch.float64, requires_grad=True)
+    optimizer = torch.optim.LBFGS([params], max_iter=200, line_search_fn="strong_wolfe")
+
+    def closure():
+        optimizer.zero_grad()
+        depth = disp_to_depth(torch.sigmoid(params[0] * z + params[1]), *depth_range)[1]
+        loss = (depth.log() - wanted).square().mean()
+        loss.backward()
+        return loss
+
+    with torch.enable_grad():
+        optimizer.step(closure)
+    return float(params[0]), float(params[1])
+
+
+def refit_depth_range(depth_net: nn.Module, images: torch.Tensor, old_range: tuple, new_range: tuple,
+                      unit_ratio: float = 1.0) -> float:
+    """Make a DepthNet trained for the limits `old_range` (min, max) give, under `new_range`, the depths it gave
+    (× `unit_ratio`, old units → new) on `images` (B,3,H,W), as far as an affine map of each disparity layer's
+    logits can: the map is fitted to those logits in log depth and folded into the layer's weights.
+    Returns the median |log(new depth ÷ wanted depth)| on the finest scale after the refit."""
+    layers = _disparity_layers(depth_net, "refit_depth_range")
+    logits = {}
+    hooks = [layer.register_forward_hook(lambda module, args, out, i=i: logits.__setitem__(i, out.detach()))
+             for i, layer in enumerate(layers)]
+    was_training = depth_net.training
+    depth_net.eval()
+    try:
+        with torch.no_grad():
+            depth_net(images)
+            wanted = {}
+            for i, layer in enumerate(layers):
+                depth = disp_to_depth(torch.sigmoid(logits[i]), *old_range)[1] * unit_ratio
+                wanted[i] = depth.clamp(new_range[0] * 1.001, new_range[1] / 1.001)
+                slope, offset = _fit_logit_map(logits[i], wanted[i].log(), new_range)
+                layer.conv.weight.mul_(float(slope))
+                layer.conv.bias.mul_(float(slope)).add_(float(offset))
+            disparities = depth_net(images)
+            finest = disp_to_depth(disparities[0], *new_range)[1]
+    finally:
+        for hook in hooks:
+            hook.remove()
+        depth_net.train(was_training)
+    return float((finest / wanted[0]).log().abs().median())
 
 
 def build_optimizer(nets: TrainNets, config: TrainConfig) -> torch.optim.AdamW:
