@@ -15,7 +15,13 @@
     use_camera_info: true    # take intrinsics from `camera_info` (must match the image size)
     odom_frame: odom         # frame_id of `odom`
     camera_frame: ""         # child_frame_id of `odom`; "" = the image's frame_id
-    pose_scale: 1.0          # factor on the odometry's translation (the PoseNet's, at the model's depth scale)
+    pose_scale: 1.0          # factor on the odometry's translation (the PoseNet's, at the depth's scale)
+    scale_topic: ""          # the camera's pose in a fixed frame, metres (robot kinematics + hand-eye, or a tracker):
+                             # depth, points and odom take the metric scale measured from it; "" = the stored scale
+    scale_topic_type: odometry  # odometry (nav_msgs/Odometry, child_frame_id = the image's frame_id) | pose_stamped
+    scale_window: 30         # moving frames over which the scale is measured (recorded ÷ PoseNet path length)
+    scale_min_motion: 0.0002  # metres; frames that move less are left out of the scale
+    scale_max_age: 2.0       # seconds without a matched moving frame before the last good scale holds
     publish_depth: true      # `depth/image_rect` (32FC1 metres) and `depth/camera_info`
     publish_colored: true    # `depth/colored` (bgr8), only while subscribed
     publish_points: true     # `points` (PointCloud2), only while subscribed

@@ -8,6 +8,14 @@ expect), `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, o
 `odom` (nav_msgs/Odometry) and `/diagnostics` (diagnostic_msgs/DiagnosticArray, about 1 Hz). Its own
 service `~/reset_odom` (std_srvs/Trigger), e.g. `/depth_node/reset_odom`.
 
+Metric scale: depth, points and odom are at the model's stored scale, or, with `scale_topic`, at the scale
+measured live from the camera's recorded trajectory on that topic (nav_msgs/Odometry or
+geometry_msgs/PoseStamped, `scale_topic_type`; robot kinematics with a hand-eye calibration, or a tracker):
+the recorded path length ÷ the PoseNet's over the last `scale_window` moving frames, matched by stamp. While
+the topic is silent or the camera still, the last good scale holds, else the stored one; /diagnostics says
+which, and the log says when that changes. Poses in another frame, with zero stamps or stamps that go back
+are refused (logged, rate-limited).
+
 The image callback only keeps the newest message; one worker thread decodes it, runs the inference
 engine and publishes. A frame that arrives while the worker is busy replaces the pending one and is
 counted as dropped, so the node never queues stale frames.
@@ -34,16 +42,18 @@ import numpy as np
 import rclpy
 import torch
 from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
+from rclpy.exceptions import NameValidationException, ParameterException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
+from rclpy.validate_topic_name import validate_topic_name
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
 
@@ -51,10 +61,10 @@ from monopcc.data.images import ImageDecodeError
 from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
-from monopcc.inference.live import (OdometryChain, camera_rays, frame_intrinsics, mask_depth_range, output_size,
-                                    resize_colours, stamp_age, too_soon)
+from monopcc.inference.live import (OdometryChain, OdometryScale, ScaleEstimate, camera_rays, frame_intrinsics,
+                                    mask_depth_range, output_size, resize_colours, stamp_age, too_soon)
 from monopcc.inference.model_file import bundled_model_path, resolve_model
-from monopcc.messages import K_normalised_from_camera_info, stamp_to_ns
+from monopcc.messages import K_normalised_from_camera_info, pose_matrix, stamp_to_ns
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats
@@ -64,6 +74,8 @@ OUTPUT_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 INPUT_QOS = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
                        history=qos_profile_sensor_data.history, durability=qos_profile_sensor_data.durability)
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+SCALE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)  # takes reliable publishers too
+SCALE_TYPES = {"odometry": (Odometry, "nav_msgs/msg/Odometry"), "pose_stamped": (PoseStamped, "geometry_msgs/msg/PoseStamped")}
 LOG_THROTTLE_S = 2.0
 SIGNAL_CHECK_S = 0.1  # the spin loop looks for a stop request this often
 STOP_TIMEOUT_S = 30.0  # longest wait for the frame in hand when stopping
@@ -99,8 +111,19 @@ PARAMETERS = {
     "use_camera_info": (True, "take intrinsics from `camera_info` when it is published", {}),
     "odom_frame": ("odom", "frame_id of `odom`", {}),
     "camera_frame": ("", "child_frame_id of `odom`; empty = the image's frame_id", {}),
-    "pose_scale": (1.0, "factor on the odometry's translation, which is the PoseNet's at the model's stored depth scale "
-                        "(metres when the model's scale is metric)", _float_range(1e-6, 1e6)),
+    "pose_scale": (1.0, "factor on the odometry's translation, which is the PoseNet's at the depth's scale "
+                        "(the stored one, or the one measured from scale_topic)", _float_range(1e-6, 1e6)),
+    "scale_topic": ("", "the camera's pose in a fixed frame, metres (robot kinematics with a hand-eye calibration, "
+                        "or a tracker), from which the metric scale of depth, points and odom is measured; "
+                        "empty = the model's stored scale", {}),
+    "scale_topic_type": ("odometry", "message type of scale_topic: odometry (nav_msgs/Odometry, child_frame_id the "
+                                     "image's frame_id) | pose_stamped (geometry_msgs/PoseStamped of the image's camera)",
+                         {}),
+    "scale_window": (30, "moving frames over which the scale is measured", _int_range(1, 600)),
+    "scale_min_motion": (2e-4, "frames whose recorded translation is below this (m) are left out of the scale",
+                         _float_range(0.0, 1.0)),
+    "scale_max_age": (2.0, "seconds without a matched moving frame after which the last good scale holds",
+                      _float_range(0.01, 3600.0)),
     "publish_depth": (True, "publish `depth/image_rect` and `depth/camera_info`", {}),
     "publish_colored": (True, "publish `depth/colored` while it has subscribers", {}),
     "publish_points": (True, "publish `points` while it has subscribers", {}),
@@ -121,7 +144,9 @@ STARTUP = ("model", "device", "backend", "input_width", "input_height", "depth_u
 # Set by the node itself once the engine is built, for `ros2 param get`; read-only for everyone else.
 REPORTED = {"resolved_backend": "the backend the engine runs (what `backend: auto` resolved to)",
             "resolved_device": "the device the engine runs on (what `device: auto` resolved to)"}
-CHOICES = {"device": None, "backend": BACKENDS, "depth_unit": ("auto", "m", "mm"), "image_transport": ("raw", "compressed")}
+CHOICES = {"device": None, "backend": BACKENDS, "depth_unit": ("auto", "m", "mm"), "image_transport": ("raw", "compressed"),
+           "scale_topic_type": tuple(SCALE_TYPES)}
+SCALE = ("scale_topic", "scale_topic_type", "scale_window", "scale_min_motion", "scale_max_age")  # restart the scale
 
 
 def check_device(value: str) -> str | None:
@@ -153,6 +178,11 @@ def check_parameters(values: dict, changed: set | None = None) -> str | None:
         k = list(values["intrinsics"])
         if k != [0.0] and (len(k) != 4 or not all(math.isfinite(v) and v > 0 for v in k)):
             return f"intrinsics must be [fx/W, fy/H, cx/W, cy/H], four positive numbers (or [0]), got {k}"
+    if values.get("scale_topic") and "scale_topic" in changed:
+        try:
+            validate_topic_name(values["scale_topic"])
+        except NameValidationException as error:
+            return f"scale_topic: {error}"
     return None
 
 
@@ -214,6 +244,13 @@ class DepthNodeCore:
         self.problems = ProblemLog(self._log, LOG_THROTTLE_S)  # bad input by kind, one log line per kind per interval
         self._camera_info = None  # (CameraInfo, its normalised K), replaced as one
         self.odometry = OdometryChain()
+        self.scale: OdometryScale | None = None  # built with the engine, whose stored scale it falls back to
+        self.scale_estimate: ScaleEstimate | None = None  # the newest frame's
+        self._scale_lock = threading.Lock()  # the executor adds poses, the worker motions
+        self._scale_input = None
+        self._scale_fixed_frame = None  # header.frame_id of the first pose accepted
+        self._scale_refusal = None  # why the newest pose was refused, until one is accepted
+        self._image_frame = None  # the camera: the newest image's header.frame_id
         self._last_processed = -math.inf
         self._reset_requested = False
         self._pending = None
@@ -254,6 +291,7 @@ class DepthNodeCore:
 
     def _activate(self) -> None:
         self.stats.restart_window()
+        self._start_scale()
         self._stopping = False
         self._worker = threading.Thread(target=self._work, name="depth_node_inference", daemon=True)
         self._worker.start()
@@ -274,6 +312,7 @@ class DepthNodeCore:
         for subscription in self._inputs:
             self.destroy_subscription(subscription)
         self._inputs.clear()
+        self._stop_scale()
         for name in list(self._periodic):
             self._start_timer(name, 0.0)
         self.stop()
@@ -287,7 +326,7 @@ class DepthNodeCore:
         if self._reset_service is not None:
             self.destroy_service(self._reset_service)
             self._reset_service = None
-        self.engine = self.model = None
+        self.engine = self.model = self.scale = self.scale_estimate = None
         self._camera_info = None
         self.odometry.reset()
         gc.collect()
@@ -301,6 +340,27 @@ class DepthNodeCore:
 
     def _destroy_output(self, publisher) -> None:
         self.destroy_publisher(publisher)
+
+    def _start_scale(self) -> None:
+        """(Re)subscribe to scale_topic and measure the scale afresh, starting from the stored one."""
+        self._stop_scale()
+        window = self.param("scale_window")
+        with self._scale_lock:
+            self.scale = OdometryScale(self.engine.metres_per_depth, window=window, min_frames=min(5, window),
+                                       min_motion=self.param("scale_min_motion"), max_age_s=self.param("scale_max_age"))
+            self.scale_estimate = self.scale.stored
+            self._scale_fixed_frame = self._scale_refusal = None
+        if topic := self.param("scale_topic"):
+            kind = self.param("scale_topic_type")
+            self._scale_input = self.create_subscription(SCALE_TYPES[kind][0], topic, self._on_scale_pose, SCALE_QOS)
+            self._log.info(f"measuring the metric scale from {self._scale_input.topic_name} ({SCALE_TYPES[kind][1]}); "
+                           f"the stored {self.scale.stored.value:.4g} m per model unit until "
+                           f"{self.scale.min_frames} moving frames match")
+
+    def _stop_scale(self) -> None:
+        if self._scale_input is not None:
+            self.destroy_subscription(self._scale_input)
+            self._scale_input = None
 
     def _start_timer(self, name: str, period: float) -> None:
         """(Re)start the steady-clock timer `name` with `period` s (0: none), so that summaries and
@@ -348,15 +408,18 @@ class DepthNodeCore:
         return SetParametersResult(successful=reason is None, reason=reason or "")
 
     def _after_set_parameters(self, parameters) -> None:
-        """A new summary or diagnostics period takes effect at once while the node is active."""
+        """A new summary or diagnostics period, or scale setting, takes effect at once while the node is active."""
         for p in parameters:
             if p.name in ("summary_period", "diagnostics_period") and self._inputs:
                 self._start_timer(p.name, p.value)
+        if self._inputs and any(p.name in SCALE for p in parameters):
+            self._start_scale()
 
     # ----------------------------------------------------------------------------------------- callbacks
     def _on_image(self, msg) -> None:
         """Keep only the newest message; never blocks on inference."""
         received = time.monotonic()
+        self._image_frame = msg.header.frame_id
         with self._condition:
             self.stats.record_received(received, replaced_pending=self._pending is not None)
             self._pending = (msg, received)
@@ -369,6 +432,39 @@ class DepthNodeCore:
             self.problems.report("camera_info", f"ignoring camera_info: {error}")
             return
         self._camera_info = (msg, K)
+
+    def _on_scale_pose(self, msg) -> None:
+        """One recorded pose of the camera for the scale; refused (logged, rate-limited) unless it can be matched."""
+        if self._image_frame is None:  # no image yet: the camera's frame is unknown, and no frame needs the pose
+            return
+        problem = self._scale_pose_problem(msg)
+        if problem is None:
+            try:
+                with self._scale_lock:
+                    self.scale.add_pose(stamp_to_ns(msg.header.stamp),
+                                        pose_matrix(msg.pose.pose if isinstance(msg, Odometry) else msg.pose))
+            except ValueError as error:  # stamps that go back, a pose that is no rigid transform
+                problem = str(error)
+        if problem is None:
+            self._scale_fixed_frame, self._scale_refusal = msg.header.frame_id, None
+            return
+        self._scale_refusal = problem
+        self.problems.report("scale_pose", f"refused a pose on {self._scale_input.topic_name}: {problem}")
+
+    def _scale_pose_problem(self, msg) -> str | None:
+        """Why a scale pose cannot be the camera's in the stream's fixed frame, at a usable stamp, or None."""
+        if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+            return "zero stamp: the poses' stamps must match the images'"
+        fixed = msg.header.frame_id
+        if not fixed:
+            return "empty header.frame_id: the pose must be in a fixed frame"
+        if self._scale_fixed_frame is not None and fixed != self._scale_fixed_frame:
+            return f"header.frame_id changed from {self._scale_fixed_frame!r} to {fixed!r}: one fixed frame only"
+        cameras = sorted({self._image_frame, self.param("camera_frame")} - {""})
+        if isinstance(msg, Odometry) and msg.child_frame_id not in cameras:
+            return (f"child_frame_id {msg.child_frame_id!r} is not the camera's frame "
+                    f"{' or '.join(map(repr, cameras))} (the image's header.frame_id or camera_frame)")
+        return None
 
     def _on_reset(self, request, response):
         self._reset_requested = True
@@ -387,12 +483,33 @@ class DepthNodeCore:
                 "clock": "sim time (/clock)" if self.get_parameter("use_sim_time").value else "ROS time",
                 "ignored camera_info": str(self.problems.counts["camera_info"]),
                 "backend race": str(self.engine.race or "none (backend named)")}
+        estimate = self.scale_estimate
+        if estimate is not None:
+            info.update({"scale (m per model unit)": f"{estimate.value:.6g}", "scale source": estimate.source,
+                         "scale frames used": str(estimate.frames_used),
+                         "scale age (s)": "" if estimate.age_s is None else f"{estimate.age_s:.2f}",
+                         "scale topic": self._scale_input.topic_name if self._scale_input else "none (stored scale)",
+                         "refused scale poses": str(self.problems.counts["scale_pose"])})
         limits = self._depth_limits_problem()
         status = diagnostics.diagnostic_status(
             f"{self.get_fully_qualified_name()}: depth", self.stats, time.monotonic(),
             expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info,
-            settings=[limits] if limits else ())
+            settings=([limits] if limits else []) + self._scale_problems())
         self.diagnostics_pub.publish(diagnostics.diagnostic_array(status, self.get_clock().now().to_msg()))
+
+    def _scale_problems(self) -> list[str]:
+        """What keeps scale_topic from giving poses: a publisher of another type, poses refused."""
+        if self._scale_input is None:
+            return []
+        topic, kind = self._scale_input.topic_name, self.param("scale_topic_type")
+        expected = SCALE_TYPES[kind][1]
+        problems = [f"scale_topic {topic} is published as {other}, not {expected} (scale_topic_type {kind})"
+                    for other in sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)} - {expected})]
+        for problem in problems:
+            self.problems.report("scale_topic", problem)
+        if self._scale_refusal is not None:
+            problems.append(f"scale_topic {topic}: poses refused ({self._scale_refusal})")
+        return problems
 
     # -------------------------------------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -443,12 +560,22 @@ class DepthNodeCore:
         K_normalised = self._intrinsics(height, width)
         out_h, out_w = output_size(height, width, self.param("output_width"), self.param("output_height"))
         stamp = stamp_to_ns(msg.header.stamp)
-        if self._reset_requested or self.odometry.restarts_at(stamp):  # e.g. a bag played again
+        restarts = self.odometry.restarts_at(stamp)  # e.g. a bag played again
+        if self._reset_requested or restarts:
             self._reset_requested = False
             self.engine.reset()
             self.odometry.reset()
-        prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom"))
-        depth = mask_depth_range(prediction.depth, *self._depth_limits())
+        if restarts:
+            with self._scale_lock:
+                self.scale.reset()
+        previous_stamp = self.odometry.last_stamp_ns
+        prediction = self.engine.infer(rgb, output_size=(out_h, out_w),
+                                       pose=self.param("publish_odom") or bool(self._scale_input))
+        scale = self._measure_scale(previous_stamp, stamp, prediction.T_prev_to_curr)
+        depth = prediction.depth
+        if scale.value != self.engine.metres_per_depth:
+            depth *= np.float32(scale.value / self.engine.metres_per_depth)
+        depth = mask_depth_range(depth, *self._depth_limits())
         header = msg.header
         if self.param("publish_depth"):
             self.depth_pub.publish(cv.depth_image(depth, header))
@@ -461,8 +588,7 @@ class DepthNodeCore:
             colors = resize_colours(rgb, out_h, out_w) if self.param("points_rgb") else None
             self.points_pub.publish(cv.point_cloud(depth, self._rays(K_normalised, out_h, out_w), header, colors))
             self.stats.published[POINTS_TOPIC] += 1
-        odometry = self.odometry.advance(prediction.T_prev_to_curr, stamp,
-                                         self.engine.metres_per_depth * self.param("pose_scale"))
+        odometry = self.odometry.advance(prediction.T_prev_to_curr, stamp, scale.value * self.param("pose_scale"))
         if self.param("publish_odom"):
             child = self.param("camera_frame") or header.frame_id
             self.odom_pub.publish(cv.odometry(odometry.odom_T_cam, header, self.param("odom_frame"), child,
@@ -472,6 +598,28 @@ class DepthNodeCore:
         self._sizes = {"input size": f"{width}×{height}", "output size": f"{out_w}×{out_h}"}
         age = stamp_age(self.get_clock().now().nanoseconds, stamp)
         self.stats.record_processed(received, started, published, prediction.forward, age)
+
+    def _measure_scale(self, previous_stamp: int | None, stamp: int, motion: np.ndarray | None) -> ScaleEstimate:
+        """This frame's scale (metres per model unit), with its PoseNet motion since `previous_stamp` added;
+        logs when its source changes."""
+        with self._scale_lock:
+            if motion is not None and previous_stamp is not None:
+                self.scale.add_motion(previous_stamp, stamp, motion)
+            estimate = self.scale.estimate(stamp)
+        scale_input = self._scale_input
+        if scale_input is not None and estimate.source != self.scale_estimate.source:
+            topic = scale_input.topic_name
+            if estimate.source == "estimated":
+                self._log.info(f"scale from {topic}: estimated, {estimate.value:.4g} m per model unit over "
+                               f"{estimate.frames_used} moving frames")
+            elif estimate.source == "last good":
+                self._log.warning(f"scale from {topic}: no moving frame matched for {estimate.age_s:.1f} s (topic "
+                                  f"silent or camera still): holding the last good {estimate.value:.4g} m per model unit")
+            else:
+                self._log.warning(f"scale from {topic}: none measured yet (a new sequence): the stored "
+                                  f"{estimate.value:.4g} m per model unit")
+        self.scale_estimate = estimate
+        return estimate
 
     def _rays(self, K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
         key = (K_normalised.tobytes(), height, width)

@@ -152,6 +152,25 @@ def test_odometry_scale_falls_back_when_the_poses_fall_silent_or_stop_moving():
     assert scale.estimate(still).source == "stored" and scale.estimate(still).value == 0.5
 
 
+def test_odometry_scale_matches_a_pose_that_arrives_after_its_frame():
+    """Live, a frame's pose may come after the frame: its motion waits for it, and is left out once the poses
+    have passed its stamp without one."""
+    from monopcc.inference.live import OdometryScale
+    stamps, poses = _recorded_trajectory()
+    scale = OdometryScale(stored_scale=0.5, min_frames=1)
+    scale.add_pose(stamps[0], poses[0])
+    motion = np.linalg.inv(poses[0]) @ poses[1]
+    motion[:3, 3] /= 0.23
+    assert not scale.add_motion(stamps[0], stamps[1], motion)  # the pose at stamps[1] has not come yet
+    assert scale.estimate(stamps[1]).source == "stored"
+    scale.add_pose(stamps[1], poses[1])
+    assert scale.estimate(stamps[1]).value == pytest.approx(0.23)
+    assert not scale.add_motion(stamps[1], stamps[1] + 30_000_000, motion)  # no pose within 20 ms of it yet
+    assert len(scale.waiting) == 1
+    scale.add_pose(stamps[1] + 60_000_000, poses[2])  # the poses pass its stamp by more than 20 ms: left out
+    assert scale.waiting == [] and len(scale.ratios) == 1
+
+
 def test_odometry_scale_refuses_stamps_that_go_back_and_poses_that_are_not_rigid_matrices():
     from monopcc.inference.live import OdometryScale
     scale = OdometryScale(stored_scale=1.0)

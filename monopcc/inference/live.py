@@ -154,9 +154,10 @@ class OdometryScale:
     the recorded poses travelled ÷ the distance the PoseNet's translations travelled between the same stamps
     (the depth and the PoseNet's translation share one unit). A ratio of path lengths, not a median of
     per-frame ratios: one frame's PoseNet translation is noisy, and dividing by it biases the ratio. Recorded poses are matched to the frames' stamps within `tolerance_s`;
-    frames whose recorded translation is below `min_motion` metres are left out (their ratio is noise).
-    With fewer than `min_frames` ratios, or none newer than `max_age_s`, the last good estimate stands, or
-    else the model's stored scale."""
+    frames whose recorded translation is below `min_motion` metres are left out (their ratio is noise). A motion
+    whose poses have not arrived yet (live, a pose may come after its frame) waits until the recorded stamps pass
+    its own by `tolerance_s`. With fewer than `min_frames` ratios, or none newer than `max_age_s`, the last good
+    estimate stands, or else the model's stored scale."""
 
     def __init__(self, stored_scale: float, window: int = 30, min_frames: int = 5, min_motion: float = 2e-4,
                  tolerance_s: float = 0.02, max_age_s: float = 2.0, history: int = 600):
@@ -170,6 +171,7 @@ class OdometryScale:
         self.pose_stamps: list[int] = []
         self.poses: list[np.ndarray] = []
         self.ratios: list[tuple[int, float, float]] = []   # (frame stamp, recorded m, predicted units)
+        self.waiting: list[tuple[int, int, float]] = []    # (previous stamp, stamp, predicted units) without poses yet
         self.last_good: ScaleEstimate | None = None
 
     def add_pose(self, stamp_ns: int, odom_T_cam: np.ndarray) -> None:
@@ -182,6 +184,7 @@ class OdometryScale:
         self.pose_stamps.append(int(stamp_ns))
         self.poses.append(pose)
         del self.pose_stamps[:-self.history], self.poses[:-self.history]
+        self._match_waiting()
 
     def _pose_at(self, stamp_ns: int) -> np.ndarray | None:
         if not self.pose_stamps:
@@ -190,17 +193,35 @@ class OdometryScale:
         return self.poses[index] if abs(self.pose_stamps[index] - stamp_ns) <= self.tolerance_ns else None
 
     def add_motion(self, previous_stamp_ns: int, stamp_ns: int, T_prev_to_curr: np.ndarray) -> bool:
-        """The PoseNet's motion (4, 4), model units, between two frames; True when it gave a ratio."""
-        previous, current = self._pose_at(previous_stamp_ns), self._pose_at(stamp_ns)
+        """The PoseNet's motion (4, 4), model units, between two frames; True when it gave a ratio at once
+        (else it waits for its poses, or is left out)."""
         predicted = float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
-        if previous is None or current is None or predicted <= 0:
+        if predicted <= 0:
             return False
-        recorded = float(np.linalg.norm((np.linalg.inv(previous) @ current)[:3, 3]))
-        if recorded < self.min_motion:
-            return False
-        self.ratios.append((int(stamp_ns), recorded, predicted))
-        del self.ratios[:-self.window]
-        return True
+        self.waiting.append((int(previous_stamp_ns), int(stamp_ns), predicted))
+        del self.waiting[:-self.window]
+        return int(stamp_ns) in self._match_waiting()
+
+    def _match_waiting(self) -> list[int]:
+        """Turn the waiting motions whose poses are in (or will never come) into ratios (or drop them); the
+        stamps of the new ratios."""
+        newest = self.pose_stamps[-1] if self.pose_stamps else None
+        still_waiting, matched = [], []
+        for previous_stamp_ns, stamp_ns, predicted in self.waiting:
+            current = self._pose_at(stamp_ns)
+            if current is None and (newest is None or newest < stamp_ns + self.tolerance_ns):
+                still_waiting.append((previous_stamp_ns, stamp_ns, predicted))
+                continue
+            previous = self._pose_at(previous_stamp_ns)
+            if current is None or previous is None:
+                continue
+            recorded = float(np.linalg.norm((np.linalg.inv(previous) @ current)[:3, 3]))
+            if recorded >= self.min_motion:
+                self.ratios.append((stamp_ns, recorded, predicted))
+                del self.ratios[:-self.window]
+                matched.append(stamp_ns)
+        self.waiting = still_waiting
+        return matched
 
     def estimate(self, now_ns: int) -> ScaleEstimate:
         """The scale to apply at `now_ns` (the newest frame's stamp, on the recorded poses' clock)."""
