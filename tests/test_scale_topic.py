@@ -54,9 +54,10 @@ def _miscalibrated_bundled_model(path):
 
 def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph, tmp_path):
     """The bundled model stored at 3× its scale, the sample bag played with its ground-truth odometry on
-    scale_topic: from frame 30 on, the published depth's median ratio to the ground truth, and the published
-    odometry's path length to the true one, are within 25 % of 1 (at the stored scale: about 1/3 and 3);
-    the points are the depth's."""
+    scale_topic: from frame 30 on, the published odometry's path length is the true one within 10 %, and the
+    published depth's median ratio to the ground truth within 1.5× of 1 (at the stored scale: about 3 and
+    1/3; the bundled PoseNet's translation is about 15 % larger in scale than its depth on this bag, see
+    benchmarks/metric_scale.py); the points are the depth's."""
     context, add = graph
     model, stored = _miscalibrated_bundled_model(tmp_path / "miscalibrated.pt")
     node = add(_depth_node(context, model, remap=[("image", "/endoscope/image_raw"),
@@ -96,7 +97,7 @@ def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph,
     print(f"stored {stored:.4g} m per unit, measured {last['scale (m per model unit)']}; from frame 30: true/published "
           f"depth (median) {depth_ratio:.3f}, published/true path length {odom_ratio:.3f}")
     assert last["scale source"] == "estimated" and int(last["scale frames used"]) >= 20, last
-    assert 0.75 < depth_ratio < 1.25 and 0.75 < odom_ratio < 1.25
+    assert 0.9 < odom_ratio < 1.1 and 1 / 1.5 < depth_ratio < 1.5
     stamp = max(set(points) & set(depth))
     cloud = np.frombuffer(points[stamp].data, "<f4").reshape(-1, points[stamp].point_step // 4)
     np.testing.assert_array_equal(cloud[:, 2], np.frombuffer(depth[stamp].data, "<f4"))  # z
