@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -54,12 +55,12 @@ def play_through_node(bag: Path, model: Path, rate: float, scale_topic: str, bac
     client.create_subscription(Image, "/depth/image_rect", lambda m: depth.update(
         {stamp_to_ns(m.header.stamp): np.frombuffer(m.data, "<f4").reshape(m.height, m.width)}), 200)
     player_node = rclpy.create_node("player", context=context)
-    player = BagPlayer(player_node, bag, rate=rate, topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC, ODOM_GT_TOPIC])
+    player = BagPlayer(player_node, bag, rate=rate,
+                       topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC] + ([scale_topic] if scale_topic else []))
     nodes = (node, client, player_node)
     for each in nodes:
         executor.add_node(each)
     try:
-        import threading
         threading.Thread(target=executor.spin, daemon=True).start()
         deadline = time.monotonic() + 30.0
         while not (player.wait_for_subscribers(0.1) and client.count_publishers("/depth/image_rect")):
