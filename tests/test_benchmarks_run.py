@@ -184,3 +184,13 @@ def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros
     assert 0 < float(out_hz) <= 12 and 0 <= int(dropped) < int(received)
     assert float(gap) == pytest.approx(float(in_node) / float(alone), abs=0.01)  # the gap is the two times' ratio
     assert "channels_last    passive: gap" in run.stdout
+
+
+def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_topic(ros_domain):
+    run = benchmark("metric_scale", "--model", str(MODEL), "--rate", "1.0", "--from-frame", "60")
+    rows = {line[:28].strip(): line[28:].split() for line in run.stdout.splitlines()
+            if line.startswith(("scale_topic /ground_truth/odom ", "stored scale "))}
+    assert set(rows) == {"scale_topic /ground_truth/odom", "stored scale"}, run.stdout
+    for frames, metric, median_scaled, ratio, _, oracle in rows.values():
+        assert int(frames) > 0 and all(0 < float(v) < 10 for v in (metric, median_scaled, ratio, oracle))
+    assert "scale at the end: estimated" in run.stdout and "scale at the end: stored" in run.stdout
