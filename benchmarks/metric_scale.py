@@ -125,10 +125,10 @@ def main(argv: list[str] | None = None) -> int:
         depth, summary = play_through_node(args.bag, model, args.rate, topic, args.backend)
         print(f"{label}: {summary}")
         results[label] = score({s: d for s, d in depth.items() if s in scored and s in truth}, truth, settings)
-    print(f"{'':28s} {'frames':>6s} {'metric Abs Rel':>15s} {'median-scaled':>14s} {'ratio':>7s} "
+    print(f"{'':32s} {'frames':>6s} {'metric Abs Rel':>15s} {'median-scaled':>14s} {'ratio':>7s} "
           f"{'truth/published p10/p50/p90':>28s} {'oracle constant':>16s}")
     for label, r in results.items():
-        print(f"{label:28s} {r['frames']:6d} {r['metric']:15.4f} {r['median_scaled']:14.4f} "
+        print(f"{label:32s} {r['frames']:6d} {r['metric']:15.4f} {r['median_scaled']:14.4f} "
               f"{r['metric'] / r['median_scaled']:7.2f} {'/'.join(f'{v:.3f}' for v in r['ratio']):>28s} "
               f"{r['oracle']:16.4f}")
     return 0

@@ -188,8 +188,9 @@ def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros
 
 def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_topic(ros_domain):
     run = benchmark("metric_scale", "--model", str(MODEL), "--rate", "1.0", "--from-frame", "60")
-    rows = {line[:28].strip(): line[28:].split() for line in run.stdout.splitlines()
-            if line.startswith(("scale_topic /ground_truth/odom ", "stored scale "))}
+    labels = ("scale_topic /ground_truth/odom", "stored scale")
+    rows = {label: line[len(label):].split() for line in run.stdout.splitlines() for label in labels
+            if line.startswith(label + " ")}
     assert set(rows) == {"scale_topic /ground_truth/odom", "stored scale"}, run.stdout
     for frames, metric, median_scaled, ratio, _, oracle in rows.values():
         assert int(frames) > 0 and all(0 < float(v) < 10 for v in (metric, median_scaled, ratio, oracle))
