@@ -45,7 +45,7 @@ from monopcc.evaluation.corruption import corruption_list  # noqa: E402
 from monopcc.evaluation.scoring import (EvalSettings, degradation_test, evaluate_corruptions, evaluate_model,  # noqa: E402
                                         paired_test)
 from monopcc.inference.model_file import resolve_model  # noqa: E402
-from monopcc.method.steps import FLOW_LENGTHS, MOTIONS, LossConfig  # noqa: E402
+from monopcc.method.steps import FLOW_FALLBACKS, FLOW_LENGTHS, MOTIONS, LossConfig  # noqa: E402
 from monopcc.training.recipes import resolve  # noqa: E402
 from monopcc.training.run import run_training  # noqa: E402
 from monopcc.training.config import TrainConfig
@@ -68,7 +68,7 @@ def arm_config(arm: str, args) -> TrainConfig:
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
     loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale,
-            "flow_length": args.flow_length}
+            "flow_length": args.flow_length, "flow_fallback": args.flow_fallback}
     shared = dict(height=args.height, width=args.width, batch_size=args.batch_size, depth_net=args.depth_net,
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
@@ -112,6 +112,8 @@ def build_parser() -> argparse.ArgumentParser:
                              "or the two-view motion of optical flow (no pose topic read)")
     parser.add_argument("--flow-length", default=LossConfig().flow_length, choices=FLOW_LENGTHS,
                         help="with --motion flow: the translation's length (monopcc.method.steps.LossConfig)")
+    parser.add_argument("--flow-fallback", default=LossConfig().flow_fallback, choices=FLOW_FALLBACKS,
+                        help="with --motion flow: what flagged pairs do (monopcc.method.steps.LossConfig)")
     parser.add_argument("--odometry-scale", type=float, default=0.01,
                         help="with --motion odometry: metres per depth unit, the warm-up's (its metric_scale)")
     parser.add_argument("--threads", type=int, default=2)
