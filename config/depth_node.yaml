@@ -32,3 +32,4 @@
     diagnostics_period: 1.0  # seconds between /diagnostics messages; 0 = none
     expected_rate: 0.0       # Hz; /diagnostics warns when the output rate is below it; 0 = no rate check
     max_drop_share: 0.1      # /diagnostics warns when more than this share of the frames is dropped while busy
+    max_range_saturation: 0.05  # /diagnostics warns when more than this share of the depth sits at a limit of the model's range

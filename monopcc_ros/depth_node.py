@@ -37,6 +37,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import rclpy
@@ -91,6 +92,7 @@ def _int_range(low, high, step=1):
     return {"integer_range": [IntegerRange(from_value=low, to_value=high, step=step)]}
 
 
+SATURATION_FRAMES = 30  # frames over which /diagnostics reports the depth's share at the model's limits
 # name → (default, description, descriptor extras). The user's parameters; config/depth_node.yaml lists each.
 PARAMETERS = {
     "model": ("", "exported model file (.pt) or official MonoPCC weights folder; empty = the bundled model", {}),
@@ -137,6 +139,9 @@ PARAMETERS = {
                       _float_range(0.0, 1000.0)),
     "max_drop_share": (0.1, "diagnostics warn when more than this share of the frames is dropped while busy",
                        _float_range(0.0, 1.0)),
+    "max_range_saturation": (0.05, "diagnostics warn when more than this share of the depth (last "
+                             f"{SATURATION_FRAMES} frames) sits at the near or far limit of the model's range",
+                             _float_range(0.0, 1.0)),
 }
 # Fixed while the engine exists: at start-up for depth_node, while configured for the managed node (which
 # takes new values while unconfigured). Setting one to its current value is accepted (`ros2 param load`).
@@ -260,6 +265,7 @@ class DepthNodeCore:
         self._input_topic = ""
         self._reset_service = None
         self._sizes = {"input size": "-", "output size": "-"}
+        self._saturation = deque(maxlen=SATURATION_FRAMES)  # (near, far) shares of the newest frames
         self._steady = Clock(clock_type=ClockType.STEADY_TIME)
 
     def _values(self) -> dict:
@@ -490,12 +496,27 @@ class DepthNodeCore:
                          "scale age (s)": "" if estimate.age_s is None else f"{estimate.age_s:.2f}",
                          "scale topic": self._scale_input.topic_name if self._scale_input else "none (stored scale)",
                          "refused scale poses": str(self.problems.counts["scale_pose"])})
+        saturation = self._range_saturation(info)
         limits = self._depth_limits_problem()
         status = diagnostics.diagnostic_status(
             f"{self.get_fully_qualified_name()}: depth", self.stats, time.monotonic(),
             expected_rate=self.param("expected_rate"), max_drop_share=self.param("max_drop_share"), info=info,
-            settings=([limits] if limits else []) + self._scale_problems())
+            settings=([limits] if limits else []) + self._scale_problems() + saturation)
         self.diagnostics_pub.publish(diagnostics.diagnostic_array(status, self.get_clock().now().to_msg()))
+
+    def _range_saturation(self, info: dict) -> list[str]:
+        """Adds the model's depth range (m, at the current scale) and the newest frames' shares at its two ends to
+        `info`; returns the warnings for shares above max_range_saturation (the scene is out of the model's range)."""
+        scale = self.scale_estimate.value if self.scale_estimate is not None else self.engine.metres_per_depth
+        low, high = self.engine.min_depth * scale, self.engine.max_depth * scale
+        shares = np.mean(self._saturation, axis=0) if self._saturation else np.zeros(2)
+        info.update({"model depth range (m)": f"{low:.4g}–{high:.4g}",
+                     "range saturation near": f"{shares[0]:.3f}", "range saturation far": f"{shares[1]:.3f}"})
+        limit = self.param("max_range_saturation")
+        return [f"{share:.0%} of the depth at the model's {end} limit ({value * 1e3:.3g} mm) over the last "
+                f"{len(self._saturation)} frames: the scene is {beyond} than the model can express"
+                for share, end, value, beyond in ((shares[0], "near", low, "nearer"), (shares[1], "far", high, "farther"))
+                if share > limit]
 
     def _scale_problems(self) -> list[str]:
         """What keeps scale_topic from giving poses: a publisher of another type, poses refused."""
@@ -596,6 +617,7 @@ class DepthNodeCore:
         published = time.monotonic()
         self._last_processed = received
         self._sizes = {"input size": f"{width}×{height}", "output size": f"{out_w}×{out_h}"}
+        self._saturation.append(prediction.range_saturation)
         age = stamp_age(self.get_clock().now().nanoseconds, stamp)
         self.stats.record_processed(received, started, published, prediction.forward, age)
 

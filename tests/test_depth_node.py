@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import rclpy
 import torch
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from sensor_msgs.msg import CameraInfo, Image, PointCloud2
@@ -189,6 +189,37 @@ def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):
         images.publish(rgb8_image(stamp_sec=second))
         assert wait_for(lambda: node.stats.errors == second, 10.0), node.stats.summary()
     assert node.stats.processed == 0 and node._worker.is_alive()
+
+
+@pytest.mark.parametrize("bias, end", [(60.0, "near"), (None, None)])
+def test_diagnostics_warn_when_the_depth_sits_at_a_limit_of_the_model_s_range(graph, tmp_path, bias, end):
+    """A DepthNet whose disparity saturates (all depth at min_depth) is reported out of its range, with the range
+    in metres; an untouched one is not."""
+    context, add = graph
+    depth_net = build_depth_net("lite")
+    if bias is not None:
+        with torch.no_grad():
+            depth_net.decoder.dispconv[0].conv.weight.zero_()
+            depth_net.decoder.dispconv[0].conv.bias.fill_(bias)
+    model = random_model_file(tmp_path / "m.pt", depth_net=depth_net, metric_scale=0.01)
+    node = add(_depth_node(context, model, diagnostics_period=0.2))
+    client = add(rclpy.create_node("camera", context=context))
+    images = client.create_publisher(Image, "image", 10)
+    statuses = []
+    client.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.extend(m.status), 10)
+    assert wait_for(lambda: images.get_subscription_count() > 0, 10.0)
+    for second in (1, 2, 3):
+        images.publish(rgb8_image(stamp_sec=second))
+        assert wait_for(lambda: node.stats.processed == second, 10.0), node.stats.summary()
+    assert wait_for(lambda: statuses and diagnostics.status_values(statuses[-1])["frames out"] == "3", 10.0)
+    values = diagnostics.status_values(statuses[-1])
+    assert values["model depth range (m)"] == "0.001–1"
+    if end is None:
+        assert values["range saturation near"] == values["range saturation far"] == "0.000"
+        assert "limit" not in statuses[-1].message
+    else:
+        assert values["range saturation near"] == "1.000" and statuses[-1].level == DiagnosticStatus.WARN
+        assert "100% of the depth at the model's near limit (1 mm) over the last 3 frames" in statuses[-1].message
 
 
 def test_outputs_points_colored_odom_and_reset(graph, random_model):
