@@ -45,9 +45,25 @@ def _statuses(client):
     return statuses
 
 
+def _robot(graph, model):
+    """depth_node on `model` with scale_topic /robot/camera_odom, and a robot node publishing images and those
+    poses: (node, robot node, the diagnostics it receives, image publisher, pose publisher)."""
+    context, add = graph
+    node = add(_depth_node(context, model, scale_topic="/robot/camera_odom", diagnostics_period=0.2))
+    client = add(rclpy.create_node("robot", context=context))
+    statuses = _statuses(client)
+    images = client.create_publisher(Image, "image", 10)
+    poses = client.create_publisher(Odometry, "/robot/camera_odom", 10)
+    assert wait_for(lambda: images.get_subscription_count() and poses.get_subscription_count(), 10.0)
+    return node, client, statuses, images, poses
+
+
 def _miscalibrated_bundled_model(path):
+    """The bundled model's file with its stored scale (and the limits in metres that go with it) × MISCALIBRATION."""
     payload = read_model_file(bundled_model_path())
-    payload["metric_scale"] *= MISCALIBRATION
+    for key in ("metric_scale", "min_depth_m", "max_depth_m"):
+        if key in payload:
+            payload[key] *= MISCALIBRATION
     atomic_torch_save(payload, path)
     return path, payload["metric_scale"]
 
@@ -107,13 +123,7 @@ def test_a_still_or_silent_scale_topic_falls_back_to_the_last_good_then_the_stor
     """Stored before any pose; estimated once 5 moving frames match; the last good one while the camera stands
     and while the topic is silent; stored again when a new sequence starts. /diagnostics reports each, the log
     each change once."""
-    context, add = graph
-    node = add(_depth_node(context, random_model, scale_topic="/robot/camera_odom", diagnostics_period=0.2))
-    client = add(rclpy.create_node("robot", context=context))
-    statuses = _statuses(client)
-    images = client.create_publisher(Image, "image", 10)
-    poses = client.create_publisher(Odometry, "/robot/camera_odom", 10)
-    assert wait_for(lambda: images.get_subscription_count() and poses.get_subscription_count(), 10.0)
+    node, client, statuses, images, poses = _robot(graph, random_model)
 
     def frame(second, z=None):
         if z is not None:
@@ -152,13 +162,7 @@ def test_a_still_or_silent_scale_topic_falls_back_to_the_last_good_then_the_stor
 
 
 def test_poses_in_another_frame_or_with_bad_stamps_are_refused_and_the_node_runs_on(graph, random_model, capfd):
-    context, add = graph
-    node = add(_depth_node(context, random_model, scale_topic="/robot/camera_odom", diagnostics_period=0.2))
-    client = add(rclpy.create_node("robot", context=context))
-    statuses = _statuses(client)
-    images = client.create_publisher(Image, "image", 10)
-    poses = client.create_publisher(Odometry, "/robot/camera_odom", 10)
-    assert wait_for(lambda: images.get_subscription_count() and poses.get_subscription_count(), 10.0)
+    node, client, statuses, images, poses = _robot(graph, random_model)
     images.publish(rgb8_image(stamp_sec=1))
     assert wait_for(lambda: node.stats.processed == 1, 10.0)
 

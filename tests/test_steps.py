@@ -330,12 +330,10 @@ def test_flow_motion_takes_rotation_and_direction_from_the_batch_and_length_from
         warmup_losses(depth_net, right, {k: v for k, v in batch.items() if k != "motion_usable"}, config)
 
 
-def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
-    """Points triangulated with the unit translation (depth ÷ the true length) give the warp the true length
-    at the true depth, whatever the PoseNet predicts; at twice the depth, twice the length (the ratio is what
-    the flow fixes); a pair without points moves with the PoseNet."""
+def _triangulated_plane():
+    """The plane scene, its true translation length, its motion with a unit translation, and points (1,N,3) on a
+    grid of the target, triangulated with that unit translation (depth ÷ length)."""
     from plane_scene import make_plane_scene
-    from monopcc.method.steps import triangulation_scale, two_view_motion
     scene = make_plane_scene()
     length = scene.T_target_to_source[:, :3, 3].norm()
     unit = scene.T_target_to_source.clone()
@@ -343,7 +341,15 @@ def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
     height, width = scene.depth_target.shape[-2:]
     ys, xs = torch.meshgrid(torch.arange(3, height, 7.0), torch.arange(2, width, 9.0), indexing="ij")
     z = scene.depth_target[0, 0, ys.long(), xs.long()] / length
-    points = torch.stack([xs / (width - 1), ys / (height - 1), z], dim=-1).reshape(1, -1, 3)
+    return scene, length, unit, torch.stack([xs / (width - 1), ys / (height - 1), z], dim=-1).reshape(1, -1, 3)
+
+
+def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
+    """Points triangulated with the unit translation (depth ÷ the true length) give the warp the true length
+    at the true depth, whatever the PoseNet predicts; at twice the depth, twice the length (the ratio is what
+    the flow fixes); a pair without points moves with the PoseNet."""
+    from monopcc.method.steps import triangulation_scale, two_view_motion
+    scene, length, unit, points = _triangulated_plane()
     points = torch.cat([points, torch.full((1, 5, 3), float("nan"))], dim=1)  # padding rows are ignored
     torch.testing.assert_close(triangulation_scale(scene.depth_target, points), length[None])
     torch.testing.assert_close(triangulation_scale(2 * scene.depth_target, points), 2 * length[None])
@@ -362,15 +368,8 @@ def test_scale_anchor_holds_the_depth_scale_that_a_triangulated_length_leaves_fr
     """With the triangulated length, the plane scene's photometric term is the same at D and at 1.5·D (the warp
     scales its length with the depth): nothing in it fixes the scale. The anchor term is there only then, is
     larger at the scale farther from √(min · max) and its gradient pulls the depth towards it."""
-    from plane_scene import make_plane_scene
-    scene = make_plane_scene()
-    length = scene.T_target_to_source[:, :3, 3].norm()
-    unit = scene.T_target_to_source.clone()
-    unit[:, :3, 3] /= length
-    height, width = scene.depth_target.shape[-2:]
-    ys, xs = torch.meshgrid(torch.arange(3, height, 7.0), torch.arange(2, width, 9.0), indexing="ij")
-    z = scene.depth_target[0, 0, ys.long(), xs.long()] / length
-    points = torch.stack([xs / (width - 1), ys / (height - 1), z], dim=-1).reshape(1, 1, -1, 3)
+    scene, _, unit, points = _triangulated_plane()
+    points = points[:, None]
     frames = torch.stack([scene.target, scene.source], dim=1)
     batch = {"frames": frames, "frames_aug": frames, "K": scene.K, "inv_K": scene.inv_K,
              "T_target_to_sources": unit[:, None], "motion_usable": torch.tensor([[True]]), "two_view_points": points}
