@@ -5,7 +5,8 @@ model's stored one, scored against the bag's ground-truth depth.
     .venv/bin/python benchmarks/metric_scale.py --bag BAG --model models/<file>.pt --rate 0.25
 
 The bag's images, camera_info and ground-truth odometry are played (at `--rate`) through depth_node on a
-loopback graph in this process, once with `scale_topic` = the odometry topic and once without; the published
+loopback graph in this process, with `scale_topic` = the odometry topic under each `scale_method`, and without
+it (the stored scale); the published
 depth is collected and scored per frame with `monopcc.evaluation.metrics.evaluate_depth_map`, over the frames
 from `--from-frame` on: metric Abs Rel (as published) and median-scaled Abs Rel (each frame at its own best
 scale). Also printed: the published depth's per-frame ratio median(truth) ÷ median(published) (1 = metric),
@@ -34,20 +35,22 @@ from benchmarks.common import SAMPLE_BAG, machine  # noqa: E402
 from monopcc.data.bag import CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT_TOPIC  # noqa: E402
 from monopcc.evaluation.metrics import evaluate_depth_map  # noqa: E402
 from monopcc.evaluation.scoring import EvalSettings, read_sequence  # noqa: E402
+from monopcc.inference.live import SCALE_WINDOWS  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path  # noqa: E402
 from monopcc.messages import stamp_to_ns  # noqa: E402
 from monopcc_ros.bag_play import BagPlayer  # noqa: E402
 from monopcc_ros.depth_node import DepthNode  # noqa: E402
 
 
-def play_through_node(bag: Path, model: Path, rate: float, scale_topic: str, backend: str) -> tuple[dict, str]:
+def play_through_node(bag: Path, model: Path, rate: float, scale_topic: str, scale_method: str,
+                      backend: str) -> tuple[dict, str]:
     """{stamp: published depth (H, W)} of one playback of `bag` through depth_node, and its scale at the end."""
     context = rclpy.Context()
     rclpy.init(context=context)
     executor = MultiThreadedExecutor(num_threads=3, context=context)
     overrides = [Parameter(name, value=value) for name, value in (
         ("model", str(model)), ("backend", backend), ("image_transport", "compressed"), ("scale_topic", scale_topic),
-        ("summary_period", 0.0), ("publish_points", False), ("publish_colored", False))]
+        ("scale_method", scale_method), ("summary_period", 0.0), ("publish_points", False), ("publish_colored", False))]
     node = DepthNode(context=context, parameter_overrides=overrides,
                      cli_args=["--ros-args", "-r", "image:=/endoscope/image_raw", "-r", f"camera_info:={CAMERA_INFO_TOPIC}"])
     client = rclpy.create_node("metric_scale", context=context)
@@ -121,8 +124,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.backend}), model {model}; scored: frames {args.from_frame}… that depth_node published, ground truth "
           f"in ({settings.gt_min_depth:g}, {settings.gt_max_depth:g}) m")
     results = {}
-    for label, topic in (("scale_topic " + ODOM_GT_TOPIC, ODOM_GT_TOPIC), ("stored scale", "")):
-        depth, summary = play_through_node(args.bag, model, args.rate, topic, args.backend)
+    runs = [(f"scale_topic, {method}", ODOM_GT_TOPIC, method) for method in SCALE_WINDOWS]
+    runs.append(("stored scale", "", "posenet"))
+    for label, topic, method in runs:
+        depth, summary = play_through_node(args.bag, model, args.rate, topic, method, args.backend)
         print(f"{label}: {summary}")
         results[label] = score({s: d for s, d in depth.items() if s in scored and s in truth}, truth, settings)
     print(f"{'':32s} {'frames':>6s} {'metric Abs Rel':>15s} {'median-scaled':>14s} {'ratio':>7s} "

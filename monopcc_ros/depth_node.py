@@ -11,7 +11,10 @@ service `~/reset_odom` (std_srvs/Trigger), e.g. `/depth_node/reset_odom`.
 Metric scale: depth, points and odom are at the model's stored scale, or, with `scale_topic`, at the scale
 measured live from the camera's recorded trajectory on that topic (nav_msgs/Odometry or
 geometry_msgs/PoseStamped, `scale_topic_type`; robot kinematics with a hand-eye calibration, or a tracker):
-the recorded path length ÷ the PoseNet's over the last `scale_window` moving frames, matched by stamp. While
+the recorded path length ÷ the path in model units over the last `scale_window` moving frames, matched by
+stamp: with `scale_method` triangulation, the two-view translation between the frames (optical flow at the
+image's size) aligned with each frame's depth, which follows the depth's own scale frame by frame; with
+posenet, the PoseNet's translations (cheaper, but blind to the depth's frame-to-frame scale). While
 the topic is silent or the camera still, the last good scale holds, else the stored one; /diagnostics says
 which, and the log says when that changes. Poses in another frame, with zero stamps or stamps that go back
 are refused (logged, rate-limited).
@@ -62,10 +65,11 @@ from monopcc.data.images import ImageDecodeError
 from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
-from monopcc.inference.live import (OdometryChain, OdometryScale, ScaleEstimate, camera_rays, frame_intrinsics,
-                                    mask_depth_range, output_size, resize_colours, stamp_age, too_soon)
+from monopcc.inference.live import (SCALE_WINDOWS, OdometryChain, OdometryScale, ScaleEstimate, camera_rays,
+                                    frame_intrinsics, mask_depth_range, output_size, resize_colours, stamp_age,
+                                    too_soon, two_view_length)
 from monopcc.inference.model_file import bundled_model_path, resolve_model
-from monopcc.messages import K_normalised_from_camera_info, pose_matrix, stamp_to_ns
+from monopcc.messages import K_normalised_from_camera_info, K_pixels, pose_matrix, stamp_to_ns
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats
@@ -121,7 +125,12 @@ PARAMETERS = {
     "scale_topic_type": ("odometry", "message type of scale_topic: odometry (nav_msgs/Odometry, child_frame_id the "
                                      "image's frame_id) | pose_stamped (geometry_msgs/PoseStamped of the image's camera)",
                          {}),
-    "scale_window": (30, "moving frames over which the scale is measured", _int_range(1, 600)),
+    "scale_method": ("triangulation", "how far the camera went in model units, against the recorded poses: "
+                                      "triangulation (two-view flow aligned with the frame's depth: metric depth "
+                                      "frame by frame, costs optical flow per frame) | posenet (the PoseNet's "
+                                      "translation)", {}),
+    "scale_window": (0, "moving frames over which the scale is measured; 0 = the method's own (triangulation "
+                        f"{SCALE_WINDOWS['triangulation']}, posenet {SCALE_WINDOWS['posenet']})", _int_range(0, 600)),
     "scale_min_motion": (2e-4, "frames whose recorded translation is below this (m) are left out of the scale",
                          _float_range(0.0, 1.0)),
     "scale_max_age": (2.0, "seconds without a matched moving frame after which the last good scale holds",
@@ -150,8 +159,8 @@ STARTUP = ("model", "device", "backend", "input_width", "input_height", "depth_u
 REPORTED = {"resolved_backend": "the backend the engine runs (what `backend: auto` resolved to)",
             "resolved_device": "the device the engine runs on (what `device: auto` resolved to)"}
 CHOICES = {"device": None, "backend": BACKENDS, "depth_unit": ("auto", "m", "mm"), "image_transport": ("raw", "compressed"),
-           "scale_topic_type": tuple(SCALE_TYPES)}
-SCALE = ("scale_topic", "scale_topic_type", "scale_window", "scale_min_motion", "scale_max_age")  # restart the scale
+           "scale_topic_type": tuple(SCALE_TYPES), "scale_method": tuple(SCALE_WINDOWS)}
+SCALE = ("scale_topic", "scale_topic_type", "scale_method", "scale_window", "scale_min_motion", "scale_max_age")  # restart the scale
 
 
 def check_device(value: str) -> str | None:
@@ -350,7 +359,8 @@ class DepthNodeCore:
     def _start_scale(self) -> None:
         """(Re)subscribe to scale_topic and measure the scale afresh, starting from the stored one."""
         self._stop_scale()
-        window = self.param("scale_window")
+        window = self.param("scale_window") or SCALE_WINDOWS[self.param("scale_method")]
+        self._scale_previous = None  # (stamp, RGB) of the last frame, for the two-view translation
         with self._scale_lock:
             self.scale = OdometryScale(self.engine.metres_per_depth, window=window, min_frames=min(5, window),
                                        min_motion=self.param("scale_min_motion"), max_age_s=self.param("scale_max_age"))
@@ -589,10 +599,11 @@ class DepthNodeCore:
         if restarts:
             with self._scale_lock:
                 self.scale.reset()
+            self._scale_previous = None
         previous_stamp = self.odometry.last_stamp_ns
-        prediction = self.engine.infer(rgb, output_size=(out_h, out_w),
-                                       pose=self.param("publish_odom") or bool(self._scale_input))
-        scale = self._measure_scale(previous_stamp, stamp, prediction.T_prev_to_curr)
+        posenet_scale = self._scale_input is not None and self.param("scale_method") == "posenet"
+        prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom") or posenet_scale)
+        scale = self._measure_scale(previous_stamp, stamp, self._travelled(stamp, rgb, prediction, K_normalised))
         depth = prediction.depth
         if scale.value != self.engine.metres_per_depth:
             depth *= np.float32(scale.value / self.engine.metres_per_depth)
@@ -621,12 +632,26 @@ class DepthNodeCore:
         age = stamp_age(self.get_clock().now().nanoseconds, stamp)
         self.stats.record_processed(received, started, published, prediction.forward, age)
 
-    def _measure_scale(self, previous_stamp: int | None, stamp: int, motion: np.ndarray | None) -> ScaleEstimate:
-        """This frame's scale (metres per model unit), with its PoseNet motion since `previous_stamp` added;
-        logs when its source changes."""
+    def _travelled(self, stamp: int, rgb: np.ndarray, prediction, K_normalised: np.ndarray) -> float | None:
+        """How far the camera went since the previous frame in model units, by scale_method (before the scale is
+        applied to `prediction`); None when there is no scale_topic or no usable measure."""
+        if self._scale_input is None:
+            return None
+        if self.param("scale_method") == "posenet":
+            T = prediction.T_prev_to_curr
+            return None if T is None else float(np.linalg.norm(T[:3, 3]))
+        previous, self._scale_previous = self._scale_previous, (stamp, rgb)
+        if previous is None or previous[1].shape != rgb.shape:
+            return None
+        return two_view_length(rgb, previous[1], K_pixels(K_normalised, *rgb.shape[:2]),
+                               prediction.depth / np.float32(self.engine.metres_per_depth))
+
+    def _measure_scale(self, previous_stamp: int | None, stamp: int, travelled: float | None) -> ScaleEstimate:
+        """This frame's scale (metres per model unit), with `travelled` (model units) since `previous_stamp`
+        added; logs when its source changes."""
         with self._scale_lock:
-            if motion is not None and previous_stamp is not None:
-                self.scale.add_motion(previous_stamp, stamp, motion)
+            if travelled is not None and previous_stamp is not None:
+                self.scale.add_length(previous_stamp, stamp, travelled)
             estimate = self.scale.estimate(stamp)
         scale_input = self._scale_input
         if scale_input is not None and estimate.source != self.scale_estimate.source:

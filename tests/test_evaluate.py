@@ -156,8 +156,9 @@ def test_corruption_report_and_degradation_test(bag, tmp_path):
 
 def test_scale_from_odometry_scores_metric_depth_at_the_scale_of_the_recorded_poses(tmp_path, capsys):
     """`monopcc-evaluate --scale-from-odometry` on the sample bag: the first frame takes the stored scale, later
-    ones the scale measured from the bag's odometry and the PoseNet's motion (causally), and the summary gives
-    the metric Abs Rel from frame 30 on; median scaling is off."""
+    ones the scale measured from the bag's odometry and each frame's two-view length at its depth (causally;
+    the first pairs, which barely move, are flagged), and the summary gives the metric Abs Rel from frame 30 on;
+    median scaling is off."""
     from conftest import REPO
     report = tmp_path / "report"
     assert main([str(REPO / "bags" / "synthetic_colon"), "--model",
@@ -167,5 +168,5 @@ def test_scale_from_odometry_scores_metric_depth_at_the_scale_of_the_recorded_po
     assert "metric Abs Rel from frame 30 on, at the scale from the recorded poses" in printed
     rows, = json.loads((report / "per_frame.json").read_text()).values()
     assert rows[0]["scale_source"] == "stored" and rows[0]["ratio"] == 1.0
-    assert {r["scale_source"] for r in rows[10:]} == {"estimated"}
-    assert len({round(r["scale"], 6) for r in rows[10:]}) > 5  # it follows the recording, frame by frame
+    assert {r["scale_source"] for r in rows[15:]} == {"estimated"}
+    assert len({round(r["scale"], 6) for r in rows[15:]}) > 5  # it follows the recording, frame by frame

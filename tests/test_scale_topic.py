@@ -49,7 +49,8 @@ def _robot(graph, model):
     """depth_node on `model` with scale_topic /robot/camera_odom, and a robot node publishing images and those
     poses: (node, robot node, the diagnostics it receives, image publisher, pose publisher)."""
     context, add = graph
-    node = add(_depth_node(context, model, scale_topic="/robot/camera_odom", diagnostics_period=0.2))
+    node = add(_depth_node(context, model, scale_topic="/robot/camera_odom", scale_method="posenet",
+                           diagnostics_period=0.2))
     client = add(rclpy.create_node("robot", context=context))
     statuses = _statuses(client)
     images = client.create_publisher(Image, "image", 10)
@@ -68,24 +69,30 @@ def _miscalibrated_bundled_model(path):
     return path, payload["metric_scale"]
 
 
-def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph, tmp_path):
+@pytest.mark.parametrize("method, window, depth_bound, odom_bounds", [
+    ("triangulation", 1, 1.15, (0.8, 1.25)), ("posenet", 20, 1.5, (0.9, 1.1))])
+def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph, tmp_path, method, window,
+                                                                         depth_bound, odom_bounds):
     """The bundled model stored at 3× its scale, the sample bag played with its ground-truth odometry on
-    scale_topic: from frame 30 on, the published odometry's path length is the true one within 10 %, and the
-    published depth's median ratio to the ground truth within 1.5× of 1 (at the stored scale: about 3 and
-    1/3; the bundled PoseNet's translation is about 15 % larger in scale than its depth on this bag, see
-    benchmarks/metric_scale.py); the points are the depth's."""
+    scale_topic: from frame 30 on, the published depth's median ratio to the ground truth and the published
+    odometry's path length ÷ the true one lie within the bounds (at the stored scale both are about 3 or 1/3).
+    With triangulation the scale follows the depth's own, frame by frame (its bound is tight; the odometry
+    then carries the PoseNet's own path error); with posenet it follows the PoseNet's path over 30 frames (its
+    odometry's bound is tight; the depth's scale drifts from the PoseNet's, see benchmarks/metric_scale.py).
+    The points are the depth's."""
     context, add = graph
     model, stored = _miscalibrated_bundled_model(tmp_path / "miscalibrated.pt")
     node = add(_depth_node(context, model, remap=[("image", "/endoscope/image_raw"),
                                                   ("camera_info", CAMERA_INFO_TOPIC)],
-                           image_transport="compressed", scale_topic=ODOM_GT_TOPIC, diagnostics_period=0.5))
+                           image_transport="compressed", scale_topic=ODOM_GT_TOPIC, scale_method=method,
+                           diagnostics_period=0.5))
     client = add(rclpy.create_node("viewer", context=context))
     statuses = _statuses(client)
     depth, odom, points = {}, {}, {}
     client.create_subscription(Image, "/depth/image_rect", lambda m: depth.update({stamp_to_ns(m.header.stamp): m}), 200)
     client.create_subscription(Odometry, "/odom", lambda m: odom.update({stamp_to_ns(m.header.stamp): m}), 200)
     client.create_subscription(PointCloud2, "/points", lambda m: points.update({stamp_to_ns(m.header.stamp): m}), 200)
-    player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, rate=0.25,
+    player = BagPlayer(rclpy.create_node("player", context=context), SAMPLE_BAG, rate=0.15,
                        topics=[COMPRESSED_IMAGE_TOPIC, CAMERA_INFO_TOPIC, ODOM_GT_TOPIC])
     assert player.wait_for_subscribers(10.0)
     assert wait_for(lambda: all(p.get_subscription_count() for p in (node.depth_pub, node.odom_pub, node.points_pub)),
@@ -112,8 +119,8 @@ def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph,
     last = statuses[-1]
     print(f"stored {stored:.4g} m per unit, measured {last['scale (m per model unit)']}; from frame 30: true/published "
           f"depth (median) {depth_ratio:.3f}, published/true path length {odom_ratio:.3f}")
-    assert last["scale source"] == "estimated" and int(last["scale frames used"]) >= 20, last
-    assert 0.9 < odom_ratio < 1.1 and 1 / 1.5 < depth_ratio < 1.5
+    assert last["scale source"] == "estimated" and int(last["scale frames used"]) >= window, last
+    assert odom_bounds[0] < odom_ratio < odom_bounds[1] and 1 / depth_bound < depth_ratio < depth_bound
     stamp = max(set(points) & set(depth))
     cloud = np.frombuffer(points[stamp].data, "<f4").reshape(-1, points[stamp].point_step // 4)
     np.testing.assert_array_equal(cloud[:, 2], np.frombuffer(depth[stamp].data, "<f4"))  # z
@@ -219,6 +226,7 @@ def test_poses_in_another_frame_or_with_bad_stamps_are_refused_and_the_node_runs
     assert wait_for(lambda: node.scale.pose_stamps == [8 * 10**9], 10.0)
     for name, value, reason in (("scale_topic_type", "twist", "scale_topic_type must be one of odometry, pose_stamped"),
                                 ("scale_topic", "bad topic", "scale_topic: Invalid topic name"),
-                                ("scale_window", 0, "")):
+                                ("scale_method", "imu", "scale_method must be one of triangulation, posenet"),
+                                ("scale_window", -1, "")):
         result = node.set_parameters([Parameter(name, value=value)])[0]
         assert not result.successful and reason in result.reason, result.reason

@@ -43,6 +43,7 @@ from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory, degradation_test,
                                         evaluate_corruptions, evaluate_model, paired_test)
 from monopcc.evaluation.visualize import colorize_depth, colorize_error
+from monopcc.inference.live import SCALE_WINDOWS
 from monopcc.inference.model_file import resolve_model
 
 SETTLED_FRAMES = 30  # --scale-from-odometry: frames the live scale gets before it is scored on its own
@@ -198,9 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--report", type=Path, default=Path("out/evaluation"), help="report folder")
     parser.add_argument("--no-median-scaling", action="store_true", help="metric models: no per-frame scaling")
     parser.add_argument("--scale-from-odometry", action="store_true",
-                        help="metric depth at the scale measured live from the bag's recorded camera poses and the "
-                             "PoseNet's motion, as depth_node's scale_topic does (implies --no-median-scaling); the "
-                             f"summary adds the metric Abs Rel from frame {SETTLED_FRAMES} on")
+                        help="metric depth at the scale measured live from the bag's recorded camera poses, as "
+                             "depth_node's scale_topic does (implies --no-median-scaling); the summary adds the "
+                             f"metric Abs Rel from frame {SETTLED_FRAMES} on")
+    parser.add_argument("--scale-method", choices=sorted(SCALE_WINDOWS), default=EvalSettings().scale_method,
+                        help="with --scale-from-odometry: the path in model units from two-view geometry at each "
+                             "frame's depth (triangulation) or the PoseNet's (posenet), as depth_node's scale_method")
     parser.add_argument("--dataset", choices=sorted(DATASET_CAPS), help="use that dataset's ground-truth cap")
     parser.add_argument("--gt-max-depth", type=float, help="ground-truth cap in metres (overrides --dataset)")
     parser.add_argument("--gt-min-depth", type=float, default=1e-3, help="ground-truth minimum in metres")
@@ -221,7 +225,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     cap = args.gt_max_depth if args.gt_max_depth is not None else DATASET_CAPS.get(args.dataset, float("inf"))
     settings = EvalSettings(median_scaling=not (args.no_median_scaling or args.scale_from_odometry),
-                            scale_from_odometry=args.scale_from_odometry, gt_min_depth=args.gt_min_depth,
+                            scale_from_odometry=args.scale_from_odometry, scale_method=args.scale_method,
+                            gt_min_depth=args.gt_min_depth,
                             gt_max_depth=cap, frame_step=args.frame_step, max_frames=args.max_frames,
                             pictures=args.pictures, image_topic=args.image_topic, depth_topic=args.depth_topic,
                             pose_topic=args.pose_topic, device=args.device)

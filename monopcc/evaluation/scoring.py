@@ -20,13 +20,13 @@ import numpy as np
 import torch
 from torch import nn
 
-from monopcc.data.bag import (COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC,
-                              ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
+from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
+                              IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
-from monopcc.inference.live import OdometryScale
-from monopcc.messages import pose_from_odometry
+from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, two_view_length
+from monopcc.messages import K_normalised_from_camera_info, K_pixels, pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
                                         evaluate_pose_snippets, local_motions, path_length_ratios, range_saturation)
 
@@ -110,6 +110,7 @@ class EvalSettings:
     pose_topic: str | None = None
     device: str = "cpu"
     scale_from_odometry: bool = False  # metric depth at the scale `OdometryScale` measures live from the poses
+    scale_method: str = "triangulation"  # how it measures the path in model units (`SCALE_WINDOWS`)
 
 
 @dataclass
@@ -118,6 +119,7 @@ class SequenceFrame:
     image: np.ndarray                # (H,W,3) uint8 RGB
     depth: np.ndarray | None         # (H,W) metres, NaN invalid
     odom_T_cam: np.ndarray | None    # (4,4)
+    K_normalised: np.ndarray | None = None  # (3,3), the bag's first CameraInfo
 
 
 def _pick_topic(reader: BagReader, given: str | None, candidates: tuple, required: bool) -> str | None:
@@ -138,6 +140,9 @@ def read_sequence(bag: str | Path, settings: EvalSettings) -> list[SequenceFrame
         image_topic = _pick_topic(reader, settings.image_topic, (IMAGE_TOPIC, COMPRESSED_IMAGE_TOPIC), True)
         depth_topic = _pick_topic(reader, settings.depth_topic, (DEPTH_GT_TOPIC, COMPRESSED_DEPTH_GT_TOPIC), False)
         pose_topic = _pick_topic(reader, settings.pose_topic, (ODOM_GT_TOPIC,), False)
+        info_topic = _pick_topic(reader, None, (CAMERA_INFO_TOPIC,), False)
+        K_normalised = next((K_normalised_from_camera_info(m) for _, _, m in reader.messages([info_topic])), None) \
+            if info_topic else None
         images, depths, poses = [], {}, {}
         for topic, _, raw in reader.raw_messages([t for t in (image_topic, depth_topic, pose_topic) if t]):
             stamp = header_stamp_ns(raw)
@@ -150,7 +155,7 @@ def read_sequence(bag: str | Path, settings: EvalSettings) -> list[SequenceFrame
         images = sorted(images, key=lambda item: item[0])[::settings.frame_step][:settings.max_frames]
         return [SequenceFrame(stamp, image_from_msg(deserialize(raw, reader.topics[image_topic])),
                               depth_from_msg(deserialize(depths[stamp], reader.topics[depth_topic]))
-                              if stamp in depths else None, poses.get(stamp))
+                              if stamp in depths else None, poses.get(stamp), K_normalised)
                 for stamp, raw in images]
 
 
@@ -190,20 +195,35 @@ def network_input(images: list, model, device) -> torch.Tensor:
 
 def odometry_scales(model, frames: list, settings: EvalSettings) -> list[tuple[float, str]]:
     """Per frame, the metric scale (metres per model unit) and its source that `OdometryScale` gives a node fed
-    the bag's recorded poses and the model's PoseNet motion up to that frame (causal: as live)."""
+    the bag's recorded poses and, by `settings.scale_method`, each frame's `two_view_length` at its depth or
+    the model's PoseNet motion, up to that frame (causal: as live; depth_node computes the same)."""
     if any(f.odom_T_cam is None for f in frames):
         raise ValueError("scale_from_odometry needs a recorded pose for every frame (the bag's odometry topic)")
+    if settings.scale_method not in SCALE_WINDOWS:
+        raise ValueError(f"scale_method must be one of {', '.join(SCALE_WINDOWS)}, got {settings.scale_method!r}")
     images = torch.cat([network_input([f.image for f in frames[i:i + settings.batch_size]], model, "cpu")
                         for i in range(0, len(frames), settings.batch_size)])
-    local = np.concatenate([predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1]
-                                                .to(settings.device))
-                            for i in range(0, len(images) - 1, settings.batch_size)]) if len(frames) > 1 else []
-    estimator = OdometryScale(metres_per_model_unit(model))
+    if settings.scale_method == "posenet":
+        lengths = [None] + [float(np.linalg.norm(T[:3, 3])) for T in np.concatenate(
+            [predict_local_poses(model.pose_net, images[i:i + settings.batch_size + 1].to(settings.device))
+             for i in range(0, len(images) - 1, settings.batch_size)])] if len(frames) > 1 else [None]
+    else:
+        lengths = [None]
+        for index in range(1, len(frames)):
+            frame = frames[index]
+            disparity = predict_disparity(model.depth_net, images[index:index + 1].to(settings.device),
+                                          model.min_depth, model.max_depth)[0]
+            depth = 1.0 / cv2.resize(disparity, frame.image.shape[1::-1], interpolation=cv2.INTER_LINEAR)
+            K = frame.K_normalised if frame.K_normalised is not None else model.K_normalised
+            lengths.append(two_view_length(frame.image, frames[index - 1].image, K_pixels(K, *frame.image.shape[:2]),
+                                           depth))
+    estimator = OdometryScale(metres_per_model_unit(model), window=SCALE_WINDOWS[settings.scale_method],
+                              min_frames=min(5, SCALE_WINDOWS[settings.scale_method]))
     scales = []
     for index, frame in enumerate(frames):
         estimator.add_pose(frame.stamp_ns, frame.odom_T_cam)
-        if index > 0:
-            estimator.add_motion(frames[index - 1].stamp_ns, frame.stamp_ns, local[index - 1])
+        if lengths[index] is not None:
+            estimator.add_length(frames[index - 1].stamp_ns, frame.stamp_ns, lengths[index])
         estimate = estimator.estimate(frame.stamp_ns)
         scales.append((estimate.value, estimate.source))
     return scales

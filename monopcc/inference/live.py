@@ -8,9 +8,12 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import torch
 from scipy.spatial.transform import Rotation
 
+from monopcc.data.two_view import TwoViewError, estimate_motion
 from monopcc.messages import NS_PER_S, K_pixels
+from monopcc.method.steps import triangulation_scale
 
 
 def too_soon(now: float, last: float, max_rate: float) -> bool:
@@ -136,6 +139,28 @@ class OdometryChain:
         return step
 
 
+# How `OdometryScale` measures the path in model units, and each method's window (moving frames): the two-view
+# translation aligned with the frame's depth (`two_view_length`), or the PoseNet's translation. Measured:
+# benchmarks/RESULTS.md, "Metric scale from the robot".
+SCALE_WINDOWS = {"triangulation": 1, "posenet": 30}
+
+
+def two_view_length(rgb: np.ndarray, previous_rgb: np.ndarray, K: np.ndarray, depth: np.ndarray) -> float | None:
+    """How far the camera went from the previous frame to this one, in the units of this frame's `depth` (H,W):
+    the two-view translation of the pair (`monopcc.data.two_view.estimate_motion`, frames (H,W,3) uint8 RGB,
+    pixel K (3,3)) at the length that aligns its triangulated inliers with `depth`
+    (`monopcc.method.steps.triangulation_scale`); None for a pair two-view geometry flags or cannot use."""
+    try:
+        motion = estimate_motion(rgb, previous_rgb, K)
+    except TwoViewError:  # e.g. a blank frame: no measure for this one
+        return None
+    if not motion.usable:
+        return None
+    length = float(triangulation_scale(torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None],
+                                       torch.from_numpy(motion.points_target).float()[None])[0])
+    return length if np.isfinite(length) else None
+
+
 @dataclass
 class ScaleEstimate:
     """Metres per model depth unit, and where the value comes from: "estimated" (from the recorded
@@ -151,8 +176,10 @@ class ScaleEstimate:
 class OdometryScale:
     """The metric scale of a model's depth and odometry, measured live from a recorded camera trajectory (robot
     kinematics with a hand-eye calibration, or a tracker): over the last `window` moving frames, the distance
-    the recorded poses travelled ÷ the distance the PoseNet's translations travelled between the same stamps
-    (the depth and the PoseNet's translation share one unit). A ratio of path lengths, not a median of
+    the recorded poses travelled ÷ the distance the frames say the camera went in model units between the same
+    stamps: the PoseNet's translations (`add_motion`; the depth and the PoseNet's translation share one unit),
+    or the two-view translation aligned with each frame's depth (`add_length`), which follows the depth's own
+    scale frame by frame. A ratio of path lengths, not a median of
     per-frame ratios: one frame's PoseNet translation is noisy, and dividing by it biases the ratio. Recorded poses are matched to the frames' stamps within `tolerance_s`;
     frames whose recorded translation is below `min_motion` metres are left out (their ratio is noise). A motion
     whose poses have not arrived yet (live, a pose may come after its frame) waits until the recorded stamps pass
@@ -193,12 +220,16 @@ class OdometryScale:
         return self.poses[index] if abs(self.pose_stamps[index] - stamp_ns) <= self.tolerance_ns else None
 
     def add_motion(self, previous_stamp_ns: int, stamp_ns: int, T_prev_to_curr: np.ndarray) -> bool:
-        """The PoseNet's motion (4, 4), model units, between two frames; True when it gave a ratio at once
-        (else it waits for its poses, or is left out)."""
-        predicted = float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
-        if predicted <= 0:
+        """The PoseNet's motion (4, 4), model units, between two frames: `add_length` of its translation."""
+        return self.add_length(previous_stamp_ns, stamp_ns, float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3])))
+
+    def add_length(self, previous_stamp_ns: int, stamp_ns: int, predicted: float) -> bool:
+        """How far the camera went between two frames in model units (the PoseNet's translation, or the
+        triangulated length at the depth, `monopcc.method.steps.triangulation_scale`); True when it gave a
+        ratio at once (else it waits for its poses, or is left out)."""
+        if not predicted > 0:  # also NaN: no length
             return False
-        self.waiting.append((int(previous_stamp_ns), int(stamp_ns), predicted))
+        self.waiting.append((int(previous_stamp_ns), int(stamp_ns), float(predicted)))
         del self.waiting[:-self.window]
         return int(stamp_ns) in self._match_waiting()
 
