@@ -162,7 +162,7 @@ def test_monopcc_train_with_flow_motion_trains_on_a_bag_without_poses(tmp_path, 
     cached = sorted((tmp_path / "cache" / "two_view").glob("*.npz"))
     assert len(cached) == 1
     written = cached[0].stat().st_mtime_ns
-    assert main(common + ["--run-dir", str(tmp_path / "again"), "--flow-fallback", "skip", "--validate-every", "0"]) == 0
+    assert main(common + ["--run-dir", str(tmp_path / "again"), "--flow-fallback", "posenet", "--validate-every", "0"]) == 0
     assert cached[0].stat().st_mtime_ns == written
 
 

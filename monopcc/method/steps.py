@@ -78,8 +78,8 @@ class LossConfig:
     the batch's two-view motion of optical flow ("flow": rotation and translation direction). flow_length:
     the translation's length is the PoseNet's ("posenet"), or the scale that aligns the pair's triangulated
     inliers with the current D_t ("triangulation", as TrianFlow). flow_fallback: pairs that two-view geometry
-    flagged move with the PoseNet's motion ("posenet"), or are left out of the training set ("skip", applied
-    by the dataset). scale_anchor: with flow and a triangulated length, where the warps leave the depth's global
+    flagged are left out of the training set ("skip", applied by the dataset), or move with the PoseNet's motion
+    ("posenet"). scale_anchor: with flow and a triangulated length, where the warps leave the depth's global
     scale free, the weight of `scale_anchor_loss` towards the middle of the range, √(min_depth · max_depth) (0:
     the scale drifts; measured in benchmarks/RESULTS.md).
     """
@@ -104,7 +104,7 @@ class LossConfig:
     normalise_depth: bool = False
     motion: str = "posenet"
     odometry_scale: float = 0.01
-    flow_fallback: str = "posenet"
+    flow_fallback: str = "skip"  # measured: trained better than the PoseNet's motion (benchmarks/RESULTS.md)
     flow_length: str = "triangulation"  # measured: far better than the PoseNet's length (benchmarks/RESULTS.md)
     scale_anchor: float = 0.1
 
