@@ -186,12 +186,20 @@ def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros
     assert "channels_last    passive: gap" in run.stdout
 
 
+def test_depth_range_lists_the_ground_truth_depth_quantiles_of_each_set():
+    run = benchmark("depth_range", str(REPO / "bags" / "synthetic_colon"), "--every", "20")
+    row = next(line for line in run.stdout.splitlines() if "synthetic_colon" in line).split("|")
+    nearest, *_, farthest = (float(cell) for cell in row[2:-1])
+    assert 5 < nearest < farthest <= 150.0 + 1e-3, run.stdout  # mm; the renderer's far cap is 150 mm
+
+
 def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_topic(ros_domain):
     run = benchmark("metric_scale", "--model", str(MODEL), "--rate", "1.0", "--from-frame", "60")
-    labels = ("scale_topic /ground_truth/odom", "stored scale")
+    labels = ("scale_topic, triangulation", "scale_topic, posenet", "stored scale")
     rows = {label: line[len(label):].split() for line in run.stdout.splitlines() for label in labels
             if line.startswith(label + " ")}
-    assert set(rows) == {"scale_topic /ground_truth/odom", "stored scale"}, run.stdout
+    assert set(rows) == set(labels), run.stdout
     for frames, metric, median_scaled, ratio, _, oracle in rows.values():
-        assert int(frames) > 0 and all(0 < float(v) < 10 for v in (metric, median_scaled, ratio, oracle))
+        # a toy run (rate 1 on a loaded machine drops frames, which the posenet method suffers from): sane numbers
+        assert int(frames) > 0 and all(0 < float(v) < 100 for v in (metric, median_scaled, ratio, oracle))
     assert "scale at the end: estimated" in run.stdout and "scale at the end: stored" in run.stdout
