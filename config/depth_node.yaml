@@ -22,7 +22,7 @@
     scale_method: triangulation  # the path in model units against the recorded one: triangulation (two-view flow
                              # aligned with each frame's depth: metric frame by frame, costs optical flow per frame)
                              # | posenet (the PoseNet's translation: cheaper, blind to the depth's per-frame scale)
-    scale_window: 0          # moving frames over which the scale is measured; 0 = the method's (1 | 30)
+    scale_window: 0          # moving frames over which the scale is measured; 0 = the method's (3 | 30)
     scale_min_motion: 0.0002  # metres; frames that move less are left out of the scale
     scale_max_age: 2.0       # seconds without a matched moving frame before the last good scale holds
     publish_depth: true      # `depth/image_rect` (32FC1 metres) and `depth/camera_info`

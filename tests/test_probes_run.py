@@ -204,3 +204,12 @@ def test_each_probe_names_its_question_and_the_results_section_with_the_answer(p
                 if line.startswith("#")]
     titles = re.findall(r'"([^"]+)"', answer)
     assert titles and all(any(title.lower() in heading for heading in headings) for title in titles), titles
+
+
+def test_scale_window_scores_each_window_and_flow_size_on_the_sample_bag():
+    run = probe("scale_window", str(REPO / "bags" / "synthetic_colon"), "--max-frames", "12", "--from-frame", "6",
+                "--windows", "1", "3", "--flow-scale", "1", "0.5")
+    rows = re.findall(r"flow at ([0-9.]+)× the image, window +(\d+): metric Abs Rel ([0-9.]+), ([0-9.]+)× the "
+                      r"median-scaled \((\d+) usable pairs\)", run.stdout)
+    assert [(r[0], r[1]) for r in rows] == [("1", "1"), ("1", "3"), ("0.5", "1"), ("0.5", "3")], run.stdout
+    assert all(0 < float(r[2]) < 1 and float(r[3]) > 0 and 0 < int(r[4]) <= 11 for r in rows), run.stdout

@@ -70,7 +70,7 @@ def _miscalibrated_bundled_model(path):
 
 
 @pytest.mark.parametrize("method, window, depth_bound, odom_bounds", [
-    ("triangulation", 1, 1.15, (0.8, 1.25)), ("posenet", 20, 1.5, (0.9, 1.1))])
+    ("triangulation", 3, 1.15, (0.8, 1.25)), ("posenet", 20, 1.5, (0.9, 1.1))])
 def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph, tmp_path, method, window,
                                                                          depth_bound, odom_bounds):
     """The bundled model stored at 3× its scale, the sample bag played with its ground-truth odometry on

@@ -142,7 +142,7 @@ class OdometryChain:
 # How `OdometryScale` measures the path in model units, and each method's window (moving frames): the two-view
 # translation aligned with the frame's depth (`two_view_length`), or the PoseNet's translation. Measured:
 # benchmarks/RESULTS.md, "Metric scale from the robot".
-SCALE_WINDOWS = {"triangulation": 1, "posenet": 30}
+SCALE_WINDOWS = {"triangulation": 3, "posenet": 30}
 
 
 def two_view_length(rgb: np.ndarray, previous_rgb: np.ndarray, K: np.ndarray, depth: np.ndarray) -> float | None:
