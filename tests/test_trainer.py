@@ -214,16 +214,41 @@ def test_initial_depth_outside_the_depth_range_is_refused():
         TrainConfig(initial_depth=200.0)
 
 
-def test_init_depth_from_takes_the_depth_net_alone(tiny_bag, tmp_path):
-    """`--init-depth-from` over a 0-step run: the exported DepthNet is the source's, the PoseNet is not."""
+def _source_model(path, bag, **settings):
+    """A model file of width-8 lite nets (seeded) for `--init-from` tests; `settings` go to export_model."""
     from monopcc.inference.model_file import export_model
     from monopcc.networks import build_depth_net
     from monopcc.networks.pose import PoseNet
     torch.manual_seed(1)
-    source = tmp_path / "source.pt"
-    export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
-                 depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=H, input_width=W,
-                 K_normalised=_dataset(tiny_bag).bags[0].K_normalised[0], min_depth=0.1, max_depth=100.0)
+    return export_model(path, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
+                        depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=H, input_width=W,
+                        K_normalised=_dataset(bag).bags[0].K_normalised[0],
+                        **{"min_depth": 0.1, "max_depth": 100.0, **settings})
+
+
+def test_a_fine_tune_keeps_the_source_file_s_depth_limits_and_odometry_scale_unless_given(tiny_bag, tmp_path):
+    """`--init-from` a file of limits 0.02–30 at 0.05 m per unit: without the flags the run takes them (and, with
+    --motion odometry, that scale), printing so; a flag given wins."""
+    source = _source_model(tmp_path / "source.pt", tiny_bag, min_depth=0.02, max_depth=30.0, metric_scale=0.05)
+    base = [sys.executable, "-m", "training.train", str(tiny_bag), "--threads", "1", "--height", str(H), "--width",
+            str(W), "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}', "--pose-net-kwargs", '{"width": 8}',
+            "--batch-size", "2", "--warmup-steps", "0", "--followup-steps", "0", "--no-progress", "--init-from",
+            str(source)]
+    done = subprocess.run(base + ["--run-dir", str(tmp_path / "kept"), "--motion", "odometry"], cwd=REPO,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "min_depth 0.02, max_depth 30, odometry_scale 0.05 (the file's" in done.stderr
+    loss = json.loads((tmp_path / "kept" / "config.json").read_text())["train"]["loss"]
+    assert (loss["min_depth"], loss["max_depth"], loss["odometry_scale"]) == pytest.approx((0.02, 30.0, 0.05))
+    assert "refitted" not in done.stdout
+    _run(base + ["--run-dir", str(tmp_path / "given"), "--max-depth", "50"])
+    loss = json.loads((tmp_path / "given" / "config.json").read_text())["train"]["loss"]
+    assert (loss["min_depth"], loss["max_depth"]) == pytest.approx((0.02, 50.0))
+
+
+def test_init_depth_from_takes_the_depth_net_alone(tiny_bag, tmp_path):
+    """`--init-depth-from` over a 0-step run: the exported DepthNet is the source's, the PoseNet is not."""
+    source = _source_model(tmp_path / "source.pt", tiny_bag)
     _run([sys.executable, "-m", "training.train", str(tiny_bag), "--run-dir", str(tmp_path / "run"), "--threads",
           "1", "--height", str(H), "--width", str(W), "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}',
           "--pose-net-kwargs", '{"width": 8}', "--batch-size", "2", "--warmup-steps", "0", "--followup-steps", "0",
@@ -237,14 +262,7 @@ def test_a_depth_net_from_a_file_of_other_depth_limits_is_refitted_to_the_run_s(
     """`--init-depth-from` a file stating 0.1–100 m with `--min-depth 0.01 --max-depth 20` (model units, the
     source's): the refit is printed and the exported DepthNet gives the source's depths under the new limits,
     where the source's weights unchanged would give other depths."""
-    from monopcc.inference.model_file import export_model
-    from monopcc.networks import build_depth_net
-    from monopcc.networks.pose import PoseNet
-    torch.manual_seed(1)
-    source = tmp_path / "source.pt"
-    export_model(source, build_depth_net("lite", width=8), PoseNet(width=8), depth_net_name="lite",
-                 depth_net_kwargs={"width": 8}, pose_net_kwargs={"width": 8}, input_height=H, input_width=W,
-                 K_normalised=_dataset(tiny_bag).bags[0].K_normalised[0], min_depth=0.1, max_depth=100.0)
+    source = _source_model(tmp_path / "source.pt", tiny_bag)
     out = _run([sys.executable, "-m", "training.train", str(tiny_bag), "--run-dir", str(tmp_path / "run"),
                 "--threads", "1", "--height", str(H), "--width", str(W), "--depth-net", "lite", "--depth-net-kwargs",
                 '{"width": 8}', "--pose-net-kwargs", '{"width": 8}', "--batch-size", "2", "--warmup-steps", "0",

@@ -40,6 +40,7 @@ from monopcc.data.spec import DataSpec
 from monopcc.data.synthetic import PERTURBATIONS
 from monopcc.method.steps import LossConfig
 from monopcc.training.checkpoint import CheckpointError, latest_checkpoint
+from monopcc.training.init_weights import source_depth_range
 from monopcc.training.recipes import RECIPES, resolve
 from monopcc.training.run import run_training
 from monopcc.training.trainer import checkpoint_config
@@ -182,9 +183,21 @@ def _given_settings(args) -> tuple[dict, dict]:
 
 
 def _config_from_args(args, base: TrainConfig | None = None) -> TrainConfig:
-    """`base` (a resumed run's settings) or the recipe's, with the settings given on the command line."""
+    """`base` (a resumed run's settings) or the recipe's, with the settings given on the command line; a DepthNet
+    from a model file keeps that file's depth limits (and, with --motion odometry, its scale) unless given."""
     settings, loss = _given_settings(args)
     if base is None:
+        source = args.init_depth_from or args.init_from
+        kept = source_depth_range(source) if source else None
+        if kept is not None:
+            defaults = {"min_depth": kept[0], "max_depth": kept[1]}
+            if loss.get("motion") == "odometry":
+                defaults["odometry_scale"] = kept[2]
+            defaults = {k: v for k, v in defaults.items() if k not in loss}
+            if defaults:
+                print(f"from {source}: " + ", ".join(f"{k} {v:g}" for k, v in defaults.items())
+                      + " (the file's; give the flags to change them)", file=sys.stderr)
+            loss = {**defaults, **loss}
         return resolve(args.recipe or "paper", settings, loss)
     config = dataclasses.replace(base, **settings)
     return dataclasses.replace(config, loss=dataclasses.replace(config.loss, **loss))

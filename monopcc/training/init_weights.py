@@ -155,6 +155,16 @@ def _nets_state_from_model_file(path: Path) -> tuple[dict, dict, tuple]:
     return payload["depth_state_dict"], payload["pose_state_dict"], (*depth_limits(payload), payload["metric_scale"])
 
 
+def source_depth_range(path: str | Path) -> tuple | None:
+    """(min_depth, max_depth, metric_scale) that a model file, or a run directory's model.pt, states; else None."""
+    path = Path(path)
+    path = path / "model.pt" if path.is_dir() and not is_official_folder(path) else path
+    if not path.is_file():
+        return None
+    payload = read_model_file(path)
+    return (*depth_limits(payload), payload["metric_scale"])
+
+
 def init_from(depth_net: nn.Module | None, pose_net: nn.Module | None, path: str | Path) -> tuple | None:
     """Both networks from a run directory, an exported model file or an official MonoPCC folder (a network
     given as None is left as it is: `init_from(None, pose_net, path)` takes the PoseNet alone). Returns the
