@@ -238,6 +238,7 @@ def test_a_fine_tune_keeps_the_source_file_s_depth_limits_and_odometry_scale_unl
                           capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     assert "min_depth 0.02, max_depth 30, odometry_scale 0.05 (the file's" in done.stderr
+    assert "depth range 1 mm – 1.5 m (limits × odometry_scale)" in done.stderr
     loss = json.loads((tmp_path / "kept" / "config.json").read_text())["train"]["loss"]
     assert (loss["min_depth"], loss["max_depth"], loss["odometry_scale"]) == pytest.approx((0.02, 30.0, 0.05))
     assert "refitted" not in done.stdout

@@ -259,6 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.resume is None:
         print(f"recipe {config.recipe}; loss settings: " + ", ".join(
             f"{k}={v}" for k, v in dataclasses.asdict(config.loss).items()), file=sys.stderr)
+        if config.loss.motion == "odometry":
+            print(f"depth range {config.loss.min_depth * config.loss.odometry_scale * 1e3:.4g} mm – "
+                  f"{config.loss.max_depth * config.loss.odometry_scale:.4g} m (limits × odometry_scale)", file=sys.stderr)
     torch.manual_seed(config.seed)
     try:
         result = run_training(config, spec, run_dir, init_from_path=args.init_from,
