@@ -46,6 +46,16 @@ def _depth_node(context, model, remap=(), **parameters):
     return DepthNode(context=context, parameter_overrides=overrides, cli_args=args)
 
 
+def sample_bag_truth():
+    """The sample bag's image stamps (ns, in order), and its true depth (H, W) and camera pose (4×4) by stamp."""
+    with BagReader(SAMPLE_BAG) as bag:
+        stamps = [stamp_to_ns(m.header.stamp) for _, _, m in bag.messages([COMPRESSED_IMAGE_TOPIC])]
+        depth = {stamp_to_ns(m.header.stamp): decode_compressed_depth(m.format, m.data)
+                 for _, _, m in bag.messages([GT_DEPTH_TOPIC])}
+        pose = {stamp_to_ns(m.header.stamp): pose_from_odometry(m) for _, _, m in bag.messages([ODOM_GT_TOPIC])}
+    return stamps, depth, pose
+
+
 def _settled(state, hold, timeout):
     """Wait until `state()` is not None and unchanged for `hold` seconds; returns whether it got there."""
     deadline = time.monotonic() + timeout
@@ -97,11 +107,7 @@ def test_sample_bag_through_the_node_into_a_bag(graph, tmp_path):
     recorder.close()
     player.close()
 
-    with BagReader(SAMPLE_BAG) as bag:
-        input_stamps = [stamp_to_ns(m.header.stamp) for _, _, m in bag.messages([COMPRESSED_IMAGE_TOPIC])]
-        gt_depth = {stamp_to_ns(m.header.stamp): decode_compressed_depth(m.format, m.data)
-                    for _, _, m in bag.messages([GT_DEPTH_TOPIC])}
-        gt_pose = {stamp_to_ns(m.header.stamp): pose_from_odometry(m) for _, _, m in bag.messages([ODOM_GT_TOPIC])}
+    input_stamps, gt_depth, gt_pose = sample_bag_truth()
     # best-effort depth-1 input: a frame may also be replaced before the callback sees it
     assert stats.errors == 0 and stats.received >= 0.8 * len(input_stamps), stats.summary()
     assert stats.processed >= 0.5 * len(input_stamps), stats.summary()
