@@ -78,8 +78,8 @@ def test_scale_from_the_bag_s_odometry_makes_depth_points_and_odom_metric(graph,
     With triangulation the scale follows the depth's own, frame by frame (its bound is tight; the odometry
     then carries the PoseNet's own path error, which grows when a loaded CPU drops frames and the PoseNet
     sees longer steps: 0.87 and 0.74 in two runs on 2 cores beside two training runs); with posenet it
-    follows the PoseNet's path over 30 frames (its
-    odometry's bound is tight; the depth's scale drifts from the PoseNet's, see benchmarks/metric_scale.py).
+    follows the PoseNet's path over 30 frames (its odometry's bound is tight; the depth's scale drifts from
+    the PoseNet's, see benchmarks/metric_scale.py).
     The points are the depth's."""
     context, add = graph
     model, stored = _miscalibrated_bundled_model(tmp_path / "miscalibrated.pt")
