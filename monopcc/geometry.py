@@ -140,3 +140,13 @@ def saturated_shares(depth, min_depth: float, max_depth: float, margin: float = 
     """The shares of `depth` (a non-empty numpy array, any shape, in the limits' units) at the near and the far
     end of a model's range [min_depth, max_depth]: depths it cannot express, clipped there."""
     return float((depth <= min_depth * (1 + margin)).mean()), float((depth >= max_depth * (1 - margin)).mean())
+
+
+def triangulation_scale(depth: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """(B,) the median over a pair's triangulated inliers of D_t(x, y) / z: the length, in D_t's units, of the
+    unit translation the points were triangulated with; NaN where a pair has none.
+
+    depth: D_t (B,1,H,W); points (B,N,3) rows (x, y in [0, 1] of the image, z), NaN rows pad."""
+    grid = (points[:, :, None, :2] * 2 - 1).nan_to_num(0.0)  # (B,N,1,2), align_corners: 0 and 1 are pixel centres
+    sampled = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, :, 0]  # (B,N)
+    return torch.nanmedian(sampled / points[..., 2], dim=1).values

@@ -348,7 +348,8 @@ def test_flow_length_by_triangulation_aligns_the_pair_s_points_with_the_depth():
     """Points triangulated with the unit translation (depth ÷ the true length) give the warp the true length
     at the true depth, whatever the PoseNet predicts; at twice the depth, twice the length (the ratio is what
     the flow fixes); a pair without points moves with the PoseNet."""
-    from monopcc.method.steps import triangulation_scale, two_view_motion
+    from monopcc.geometry import triangulation_scale
+    from monopcc.method.steps import two_view_motion
     scene, length, unit, points = _triangulated_plane()
     points = torch.cat([points, torch.full((1, 5, 3), float("nan"))], dim=1)  # padding rows are ignored
     torch.testing.assert_close(triangulation_scale(scene.depth_target, points), length[None])

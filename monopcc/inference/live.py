@@ -13,7 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from monopcc.data.two_view import TwoViewError, estimate_motion
 from monopcc.messages import NS_PER_S, K_pixels
-from monopcc.method.steps import triangulation_scale
+from monopcc.geometry import triangulation_scale
 
 
 def too_soon(now: float, last: float, max_rate: float) -> bool:
@@ -149,7 +149,7 @@ def two_view_length(rgb: np.ndarray, previous_rgb: np.ndarray, K: np.ndarray, de
     """How far the camera went from the previous frame to this one, in the units of this frame's `depth` (H,W):
     the two-view translation of the pair (`monopcc.data.two_view.estimate_motion`, frames (H,W,3) uint8 RGB,
     pixel K (3,3)) at the length that aligns its triangulated inliers with `depth`
-    (`monopcc.method.steps.triangulation_scale`); None for a pair two-view geometry flags or cannot use."""
+    (`monopcc.geometry.triangulation_scale`); None for a pair two-view geometry flags or cannot use."""
     try:
         motion = estimate_motion(rgb, previous_rgb, K)
     except TwoViewError:  # e.g. a blank frame: no measure for this one
@@ -225,7 +225,7 @@ class OdometryScale:
 
     def add_length(self, previous_stamp_ns: int, stamp_ns: int, predicted: float) -> bool:
         """How far the camera went between two frames in model units (the PoseNet's translation, or the
-        triangulated length at the depth, `monopcc.method.steps.triangulation_scale`); True when it gave a
+        triangulated length at the depth, `monopcc.geometry.triangulation_scale`); True when it gave a
         ratio at once (else it waits for its poses, or is left out)."""
         if not predicted > 0:  # also NaN: no length
             return False

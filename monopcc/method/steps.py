@@ -41,7 +41,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample
+from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample, triangulation_scale
 from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
                                    pose_regression_loss, scale_anchor_loss, smoothness_loss)
@@ -256,16 +256,6 @@ def known_motion(batch: dict, config: LossConfig) -> list:
     T = T.clone()
     T[..., :3, 3] /= config.odometry_scale
     return list(T.unbind(1))
-
-
-def triangulation_scale(depth: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
-    """(B,) the median over a pair's triangulated inliers of D_t(x, y) / z: the length, in D_t's units, of the
-    unit translation the points were triangulated with; NaN where a pair has none.
-
-    depth: D_t (B,1,H,W); points (B,N,3) rows (x, y in [0, 1] of the image, z), NaN rows pad."""
-    grid = (points[:, :, None, :2] * 2 - 1).nan_to_num(0.0)  # (B,N,1,2), align_corners: 0 and 1 are pixel centres
-    sampled = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, :, 0]  # (B,N)
-    return torch.nanmedian(sampled / points[..., 2], dim=1).values
 
 
 def two_view_motion(T_predicted: list, batch: dict, depth: torch.Tensor, config: LossConfig) -> list:
