@@ -53,6 +53,12 @@ def test_schedule_phases_and_learning_rates():
     assert learning_rates(own_pose_rate, schedule, 10) == (5e-5, 5e-5, 5e-5)
     capped = Schedule.from_config(TrainConfig(warmup_steps=10, followup_steps=10, max_steps=12), 5)
     assert (capped.warmup_steps, capped.followup_steps) == (10, 2)
+    cooled = dataclasses.replace(config, lr_cooldown_steps=4)  # the run's steps 11-14 scale by 4/4 … 1/4
+    assert learning_rates(cooled, schedule, 10) == learning_rates(config, schedule, 10)
+    assert [learning_rates(cooled, schedule, s)[0] / learning_rates(config, schedule, s)[0]
+            for s in (11, 12, 13, 14)] == pytest.approx([1.0, 0.75, 0.5, 0.25])
+    with pytest.raises(ValueError, match="lr_cooldown_steps"):
+        TrainConfig(lr_cooldown_steps=-1)
 
 
 def test_optimizer_groups_cover_every_trainable_parameter_once():

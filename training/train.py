@@ -60,6 +60,7 @@ HELP = {
     "max_steps": "stop after this many steps in total",
     "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
     "lr_pose": "warm-up learning rate of the PoseNet (None: --lr-rest)",
+    "lr_cooldown_steps": "scale every rate down linearly over the run's last N steps (0: none)",
     "ema_refresh": "every (Eq. 9 every --ema-every steps) or validation (after a validation that improves)",
     "cycle": "follow-up: compare I_t with the cycle-warped I_t⇄s",
     "stm": "follow-up: structure transplant (source phase into I_t→s)",

@@ -52,6 +52,9 @@ class TrainConfig:
     lr_pose: float | None = None  # the PoseNet's warm-up rate; None: lr_rest (the paper's two groups)
     lr_followup: float = 5e-5
     lr_decay: float = 0.9
+    # The run's last lr_cooldown_steps steps scale every rate down linearly, to 1/lr_cooldown_steps at the
+    # last step, so the final weights stop wandering with the step noise (0: no cooldown).
+    lr_cooldown_steps: int = 0
     weight_decay: float = 1e-2
     ema_alpha: float = 0.75
     ema_every: int = 200
@@ -159,7 +162,8 @@ _SETTING_LIMITS = {
        for name in ("batch_size", "ema_every", "checkpoint_every", "validate_frames",
                     "log_every", "epoch_steps", "max_steps")},
     **{name: (lambda v: isinstance(v, int) and v >= 0, "a non-negative integer")
-       for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints")},
+       for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints",
+                    "lr_cooldown_steps")},
     **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_pose", "lr_followup",
                                                     "gt_max_depth", "initial_depth")},
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",

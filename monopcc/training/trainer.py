@@ -77,8 +77,12 @@ class Schedule:
 
 
 def learning_rates(config: TrainConfig, schedule: Schedule, step: int) -> tuple[float, float, float]:
-    """(depth encoder, depth decoder, PoseNet): the phase's base rates times lr_decay per epoch of the phase."""
+    """(depth encoder, depth decoder, PoseNet): the phase's base rates times lr_decay per epoch of the phase,
+    times the linear cooldown over the run's last `lr_cooldown_steps` steps."""
     decay = config.lr_decay ** schedule.epoch_in_phase(step)
+    steps_left = schedule.total_steps - step
+    if config.lr_cooldown_steps and steps_left <= config.lr_cooldown_steps:
+        decay *= max(steps_left, 1) / config.lr_cooldown_steps
     if schedule.phase(step) == WARMUP:
         pose = config.lr_rest if config.lr_pose is None else config.lr_pose
         return config.lr_depth_encoder * decay, config.lr_rest * decay, pose * decay
