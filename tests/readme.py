@@ -6,8 +6,9 @@ README = Path(__file__).resolve().parents[1] / "README.md"
 
 
 def readme_blocks() -> list[list[str]]:
-    """The lines of each bash block in README.md, stripped."""
-    return [[line.strip() for line in block.splitlines() if line.strip()]
+    """The command lines of each bash block in README.md, stripped, a line ending in a backslash joined with
+    the next as the shell joins them."""
+    return [[line.strip() for line in block.replace("\\\n", " ").splitlines() if line.strip()]
             for block in re.findall(r"```bash\n(.*?)```", README.read_text(), re.S)]
 
 

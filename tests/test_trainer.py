@@ -2,6 +2,7 @@
 import dataclasses
 import json
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -22,6 +23,8 @@ from monopcc.method.steps import LossConfig
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, bf16_autocast_warning, build_nets,
                                       build_optimizer, learning_rates, train)
 from monopcc.training.config import TrainConfig
+from readme import readme_commands
+from training.train import _config_from_args, build_parser
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64
@@ -59,6 +62,20 @@ def test_schedule_phases_and_learning_rates():
             for s in (11, 12, 13, 14)] == pytest.approx([1.0, 0.75, 0.5, 0.25])
     with pytest.raises(ValueError, match="lr_cooldown_steps"):
         TrainConfig(lr_cooldown_steps=-1)
+
+
+def test_every_readme_training_command_gives_valid_settings(monkeypatch, capsys):
+    """Each monopcc-train command of README.md, as a user pastes it, parses and resolves into valid settings: a
+    renamed flag or a value outside its limits fails here."""
+    monkeypatch.chdir(REPO)  # the commands name the repository's models/
+    refused = []
+    for line in readme_commands("monopcc-train "):
+        try:
+            _config_from_args(build_parser().parse_args(shlex.split(line, comments=True)[1:]))
+        except (SystemExit, ValueError) as error:
+            said = capsys.readouterr().err.strip().splitlines()
+            refused.append(f"{line}\n  → {said[-1] if said else error}")
+    assert not refused, "\n".join(refused)
 
 
 def test_optimizer_groups_cover_every_trainable_parameter_once():
