@@ -31,6 +31,8 @@ import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
                               DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, depth_from_msg,
@@ -100,7 +102,8 @@ class Process:
 
 
 class Watcher:
-    """A small rclpy node of the demo's own: it counts subscribers and keeps depth_node's latest diagnostics."""
+    """A small rclpy node of the demo's own: it counts subscribers, keeps depth_node's latest diagnostics and,
+    once `watch_input` is called, the times the input images reach a subscriber beside the node's."""
 
     def __init__(self):
         self.context = rclpy.Context()
@@ -108,6 +111,7 @@ class Watcher:
         self.node = rclpy.create_node("demo_watch", context=self.context)
         self.latest: dict[str, str] | None = None
         self.updates = 0
+        self.input_arrivals: list[float] = []  # monotonic s
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS, self._on_diagnostics, 10)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
@@ -121,6 +125,16 @@ class Watcher:
 
     def subscribed(self, topic: str) -> bool:
         return self.node.count_subscribers(topic) > 0
+
+    def watch_input(self, topic: str, compressed: bool) -> None:
+        """Record when each message on the input image topic arrives (sensor-data QoS, as depth_node's)."""
+        self.node.create_subscription(CompressedImage if compressed else Image, topic,
+                                      lambda _: self.input_arrivals.append(time.monotonic()), qos_profile_sensor_data)
+
+    def input_gaps_ms(self) -> tuple[float | None, float | None]:
+        """(median, longest) time between two input frames as seen beside the node: the player's pace."""
+        gaps = np.diff(self.input_arrivals) * 1e3
+        return (round(float(np.median(gaps)), 1), round(float(gaps.max()), 1)) if gaps.size else (None, None)
 
     def close(self) -> None:
         self.executor.shutdown()
@@ -174,6 +188,7 @@ def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str) -
         recorder = Process("bag_record", executable("bag_record") + [
             str(output_bag), "--topics", *RECORDED, "--discovery-timeout", str(START_TIMEOUT_S)], logs)
         processes = [node, recorder]
+        watcher.watch_input(image_topic, compressed)
         _wait(lambda: watcher.subscribed(image_topic) and all(watcher.subscribed(t) for t in (DEPTH, ODOM)),
               START_TIMEOUT_S, processes, "depth_node to subscribe and bag_record to subscribe to its outputs")
         player = Process("bag_play", executable("bag_play") + [
@@ -211,6 +226,7 @@ def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str) -
             "latency_ms_p95": number("receive→publish p95 (ms)"),
             "stamp_age_ms_median": number("stamp age median (ms)"), "stamp_age_ms_p95": number("stamp age p95 (ms)"),
             "network_ms_median": number("network median (ms)"),
+            **dict(zip(("input_gap_ms_median", "input_gap_ms_max"), watcher.input_gaps_ms())),
             "backend": report.get("backend"), "device": report.get("device"), "model": report.get("model"),
             "rate": rate, "logs": str(logs)}
 
@@ -336,6 +352,8 @@ def table(summary: dict) -> str:
     rows = [
         ("frames in the bag / received by the node", f"{summary['frames_in_bag']} / {summary['frames_in']}",
          "best-effort input: a frame the node's executor is too late for is replaced"),
+        ("gap between input frames, median / longest", f"{summary['input_gap_ms_median']} / "
+         f"{summary['input_gap_ms_max']} ms", "several periods: the player fell behind, then sent a burst"),
         ("frames processed", f"{summary['frames_out']} ({share:.0%})",
          f"≥ {TARGETS['processed_share']:.0%}: {met(share >= TARGETS['processed_share'])}"),
         ("dropped (busy) / errors", f"{summary['dropped']} / {summary['errors']}", ""),

@@ -424,6 +424,8 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     assert len(list((out / "frames").glob("*.png"))) == summary["frames_out"]
     assert (out / "preview.mp4").stat().st_size > 0 and (out / "trajectory.png").stat().st_size > 0
     assert summary["frames_in_bag"] == 100 and summary["frames_in"] >= summary["frames_out"] + summary["dropped"]
+    # the demo's own subscriber saw the player's pace: the bag's 30 Hz, and no gap shorter than the typical one
+    assert 25 < summary["input_gap_ms_median"] < 45 and summary["input_gap_ms_max"] >= summary["input_gap_ms_median"]
     # a small model in its own process keeps up with most frames even on a loaded machine (in one
     # process with the player and the recorder, the bundled model's node lost 70 % of them)
     assert summary["processed_share"] >= 0.5, summary
@@ -431,4 +433,5 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     assert summary["stamp_age_ms_median"] is not None and abs(summary["stamp_age_ms_median"]) < 1000  # sim time
     printed = capsys.readouterr().out
     assert "frames processed" in printed and "receive→publish median / p95" in printed and "pictures:" in printed
+    assert "gap between input frames, median / longest" in printed
     assert summary["odometry_path_ratio"] > 0 and "odometry path ÷ true path" in printed
