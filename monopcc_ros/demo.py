@@ -344,6 +344,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _input_pace(median_ms: float | None, longest_ms: float | None) -> str:
+    """What the input frame gaps say: steady, or a burst after the player fell behind (longest > 3 periods)."""
+    if median_ms is None or longest_ms is None:
+        return "no input frame seen beside the node"
+    if longest_ms > 3 * median_ms:
+        return "the player fell behind, then sent a burst: frames lost to it are not the node's"
+    return "steady input"
+
+
 def table(summary: dict) -> str:
     """The demo's result as a short table, with the targets where there are some."""
     def met(ok):
@@ -353,7 +362,7 @@ def table(summary: dict) -> str:
         ("frames in the bag / received by the node", f"{summary['frames_in_bag']} / {summary['frames_in']}",
          "best-effort input: a frame the node's executor is too late for is replaced"),
         ("gap between input frames, median / longest", f"{summary['input_gap_ms_median']} / "
-         f"{summary['input_gap_ms_max']} ms", "several periods: the player fell behind, then sent a burst"),
+         f"{summary['input_gap_ms_max']} ms", _input_pace(summary['input_gap_ms_median'], summary['input_gap_ms_max'])),
         ("frames processed", f"{summary['frames_out']} ({share:.0%})",
          f"≥ {TARGETS['processed_share']:.0%}: {met(share >= TARGETS['processed_share'])}"),
         ("dropped (busy) / errors", f"{summary['dropped']} / {summary['errors']}", ""),

@@ -402,6 +402,13 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
     assert re.search(r"frames in \d+, out [1-9]", output), output[-3000:]
 
 
+def test_demo_tells_a_steady_input_from_a_burst_after_the_player_fell_behind():
+    from monopcc_ros.demo import _input_pace
+    assert _input_pace(33.3, 40.0) == "steady input"
+    assert "player fell behind" in _input_pace(33.3, 363.1)
+    assert "no input frame" in _input_pace(None, None)
+
+
 def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recording(ros_domain, tmp_path, capsys):
     import json
     from monopcc_ros.demo import main as demo
