@@ -7,9 +7,12 @@ transport: how long `publish()` blocks, and the longest gap between the messages
 Each trial starts two fresh processes on the loopback graph: a subscriber (reliable, depth 5, as bag_record
 subscribes to depth_node's outputs) and a publisher, which waits until it is matched, then publishes
 `--messages` 256×320 32FC1 images (depth_node's depth at that size, 328 kB) at `--rate` Hz. The publisher
-reports each `publish()` call's duration, the subscriber the times its messages arrive. Transports
-(`FASTDDS_BUILTIN_TRANSPORTS`, for both processes): DEFAULT (Fast DDS's shared memory, and UDPv4 for what
-shared memory cannot reach) and UDPv4 (loopback only). Trials alternate between the transports.
+reports each `publish()` call's duration, the subscriber the times its messages arrive, and each whether its
+process mapped a Fast DDS shared-memory file. Transports (`FASTDDS_BUILTIN_TRANSPORTS`, for both processes):
+DEFAULT (Fast DDS's shared memory, and UDPv4 for what shared memory cannot reach) and UDPv4. rmw_fastrtps
+ignores that variable under `ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST` (it then sets shared memory and UDP up
+itself), so the UDPv4 trials run with the range SUBNET; the DEFAULT ones keep the caller's range. Trials
+alternate between the transports.
 
 Why: with shared memory, the first message from a process to another participant opens that participant's
 port, and Fast DDS then checks the port's listeners; when a waiting listener has not yet renewed its sign
@@ -37,6 +40,20 @@ MATCH_TIMEOUT_S = 20.0
 QUIET_S = 1.0  # the subscriber stops this long after its last message
 
 
+def _uses_shared_memory() -> bool:
+    """Whether this process has a Fast DDS shared-memory file mapped (its own port or another's)."""
+    with open("/proc/self/maps") as maps:
+        return any("/dev/shm/fastrtps_" in line for line in maps)
+
+
+def _environment(transport: str) -> dict:
+    """The environment of a trial's processes for `transport` (see the module docstring)."""
+    env = dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS=transport)
+    if transport != "DEFAULT":
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "SUBNET"
+    return env
+
+
 def _qos():
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     return QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
@@ -56,7 +73,7 @@ def subscriber(seconds: float, messages: int) -> None:
     while time.monotonic() < deadline and len(arrivals) < messages and not (
             arrivals and time.monotonic() - arrivals[-1] > QUIET_S):
         rclpy.spin_once(node, timeout_sec=0.05)
-    print(json.dumps({"arrivals": arrivals}), flush=True)
+    print(json.dumps({"arrivals": arrivals, "shared_memory": _uses_shared_memory()}), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 
@@ -82,7 +99,7 @@ def publisher(messages: int, rate: float) -> None:
         begun = time.monotonic()
         pub.publish(msg)
         durations.append(1e3 * (time.monotonic() - begun))
-    print(json.dumps({"publish_ms": durations}), flush=True)
+    print(json.dumps({"publish_ms": durations, "shared_memory": _uses_shared_memory()}), flush=True)
     node.destroy_node()
     rclpy.shutdown()
 
@@ -90,7 +107,7 @@ def publisher(messages: int, rate: float) -> None:
 def trial(transport: str, messages: int, rate: float) -> dict:
     """One subscriber and one publisher, fresh processes, over `transport`: the longest publish() and the
     longest gap between received messages, in ms, and how many arrived."""
-    env = dict(os.environ, FASTDDS_BUILTIN_TRANSPORTS=transport, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    env = _environment(transport)
     me = [sys.executable, "-m", "benchmarks.first_contact"]
     listen_s = MATCH_TIMEOUT_S + messages / rate + 1.0
     sub = subprocess.Popen(me + ["--role", "subscriber", "--seconds", str(listen_s), "--messages", str(messages)], env=env,
@@ -106,14 +123,16 @@ def trial(transport: str, messages: int, rate: float) -> dict:
                     "sent": messages, "hung": True}
         if pub.returncode != 0:
             raise RuntimeError(f"the publisher failed: {pub.stderr[-2000:]}")
-        publish_ms = json.loads(pub.stdout.strip().splitlines()[-1])["publish_ms"]
-        arrivals = json.loads(sub.communicate(timeout=listen_s + 30)[0].strip().splitlines()[-1])["arrivals"]
+        published = json.loads(pub.stdout.strip().splitlines()[-1])
+        received = json.loads(sub.communicate(timeout=listen_s + 30)[0].strip().splitlines()[-1])
     finally:
         sub.kill()
         sub.wait()
+    arrivals, publish_ms = received["arrivals"], published["publish_ms"]
     gaps = [1e3 * (b - a) for a, b in zip(arrivals, arrivals[1:])]
     return {"transport": transport, "publish_ms_max": max(publish_ms), "gap_ms_max": max(gaps, default=0.0),
-            "received": len(arrivals), "sent": len(publish_ms), "hung": False}
+            "received": len(arrivals), "sent": len(publish_ms), "hung": False,
+            "shared_memory": published["shared_memory"] or received["shared_memory"]}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -145,17 +164,18 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             print(f"trial {i + 1:3d} {transport:8s} longest publish() {result['publish_ms_max']:7.1f} ms, "
                   f"longest reception gap {result['gap_ms_max']:7.1f} ms, received {result['received']}/"
-                  f"{result['sent']}", flush=True)
-    print("| transport | trials | publish() stalls | reception stalls | trials with a stall | pairs that hung | "
-          "longest publish() median / max | messages lost |")
-    print("|---|---|---|---|---|---|---|---|")
+                  f"{result['sent']}, shared memory {'yes' if result['shared_memory'] else 'no'}", flush=True)
+    print("| transport | trials | shared memory used | publish() stalls | reception stalls | trials with a stall | "
+          "pairs that hung | longest publish() median / max | messages lost |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for transport, rows in results.items():
         publish_stalls = sum(r["publish_ms_max"] >= STALL_MS for r in rows)
         gap_stalls = sum(r["gap_ms_max"] >= STALL_MS for r in rows)
         any_stall = sum(r["publish_ms_max"] >= STALL_MS or r["gap_ms_max"] >= STALL_MS for r in rows)
         finished = [r for r in rows if not r["hung"]]
         longest = [r["publish_ms_max"] for r in finished] or [math.nan]
-        print(f"| {transport} | {len(rows)} | {publish_stalls} | {gap_stalls} | {any_stall} | "
+        print(f"| {transport} | {len(rows)} | {sum(r.get('shared_memory', False) for r in rows)} | {publish_stalls} | "
+              f"{gap_stalls} | {any_stall} | "
               f"{len(rows) - len(finished)} | {statistics.median(longest):.1f} / {max(longest):.1f} ms | "
               f"{sum(r['sent'] - r['received'] for r in finished)} |")
     return 0

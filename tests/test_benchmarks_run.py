@@ -206,12 +206,15 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
 
 
 def test_first_contact_times_a_publisher_and_subscriber_pair_per_transport(ros_domain):
+    # ros_domain sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, under which rmw_fastrtps would use shared memory
+    # whatever FASTDDS_BUILTIN_TRANSPORTS says: the UDPv4 trials must still run without it
     run = benchmark("first_contact", "--trials", "2", "--messages", "10", timeout=300)
     trials = re.findall(r"trial\s+\d (\S+)\s+longest publish\(\)\s+([\d.]+) ms, longest reception gap\s+([\d.]+) ms, "
-                        r"received (\d+)/(\d+)", run.stdout)
+                        r"received (\d+)/(\d+), shared memory (yes|no)", run.stdout)
     assert {t[0] for t in trials} == {"DEFAULT", "UDPv4"}, run.stdout  # a pair that hangs is reported, not fatal
-    for _, publish_ms, gap_ms, received, sent in trials:
+    for transport, publish_ms, gap_ms, received, sent, shared_memory in trials:
         assert int(sent) == 10 and 0 < int(received) <= 10, run.stdout  # the pair did talk, over each transport
         assert float(publish_ms) > 0 and float(gap_ms) > 0
-    rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|", run.stdout, re.M)
+        assert shared_memory == ("yes" if transport == "DEFAULT" else "no"), run.stdout
+    rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|", run.stdout, re.M)
     assert [r[0] for r in rows] == ["DEFAULT", "UDPv4"], run.stdout
