@@ -4,7 +4,7 @@ transport: how long `publish()` blocks, and the longest gap between the messages
     .venv/bin/python -m benchmarks.first_contact                          # 20 trials per transport
     .venv/bin/python -m benchmarks.first_contact --trials 40 --transports DEFAULT,UDPv4
 
-Each trial starts two fresh processes on the loopback graph: a subscriber (reliable, depth 5, as bag_record
+Each trial starts two fresh processes on this machine: a subscriber (reliable, depth 5, as bag_record
 subscribes to depth_node's outputs) and a publisher, which waits until it is matched, then publishes
 `--messages` 256×320 32FC1 images (depth_node's depth at that size, 328 kB) at `--rate` Hz. The publisher
 reports each `publish()` call's duration, the subscriber the times its messages arrive, and each whether its
