@@ -106,12 +106,13 @@ def publisher(messages: int, rate: float) -> None:
 
 def trial(transport: str, messages: int, rate: float) -> dict:
     """One subscriber and one publisher, fresh processes, over `transport`: the longest publish() and the
-    longest gap between received messages, in ms, and how many arrived."""
+    longest gap between received messages, in ms, how many arrived, whether either used shared memory; or
+    only `hung` when the publisher did not finish."""
     env = _environment(transport)
     me = [sys.executable, "-m", "benchmarks.first_contact"]
     listen_s = MATCH_TIMEOUT_S + messages / rate + 1.0
-    sub = subprocess.Popen(me + ["--role", "subscriber", "--seconds", str(listen_s), "--messages", str(messages)], env=env,
-                           stdout=subprocess.PIPE, text=True)
+    sub = subprocess.Popen(me + ["--role", "subscriber", "--seconds", str(listen_s), "--messages", str(messages)],
+                           env=env, stdout=subprocess.PIPE, text=True)
     try:
         if sub.stdout.readline().strip() != "ready":
             raise RuntimeError("the subscriber did not start")
@@ -119,8 +120,7 @@ def trial(transport: str, messages: int, rate: float) -> dict:
             pub = subprocess.run(me + ["--role", "publisher", "--messages", str(messages), "--rate", str(rate)],
                                  env=env, capture_output=True, text=True, timeout=listen_s + 30)
         except subprocess.TimeoutExpired:  # counted, not fatal: a hung pair is a finding too
-            return {"transport": transport, "publish_ms_max": math.inf, "gap_ms_max": math.inf, "received": 0,
-                    "sent": messages, "hung": True}
+            return {"transport": transport, "hung": True}
         if pub.returncode != 0:
             raise RuntimeError(f"the publisher failed: {pub.stderr[-2000:]}")
         published = json.loads(pub.stdout.strip().splitlines()[-1])
@@ -169,14 +169,14 @@ def main(argv: list[str] | None = None) -> int:
           "pairs that hung | longest publish() median / max | messages lost |")
     print("|---|---|---|---|---|---|---|---|---|")
     for transport, rows in results.items():
-        publish_stalls = sum(r["publish_ms_max"] >= STALL_MS for r in rows)
-        gap_stalls = sum(r["gap_ms_max"] >= STALL_MS for r in rows)
-        any_stall = sum(r["publish_ms_max"] >= STALL_MS or r["gap_ms_max"] >= STALL_MS for r in rows)
         finished = [r for r in rows if not r["hung"]]
+        publish_stalls = sum(r["publish_ms_max"] >= STALL_MS for r in finished)
+        gap_stalls = sum(r["gap_ms_max"] >= STALL_MS for r in finished)
+        any_stall = sum(r["publish_ms_max"] >= STALL_MS or r["gap_ms_max"] >= STALL_MS for r in finished)
         longest = [r["publish_ms_max"] for r in finished] or [math.nan]
-        print(f"| {transport} | {len(rows)} | {sum(r.get('shared_memory', False) for r in rows)} | {publish_stalls} | "
-              f"{gap_stalls} | {any_stall} | "
-              f"{len(rows) - len(finished)} | {statistics.median(longest):.1f} / {max(longest):.1f} ms | "
+        print(f"| {transport} | {len(rows)} | {sum(r['shared_memory'] for r in finished)} | {publish_stalls} | "
+              f"{gap_stalls} | {any_stall} | {len(rows) - len(finished)} | "
+              f"{statistics.median(longest):.1f} / {max(longest):.1f} ms | "
               f"{sum(r['sent'] - r['received'] for r in finished)} |")
     return 0
 

@@ -216,5 +216,6 @@ def test_first_contact_times_a_publisher_and_subscriber_pair_per_transport(ros_d
         assert int(sent) == 10 and 0 < int(received) <= 10, run.stdout  # the pair did talk, over each transport
         assert float(publish_ms) > 0 and float(gap_ms) > 0
         assert shared_memory == ("yes" if transport == "DEFAULT" else "no"), run.stdout
-    rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|", run.stdout, re.M)
+    rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|",
+                      run.stdout, re.M)
     assert [r[0] for r in rows] == ["DEFAULT", "UDPv4"], run.stdout
