@@ -3,7 +3,9 @@
 Messages go out as the serialised bytes stored in the bag, so header stamps (and everything else) are
 exactly as recorded; only the publishing time follows the recording's timing, scaled by `--rate`.
 `--clock [HZ]` also publishes the bag's time on /clock (rosgraph_msgs/Clock, 40 Hz by default), as
-`ros2 bag play --clock` does, for nodes started with `use_sim_time:=true`. SIGINT and SIGTERM stop the
+`ros2 bag play --clock` does, for nodes started with `use_sim_time:=true`. `--delay SECONDS` waits before
+each pass, as `ros2 bag play --delay` does, with /clock standing at the bag's start time meanwhile: every
+subscriber has heard from the player before the first recorded message goes out. SIGINT and SIGTERM stop the
 playback and exit with status 0.
 """
 from __future__ import annotations
@@ -64,19 +66,22 @@ class BagPlayer:
 
     rate: playback speed factor (2.0 = twice as fast); start_offset: seconds into the bag to begin;
     topics: which recorded topics to play (all when None); remap: recorded topic → published topic;
-    clock_hz: publish the bag's time on /clock this often during playback (0: no /clock).
+    clock_hz: publish the bag's time on /clock this often during playback (0: no /clock);
+    delay: seconds to wait before each pass, /clock (if any) standing at the pass's start time meanwhile.
     """
 
     def __init__(self, node: Node, bag: str | Path, *, rate: float = 1.0, start_offset: float = 0.0,
                  loop: bool = False, topics: list[str] | None = None, remap: dict[str, str] | None = None,
-                 qos: QoSProfile = PLAYER_QOS, clock_hz: float = 0.0):
+                 qos: QoSProfile = PLAYER_QOS, clock_hz: float = 0.0, delay: float = 0.0):
         if not rate > 0:
             raise ValueError(f"rate must be positive, got {rate}")
         if start_offset < 0:
             raise ValueError(f"start offset must be ≥ 0 s, got {start_offset}")
         if not clock_hz >= 0:
             raise ValueError(f"clock rate must be ≥ 0 Hz, got {clock_hz}")
-        self.node, self.rate, self.loop = node, float(rate), loop
+        if not delay >= 0:
+            raise ValueError(f"delay must be ≥ 0 s, got {delay}")
+        self.node, self.rate, self.loop, self.delay = node, float(rate), loop, float(delay)
         self.reader = BagReader(bag)
         self.topics = list(self.reader.topics) if not topics else [t for t in topics if self.reader.require(t)]
         self.remap = dict(remap or {})
@@ -127,7 +132,7 @@ class BagPlayer:
             wake = due
             if self.clock_publisher is not None:
                 if now >= self._next_tick:
-                    self._publish_clock(self.start_ns + (now - wall_start) * self.rate * NS, stats)
+                    self._publish_clock(self.start_ns + max(now - wall_start, 0.0) * self.rate * NS, stats)
                     self._next_tick = max(self._next_tick + 1.0 / self.clock_hz, now)
                 wake = min(due, self._next_tick)
             if now >= due:
@@ -141,8 +146,8 @@ class BagPlayer:
         stats = self.stats = PlayStats(published={self.publishers[t].topic_name: 0 for t in self.topics})
         while True:
             stats.passes += 1
-            wall_start, played = time.monotonic(), 0
-            self._next_tick = wall_start
+            self._next_tick = time.monotonic()
+            wall_start, played = self._next_tick + self.delay, 0
             for topic, timestamp, rawdata in self.reader.raw_messages(self.topics, start=self.start_ns):
                 due = wall_start + (timestamp - self.start_ns) / NS / self.rate
                 if should_stop() or not self._wait_until(due, wall_start, stats):
@@ -174,6 +179,8 @@ def build_parser() -> argparse.ArgumentParser:
                         help="publish a recorded topic under another name")
     parser.add_argument("--wait-for-subscribers", type=float, default=0.0, metavar="SECONDS",
                         help="first wait up to this long until every topic has a subscriber")
+    parser.add_argument("--delay", "-d", type=float, default=0.0, metavar="SECONDS",
+                        help="wait this long before each pass, /clock standing at the start time (default 0)")
     parser.add_argument("--clock", type=float, nargs="?", const=DEFAULT_CLOCK_HZ, default=0.0, metavar="HZ",
                         help=f"publish the bag's time on /clock, HZ times a second (default {DEFAULT_CLOCK_HZ:g}), "
                              "for nodes with use_sim_time:=true")
@@ -192,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
     player, stats, status = None, None, 0
     try:
         player = BagPlayer(node, args.bag, rate=args.rate, start_offset=args.start_offset, loop=args.loop,
-                           topics=args.topics, remap=remap, clock_hz=args.clock)
+                           topics=args.topics, remap=remap, clock_hz=args.clock, delay=args.delay)
         if args.wait_for_subscribers > 0 and not player.wait_for_subscribers(args.wait_for_subscribers):
             if rclpy.ok():
                 log.warning(f"not every topic has a subscriber after {args.wait_for_subscribers} s; playing anyway")

@@ -2,8 +2,11 @@
 
 Three processes, the installed executables (`ros2 run monopcc_ros …` finds the same ones): `depth_node`
 (bundled model unless `--model`, `use_sim_time`), `bag_record` recording what it publishes into
-`OUT/output_bag`, and `bag_play --clock` playing the sample bag's images and camera_info in real time. When
-the node has handled every frame, the recorder and the node are stopped with SIGINT and the recording is
+`OUT/output_bag`, and `bag_play --clock` playing the sample bag's images and camera_info in real time, after a
+pre-roll (`--preroll`) in which /clock stands at the bag's start and the node's /diagnostics reach the recorder:
+the first message from one process to another can wait up to a third of a second in Fast DDS's shared-memory
+port check, and the pre-roll keeps those first messages out of the timed frames. When the node has handled
+every frame, the recorder and the node are stopped with SIGINT and the recording is
 scored: frames processed and latency (from the node's own /diagnostics, recorded with the rest), Abs Rel
 against the bag's ground truth, odometry ATE and path ratio. It leaves in OUT: `frames/NNNN.png` (input |
 depth | ground truth | error), `preview.mp4`, `trajectory.png`, `summary.json`, `logs/` (each process's
@@ -31,7 +34,8 @@ import numpy as np  # noqa: E402
 import rclpy  # noqa: E402
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
-from rclpy.qos import qos_profile_sensor_data  # noqa: E402
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data  # noqa: E402
+from rosgraph_msgs.msg import Clock  # noqa: E402
 from sensor_msgs.msg import CompressedImage, Image  # noqa: E402
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC,  # noqa: E402
@@ -48,6 +52,10 @@ DEPTH, DEPTH_INFO, ODOM, DIAGNOSTICS = "/depth/image_rect", "/depth/camera_info"
 RECORDED = [DEPTH, DEPTH_INFO, ODOM, DIAGNOSTICS]
 TARGETS = {"processed_share": 0.95, "latency_ms_p95": 60.0}  # at the recorded rate, with the bundled model
 START_TIMEOUT_S = 180.0  # the node loads the model and checks the backend before it subscribes
+# Fast DDS's reliable writers send their first heartbeat up to 3 s after their first message, and the recorder's
+# first message to the node is its answer: a pre-roll of 3 s after the player starts (which is over a second after
+# the recorder subscribed) covers it
+PREROLL_S = 3.0
 
 
 def sample_bag() -> Path:
@@ -127,9 +135,12 @@ class Watcher:
         return self.node.count_subscribers(topic) > 0
 
     def watch_input(self, topic: str, compressed: bool) -> None:
-        """Record when each message on the input image topic arrives (sensor-data QoS, as depth_node's)."""
+        """Record when each message on the input image topic arrives (sensor-data QoS, as depth_node's). /clock
+        too (as a node's time source takes it), so the player's first message here is a tick of the pre-roll."""
         self.node.create_subscription(CompressedImage if compressed else Image, topic,
                                       lambda _: self.input_arrivals.append(time.monotonic()), qos_profile_sensor_data)
+        self.node.create_subscription(Clock, "/clock", lambda _: None,
+                                      QoSProfile(depth=1, reliability=ReliabilityPolicy.BEST_EFFORT))
 
     def input_gaps_ms(self) -> tuple[float | None, float | None]:
         """(median, longest) time between two input frames as seen beside the node: the player's pace."""
@@ -168,7 +179,7 @@ def _settled(watcher: Watcher, frames_sent: int, hold: float = 2.5, timeout: flo
         time.sleep(0.1)
 
 
-def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str) -> dict:
+def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str, preroll: float = PREROLL_S) -> dict:
     """depth_node, bag_record and bag_play as separate processes; returns what the node reported."""
     output_bag, logs = out / "output_bag", out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -192,10 +203,10 @@ def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str) -
         _wait(lambda: watcher.subscribed(image_topic) and all(watcher.subscribed(t) for t in (DEPTH, ODOM)),
               START_TIMEOUT_S, processes, "depth_node to subscribe and bag_record to subscribe to its outputs")
         player = Process("bag_play", executable("bag_play") + [
-            str(bag), "--clock", "--rate", str(rate), "--wait-for-subscribers", "30",
+            str(bag), "--clock", "--rate", str(rate), "--wait-for-subscribers", "30", "--delay", str(preroll),
             "--topics", *[t for t in (image_topic, CAMERA_INFO_TOPIC) if t in topics]], logs)
         processes.append(player)
-        if player.popen.wait(timeout=60 + 2 * frames / 30.0 / rate) != 0:
+        if player.popen.wait(timeout=60 + preroll + 2 * frames / 30.0 / rate) != 0:
             raise RuntimeError("bag_play failed:\n" + player.tail())
         _settled(watcher, frames)
         report = dict(watcher.latest or {})
@@ -341,6 +352,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", default="", help="model file or official weights folder (default: bundled)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback speed factor (default 1.0, real time)")
     parser.add_argument("--backend", default="auto", help="inference backend (default auto)")
+    parser.add_argument("--preroll", type=float, default=PREROLL_S, metavar="SECONDS",
+                        help=f"seconds between the player's start and the bag's first frame (default {PREROLL_S:g}; "
+                             "0: none)")
     return parser
 
 
@@ -393,7 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(out / "logs", ignore_errors=True)
         print(f"playing {bag} through depth_node into {output_bag} (bag_play → depth_node → bag_record, "
               "three processes) …", flush=True)
-        summary = run_processes(bag, out, args.model, args.rate, args.backend)
+        summary = run_processes(bag, out, args.model, args.rate, args.backend, args.preroll)
     except (FileNotFoundError, ValueError, RuntimeError) as error:  # no model, bad bag, graph never came up
         print(f"demo: {error}", file=sys.stderr)
         return 2

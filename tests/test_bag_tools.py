@@ -103,6 +103,33 @@ def test_topic_selection_remap_offset_and_loop(context, small_bag, tmp_path):
     assert stamps == later + later  # frames before the offset are skipped, then it starts over
 
 
+def test_delay_holds_the_clock_at_the_start_time_before_the_first_message(context, small_bag):
+    from rosgraph_msgs.msg import Clock
+    player_node = rclpy.create_node("player", context=context)
+    listener = rclpy.create_node("listener", context=context)
+    events = []  # (monotonic s, "clock" | "image", bag ns)
+    listener.create_subscription(Clock, "/clock", lambda m: events.append(
+        (time.monotonic(), "clock", m.clock.sec * 10**9 + m.clock.nanosec)), 10)
+    listener.create_subscription(Image, IMAGE_TOPIC, lambda m: events.append(
+        (time.monotonic(), "image", m.header.stamp.sec * 10**9 + m.header.stamp.nanosec)), 10)
+    executor, thread = _spin(context, listener)
+    player = BagPlayer(player_node, small_bag, topics=[IMAGE_TOPIC], clock_hz=50.0, delay=0.6)
+    assert player.wait_for_subscribers(10.0)
+    start = time.monotonic()
+    stats = player.play()
+    assert wait_for(lambda: sum(kind == "image" for _, kind, _ in events) == FRAMES, 5.0), events
+    executor.shutdown()
+    player.close()
+    first_image = next(i for i, (_, kind, _) in enumerate(events) if kind == "image")
+    before = [ns for _, kind, ns in events[:first_image] if kind == "clock"]
+    assert events[first_image][0] - start >= 0.6 * 0.95
+    # the clock stood at the bag's start through the delay (the tick due with the first message may be a hair later)
+    assert before.count(T0) >= 25 and all(T0 <= ns < T0 + 20_000_000 for ns in before), before
+    assert events[first_image][2] == T0 and stats.published == {IMAGE_TOPIC: FRAMES}
+    with pytest.raises(ValueError, match="delay"):
+        BagPlayer(player_node, small_bag, delay=-1.0)
+
+
 def test_player_rejects_bad_arguments(context, small_bag):
     node = rclpy.create_node("player", context=context)
     with pytest.raises(ValueError, match="rate"):

@@ -1,0 +1,81 @@
+"""How often the demo meets its targets, and what a miss looks like: `python -m monopcc_ros.demo` run again and
+again, the pre-roll alternating run by run.
+
+    .venv/bin/python -m benchmarks.demo_runs --runs 20 --prerolls 3,0
+
+Each run is `python -m monopcc_ros.demo --out OUT/NNN --preroll P` (the command `make demo` runs, with the
+pre-roll set) in a process of its own. Per run: both targets met or not, frames processed, receive→publish p95,
+how late bag_play's latest message was against the bag's timeline (its log), the longest gap between input
+frames beside the node, frames that never reached the node, and depth images the node published that the
+recording lacks. A run counts as stalled where the player ran over 100 ms late, an input gap passed 100 ms,
+more than two frames never reached the node, or the recording lacks an image the node published: the signs of
+Fast DDS's first-contact stall (benchmarks/RESULTS.md). Prints one row per run, one per pre-roll, and Fisher's
+exact test of each pre-roll's misses against the first one's.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+from scipy.stats import fisher_exact
+
+from benchmarks.common import machine
+
+STALL_MS = 100.0  # the frame period is 33 ms; the stall lasts about 333 ms
+LATE = re.compile(r"at most ([0-9.]+) ms late")
+
+
+def one_run(out: Path, preroll: float, timeout: float) -> dict:
+    """One demo run into `out`; its summary with the player's lateness, and what a stall would have left."""
+    result = subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", str(out), "--preroll", str(preroll)],
+                            capture_output=True, text=True, timeout=timeout)
+    if result.returncode != 0:
+        return {"preroll": preroll, "failed": (result.stdout + result.stderr)[-2000:]}
+    summary = json.loads((out / "summary.json").read_text())
+    late = LATE.findall((out / "logs" / "bag_play.log").read_text(errors="replace"))
+    published = summary["frames_in"] - summary["dropped"] - summary["errors"]
+    row = {"preroll": preroll, "met": summary["processed_share"] >= 0.95 and summary["latency_ms_p95"] <= 60.0,
+           "processed": summary["processed_share"], "p95_ms": summary["latency_ms_p95"],
+           "player_late_ms": float(late[-1]) if late else None, "input_gap_max_ms": summary["input_gap_ms_max"],
+           "never_reached_node": summary["frames_in_bag"] - summary["frames_in"],
+           "recording_lacks": max(published - summary["frames_out"], 0)}
+    row["stalled"] = bool((row["player_late_ms"] or 0) > STALL_MS or (row["input_gap_max_ms"] or 0) > STALL_MS
+                          or row["never_reached_node"] > 2 or row["recording_lacks"] > 0)
+    return row
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=20, help="runs per pre-roll (default 20)")
+    parser.add_argument("--prerolls", default="3,0", help="pre-roll lengths in seconds, alternating (default 3,0)")
+    parser.add_argument("--out", type=Path, default=Path("out/demo_runs"), help="where the runs go")
+    parser.add_argument("--timeout", type=float, default=600.0, help="seconds one run may take (default 600)")
+    args = parser.parse_args(argv)
+    prerolls = [float(p) for p in args.prerolls.split(",")]
+    print(f"# {machine()}; {args.runs} runs per pre-roll, alternating {prerolls}", flush=True)
+    rows = []
+    for i in range(args.runs * len(prerolls)):
+        row = one_run(args.out / f"{i:03d}", prerolls[i % len(prerolls)], args.timeout)
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+    (args.out / "runs.json").write_text(json.dumps(rows, indent=1) + "\n")
+    print("\n| pre-roll | runs | met both targets | stalled | failed | p95 median (ms) | Fisher p of the misses "
+          f"against {prerolls[0]:g} s |\n|---|---|---|---|---|---|---|")
+    finished = {p: [r for r in rows if r["preroll"] == p and "failed" not in r] for p in prerolls}
+    met = {p: sum(r["met"] for r in done) for p, done in finished.items()}
+    for preroll, done in finished.items():
+        p95 = sorted(r["p95_ms"] for r in done)
+        first = prerolls[0]
+        p = fisher_exact([[met[preroll], len(done) - met[preroll]], [met[first], len(finished[first]) - met[first]]])[1]
+        print(f"| {preroll:g} s | {len(done)} | {met[preroll]} | {sum(r['stalled'] for r in done)} | "
+              f"{sum(r['preroll'] == preroll for r in rows) - len(done)} | {p95[len(p95) // 2] if p95 else '-'} | "
+              f"{p:.3g} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
