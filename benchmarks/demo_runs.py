@@ -29,10 +29,10 @@ STALL_MS = 100.0  # the frame period is 33 ms; the stall lasts about 333 ms
 LATE = re.compile(r"at most ([0-9.]+) ms late")
 
 
-def one_run(out: Path, preroll: float, timeout: float) -> dict:
+def one_run(out: Path, preroll: float, timeout: float, demo_args: list[str]) -> dict:
     """One demo run into `out`; its summary with the player's lateness, and what a stall would have left."""
-    result = subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", str(out), "--preroll", str(preroll)],
-                            capture_output=True, text=True, timeout=timeout)
+    result = subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", str(out), "--preroll", str(preroll),
+                             *demo_args], capture_output=True, text=True, timeout=timeout)
     if result.returncode != 0:
         return {"preroll": preroll, "failed": (result.stdout + result.stderr)[-2000:]}
     summary = json.loads((out / "summary.json").read_text())
@@ -48,32 +48,45 @@ def one_run(out: Path, preroll: float, timeout: float) -> dict:
     return row
 
 
+def table(rows: list[dict], prerolls: list[float]) -> str:
+    """One markdown row per pre-roll: runs, targets met, stalls, failures, and Fisher's exact test of its misses
+    and its stalls against the first pre-roll's."""
+    lines = ["| pre-roll | runs | met both targets | stalled | failed | p95 median (ms) | Fisher p against "
+             f"{prerolls[0]:g} s: misses / stalls |", "|---|---|---|---|---|---|---|"]
+    finished = {p: [r for r in rows if r["preroll"] == p and "failed" not in r] for p in prerolls}
+    counts = {p: (sum(not r["met"] for r in done), sum(r["stalled"] for r in done), len(done))
+              for p, done in finished.items()}
+    first = counts[prerolls[0]]
+    for preroll, (missed, stalled, n) in counts.items():
+        p95 = sorted(r["p95_ms"] for r in finished[preroll])
+        p_missed, p_stalled = (fisher_exact([[k, n - k], [first[i], first[2] - first[i]]])[1]
+                               for i, k in enumerate((missed, stalled)))
+        lines.append(f"| {preroll:g} s | {n} | {n - missed} | {stalled} | "
+                     f"{sum(r['preroll'] == preroll for r in rows) - n} | {p95[len(p95) // 2] if p95 else '-'} | "
+                     f"{p_missed:.3g} / {p_stalled:.3g} |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=20, help="runs per pre-roll (default 20)")
     parser.add_argument("--prerolls", default="3,0", help="pre-roll lengths in seconds, alternating (default 3,0)")
     parser.add_argument("--out", type=Path, default=Path("out/demo_runs"), help="where the runs go")
     parser.add_argument("--timeout", type=float, default=600.0, help="seconds one run may take (default 600)")
+    parser.add_argument("--model", default="", help="the demo's --model (default: the bundled model)")
+    parser.add_argument("--backend", default="auto", help="the demo's --backend (default auto)")
     args = parser.parse_args(argv)
+    demo_args = [*(["--model", args.model] if args.model else []), "--backend", args.backend]
     prerolls = [float(p) for p in args.prerolls.split(",")]
-    print(f"# {machine()}; {args.runs} runs per pre-roll, alternating {prerolls}", flush=True)
+    print(f"# {machine()}; {args.runs} runs per pre-roll, alternating {prerolls}; demo {' '.join(demo_args)}",
+          flush=True)
     rows = []
     for i in range(args.runs * len(prerolls)):
-        row = one_run(args.out / f"{i:03d}", prerolls[i % len(prerolls)], args.timeout)
+        row = one_run(args.out / f"{i:03d}", prerolls[i % len(prerolls)], args.timeout, demo_args)
         rows.append(row)
         print(json.dumps(row), flush=True)
     (args.out / "runs.json").write_text(json.dumps(rows, indent=1) + "\n")
-    print("\n| pre-roll | runs | met both targets | stalled | failed | p95 median (ms) | Fisher p of the misses "
-          f"against {prerolls[0]:g} s |\n|---|---|---|---|---|---|---|")
-    finished = {p: [r for r in rows if r["preroll"] == p and "failed" not in r] for p in prerolls}
-    met = {p: sum(r["met"] for r in done) for p, done in finished.items()}
-    for preroll, done in finished.items():
-        p95 = sorted(r["p95_ms"] for r in done)
-        first = prerolls[0]
-        p = fisher_exact([[met[preroll], len(done) - met[preroll]], [met[first], len(finished[first]) - met[first]]])[1]
-        print(f"| {preroll:g} s | {len(done)} | {met[preroll]} | {sum(r['stalled'] for r in done)} | "
-              f"{sum(r['preroll'] == preroll for r in rows) - len(done)} | {p95[len(p95) // 2] if p95 else '-'} | "
-              f"{p:.3g} |")
+    print("\n" + table(rows, prerolls))
     return 0
 
 

@@ -12,13 +12,15 @@ import time
 from pathlib import Path
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rosbags.rosbag2 import Writer
 
 from monopcc.data.bag import STORAGES, TYPESTORE
 from monopcc_ros.bag_play import message_class
+from monopcc_ros.signals import StopRequest
 
 
 def subscriber_qos(node: Node, topic: str) -> QoSProfile:
@@ -114,7 +116,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    rclpy.init()
+    stop = StopRequest()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("bag_record")
     log = rclpy.logging.get_logger("bag_record")  # not the node's: its rosout publisher dies with a signal
     executor = SingleThreadedExecutor()
@@ -123,15 +126,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         recorder = BagRecorder(node, args.output, args.topics, storage=args.storage)
         missing = recorder.discover(args.discovery_timeout)
-        if missing and rclpy.ok():
+        if missing:
             log.warning(f"no publisher found for {', '.join(missing)} within {args.discovery_timeout} s; "
                         "not recording them")
-        if rclpy.ok():
-            log.info(f"recording {', '.join(t for t in recorder.topics if t not in missing)} into {recorder.path}")
+        log.info(f"recording {', '.join(t for t in recorder.topics if t not in missing)} into {recorder.path}")
         deadline = time.monotonic() + args.duration if args.duration > 0 else None
-        while rclpy.ok() and (deadline is None or time.monotonic() < deadline):
+        stop.spinning = True
+        while not stop.requested and (deadline is None or time.monotonic() < deadline):
             executor.spin_once(timeout_sec=0.1)
-    except (KeyboardInterrupt, ExternalShutdownException):
+    except KeyboardInterrupt:  # a signal before recording began
         pass
     except (ValueError, FileExistsError) as error:
         log.error(str(error))

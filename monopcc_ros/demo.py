@@ -105,7 +105,8 @@ class Process:
         return self.popen.returncode
 
     def tail(self, lines: int = 15) -> str:
-        self._log.flush()
+        if not self._log.closed:
+            self._log.flush()
         return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-lines:])
 
 
@@ -239,7 +240,7 @@ def run_processes(bag: Path, out: Path, model: str, rate: float, backend: str, p
             "network_ms_median": number("network median (ms)"),
             **dict(zip(("input_gap_ms_median", "input_gap_ms_max"), watcher.input_gaps_ms())),
             "backend": report.get("backend"), "device": report.get("device"), "model": report.get("model"),
-            "rate": rate, "logs": str(logs)}
+            "rate": rate, "preroll_s": preroll, "logs": str(logs)}
 
 
 def read_by_stamp(bag: Path, topics: list[str], decode) -> dict:
@@ -396,7 +397,10 @@ def table(summary: dict) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not args.preroll >= 0:
+        parser.error(f"--preroll must be ≥ 0 s, got {args.preroll:g}")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     out = args.out
     output_bag = out / "output_bag"

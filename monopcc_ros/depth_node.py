@@ -36,7 +36,6 @@ from __future__ import annotations
 import gc
 import math
 import os
-import signal
 import sys
 import threading
 import time
@@ -74,6 +73,7 @@ from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.diagnostics import Stats
 from monopcc_ros.problem_log import ProblemLog
+from monopcc_ros.signals import StopRequest
 
 OUTPUT_QOS = QoSProfile(depth=5, reliability=ReliabilityPolicy.RELIABLE)
 INPUT_QOS = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
@@ -764,24 +764,6 @@ def help_text() -> str:
     for name, description in REPORTED.items():
         lines.append(f"  {name} (read-only, set by the node): {description}")
     return "\n".join(lines)
-
-
-class StopRequest:
-    """SIGINT and SIGTERM as one request to stop, in place of rclpy's handlers (which shut the context down
-    at once, under the frame in hand). Before the node spins, the first signal abandons the start-up
-    (KeyboardInterrupt); while it spins, it sets `requested`, which the spin loop checks; any later signal
-    changes nothing, so that a stop in progress is never broken off."""
-
-    def __init__(self):
-        self.requested = False
-        self.spinning = False
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, self._on_signal)
-
-    def _on_signal(self, signum, frame) -> None:
-        first, self.requested = not self.requested, True
-        if first and not self.spinning:
-            raise KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None, managed: bool = False) -> int:

@@ -140,7 +140,8 @@ def test_player_rejects_bad_arguments(context, small_bag):
         parse_remaps(["/a=/b"])
 
 
-def test_record_cli_flushes_a_readable_bag_on_sigint(context, small_bag, tmp_path):
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM])
+def test_record_cli_flushes_a_readable_bag_on_a_signal(context, small_bag, tmp_path, signum):
     out = tmp_path / "rec"
     env = dict(os.environ)
     proc = subprocess.Popen([sys.executable, "-m", "monopcc_ros.bag_record", str(out), "--storage", "sqlite3",
@@ -153,7 +154,7 @@ def test_record_cli_flushes_a_readable_bag_on_sigint(context, small_bag, tmp_pat
         publisher.publish(Image(height=1, width=1, encoding="mono8", step=1, data=bytes([i])))
         time.sleep(0.02)
     time.sleep(0.3)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signum)
     output, _ = proc.communicate(timeout=20)
     assert proc.returncode == 0, output
     messages = _read(out)

@@ -219,3 +219,26 @@ def test_first_contact_times_a_publisher_and_subscriber_pair_per_transport(ros_d
     rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|",
                       run.stdout, re.M)
     assert [r[0] for r in rows] == ["DEFAULT", "UDPv4"], run.stdout
+
+
+def test_demo_runs_repeats_the_demo_and_reads_each_runs_signs_of_a_stall(ros_domain, tmp_path):
+    import json
+    run = benchmark("demo_runs", "--runs", "1", "--prerolls", "0.5", "--out", str(tmp_path), "--model", str(MODEL),
+                    "--backend", "fp32", timeout=300)
+    (row,) = json.loads((tmp_path / "runs.json").read_text())
+    assert row["preroll"] == 0.5 and "failed" not in row, row
+    assert 0.5 <= row["processed"] <= 1 and row["p95_ms"] > 0 and row["player_late_ms"] >= 0
+    assert row["met"] == (row["processed"] >= 0.95 and row["p95_ms"] <= 60)
+    assert json.loads((tmp_path / "000" / "summary.json").read_text())["preroll_s"] == 0.5
+    assert re.search(r"^\| 0.5 s \| 1 \| [01] \| [01] \| 0 \| [\d.]+ \| 1 / 1 \|$", run.stdout, re.M), run.stdout
+
+
+def test_demo_runs_tests_each_preroll_against_the_first():
+    from benchmarks.demo_runs import table
+    rows = ([{"preroll": 3.0, "met": True, "stalled": False, "p95_ms": 20.0}] * 10
+            + [{"preroll": 0.0, "met": i >= 6, "stalled": True, "p95_ms": 30.0} for i in range(10)]
+            + [{"preroll": 0.0, "failed": "demo: …"}])
+    lines = table(rows, [3.0, 0.0]).splitlines()
+    assert lines[2] == "| 3 s | 10 | 10 | 0 | 0 | 20.0 | 1 / 1 |"
+    # 6 misses of 10 against none of 10: Fisher p 0.0108; all 10 stalled against none: p 1.08e-05
+    assert lines[3] == "| 0 s | 10 | 4 | 10 | 1 | 30.0 | 0.0108 / 1.08e-05 |"

@@ -419,6 +419,11 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     with BagReader(out / "output_bag") as bag:
         assert bag.message_count("/depth/image_rect") == summary["frames_out"] > 0
         assert bag.message_count("/diagnostics") > 0
+        arrivals = {topic: [t for _, t, _ in bag.raw_messages([topic])] for topic in ("/diagnostics", "/depth/image_rect")}
+    # the pre-roll: the node's first messages to the recorder (its 1 Hz /diagnostics) went out seconds before
+    # its first depth image, so their first exchanges fell outside the timed frames
+    assert summary["preroll_s"] == 3.0
+    assert arrivals["/depth/image_rect"][0] - arrivals["/diagnostics"][0] > 2e9, arrivals
     # three processes, each with its own log: the player, the node (its final summary) and the recorder
     logs = {name: (out / "logs" / f"{name}.log").read_text() for name in ("bag_play", "depth_node", "bag_record")}
     assert "published 200 messages" in logs["bag_play"] and "/clock" in logs["bag_play"]
