@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = StopRequest()
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("bag_record")
-    log = rclpy.logging.get_logger("bag_record")  # not the node's: its rosout publisher dies with a signal
+    log = rclpy.logging.get_logger("bag_record")  # not the node's: the last line comes after the node is gone
     executor = SingleThreadedExecutor()
     executor.add_node(node)
     recorder, status = None, 0
