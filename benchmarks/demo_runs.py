@@ -24,21 +24,20 @@ from pathlib import Path
 from scipy.stats import fisher_exact
 
 from benchmarks.common import machine
+from monopcc_ros.demo import TARGETS
 
 STALL_MS = 100.0  # the frame period is 33 ms; the stall lasts about 333 ms
 LATE = re.compile(r"at most ([0-9.]+) ms late")
 
 
-def one_run(out: Path, preroll: float, timeout: float, demo_args: list[str]) -> dict:
-    """One demo run into `out`; its summary with the player's lateness, and what a stall would have left."""
-    result = subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", str(out), "--preroll", str(preroll),
-                             *demo_args], capture_output=True, text=True, timeout=timeout)
-    if result.returncode != 0:
-        return {"preroll": preroll, "failed": (result.stdout + result.stderr)[-2000:]}
+def read_run(out: Path) -> dict:
+    """What a finished demo run left in `out` (summary.json, bag_play's log): targets met, and the signs of a stall."""
     summary = json.loads((out / "summary.json").read_text())
     late = LATE.findall((out / "logs" / "bag_play.log").read_text(errors="replace"))
     published = summary["frames_in"] - summary["dropped"] - summary["errors"]
-    row = {"preroll": preroll, "met": summary["processed_share"] >= 0.95 and summary["latency_ms_p95"] <= 60.0,
+    row = {"preroll": summary["preroll_s"],
+           "met": (summary["processed_share"] >= TARGETS["processed_share"]
+                   and summary["latency_ms_p95"] <= TARGETS["latency_ms_p95"]),
            "processed": summary["processed_share"], "p95_ms": summary["latency_ms_p95"],
            "player_late_ms": float(late[-1]) if late else None, "input_gap_max_ms": summary["input_gap_ms_max"],
            "never_reached_node": summary["frames_in_bag"] - summary["frames_in"],
@@ -46,6 +45,15 @@ def one_run(out: Path, preroll: float, timeout: float, demo_args: list[str]) -> 
     row["stalled"] = bool((row["player_late_ms"] or 0) > STALL_MS or (row["input_gap_max_ms"] or 0) > STALL_MS
                           or row["never_reached_node"] > 2 or row["recording_lacks"] > 0)
     return row
+
+
+def one_run(out: Path, preroll: float, timeout: float, demo_args: list[str]) -> dict:
+    """One demo run into `out`, in a process of its own: `read_run`'s row, or the failure's last output."""
+    result = subprocess.run([sys.executable, "-m", "monopcc_ros.demo", "--out", str(out), "--preroll", str(preroll),
+                             *demo_args], capture_output=True, text=True, timeout=timeout)
+    if result.returncode != 0:
+        return {"preroll": preroll, "failed": (result.stdout + result.stderr)[-2000:]}
+    return read_run(out)
 
 
 def table(rows: list[dict], prerolls: list[float]) -> str:

@@ -1,6 +1,7 @@
 """The benchmarks of benchmarks/ run as a user runs them (`python -m`), at toy size, on the sample bag and the
 bundled model; what needs hardware this machine may lack (a GPU, several processes' worth of cores) runs its
-CPU path. inference, gpu_suite, pcc_ablation, two_view and training_curves have tests of their own."""
+CPU path. inference, gpu_suite, pcc_ablation, two_view and training_curves have tests of their own; demo_runs
+reads the run of the demo's own test (tests/test_depth_node.py), and its table is tested here."""
 import math
 import re
 import subprocess
@@ -219,20 +220,6 @@ def test_first_contact_times_a_publisher_and_subscriber_pair_per_transport(ros_d
     rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|",
                       run.stdout, re.M)
     assert [r[0] for r in rows] == ["DEFAULT", "UDPv4"], run.stdout
-
-
-def test_demo_runs_repeats_the_demo_and_reads_each_runs_signs_of_a_stall(ros_domain, tmp_path):
-    import json
-    from random_model import random_model_file
-    model = random_model_file(tmp_path / "random_lite16.pt", width=16)  # keeps up on a loaded machine
-    run = benchmark("demo_runs", "--runs", "1", "--prerolls", "0.5", "--out", str(tmp_path / "runs"),
-                    "--model", str(model), "--backend", "fp32", timeout=300)
-    (row,) = json.loads((tmp_path / "runs" / "runs.json").read_text())
-    assert row["preroll"] == 0.5 and "failed" not in row, row
-    assert 0 < row["processed"] <= 1 and row["p95_ms"] > 0 and row["player_late_ms"] >= 0
-    assert row["met"] == (row["processed"] >= 0.95 and row["p95_ms"] <= 60)
-    assert json.loads((tmp_path / "runs" / "000" / "summary.json").read_text())["preroll_s"] == 0.5
-    assert re.search(r"^\| 0.5 s \| 1 \| [01] \| [01] \| 0 \| [\d.]+ \| 1 / 1 \|$", run.stdout, re.M), run.stdout
 
 
 def test_demo_runs_tests_each_preroll_against_the_first():
