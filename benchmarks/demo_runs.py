@@ -24,7 +24,7 @@ from pathlib import Path
 from scipy.stats import fisher_exact
 
 from benchmarks.common import machine
-from monopcc_ros.demo import TARGETS
+from monopcc_ros.demo import targets_met
 
 STALL_MS = 100.0  # the frame period is 33 ms; the stall lasts about 333 ms
 LATE = re.compile(r"at most ([0-9.]+) ms late")
@@ -36,8 +36,7 @@ def read_run(out: Path) -> dict:
     late = LATE.findall((out / "logs" / "bag_play.log").read_text(errors="replace"))
     published = summary["frames_in"] - summary["dropped"] - summary["errors"]
     row = {"preroll": summary["preroll_s"],
-           "met": (summary["processed_share"] >= TARGETS["processed_share"]
-                   and summary["latency_ms_p95"] <= TARGETS["latency_ms_p95"]),
+           "met": all(targets_met(summary).values()),
            "processed": summary["processed_share"], "p95_ms": summary["latency_ms_p95"],
            "player_late_ms": float(late[-1]) if late else None, "input_gap_max_ms": summary["input_gap_ms_max"],
            "never_reached_node": summary["frames_in_bag"] - summary["frames_in"],

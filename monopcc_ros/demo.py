@@ -368,22 +368,29 @@ def _input_pace(median_ms: float | None, longest_ms: float | None) -> str:
     return "steady input"
 
 
+def targets_met(summary: dict) -> dict[str, bool]:
+    """Each of TARGETS against a run's summary: {"processed_share": …, "latency_ms_p95": …}."""
+    p95 = summary["latency_ms_p95"]
+    return {"processed_share": summary["processed_share"] >= TARGETS["processed_share"],
+            "latency_ms_p95": p95 is not None and p95 <= TARGETS["latency_ms_p95"]}
+
+
 def table(summary: dict) -> str:
     """The demo's result as a short table, with the targets where there are some."""
-    def met(ok):
-        return "met" if ok else "MISSED"
-    share, p95 = summary["processed_share"], summary["latency_ms_p95"]
+    def met(flag):
+        return "met" if flag else "MISSED"
+    share, p95, ok = summary["processed_share"], summary["latency_ms_p95"], targets_met(summary)
     rows = [
         ("frames in the bag / received by the node", f"{summary['frames_in_bag']} / {summary['frames_in']}",
          "best-effort input: a frame the node's executor is too late for is replaced"),
         ("gap between input frames, median / longest", f"{summary['input_gap_ms_median']} / "
          f"{summary['input_gap_ms_max']} ms", _input_pace(summary['input_gap_ms_median'], summary['input_gap_ms_max'])),
         ("frames processed", f"{summary['frames_out']} ({share:.0%})",
-         f"≥ {TARGETS['processed_share']:.0%}: {met(share >= TARGETS['processed_share'])}"),
+         f"≥ {TARGETS['processed_share']:.0%}: {met(ok['processed_share'])}"),
         ("dropped (busy) / errors", f"{summary['dropped']} / {summary['errors']}", ""),
         ("output rate", f"{summary['output_rate_hz']} Hz", f"bag played at {summary['rate']:g}× its 30 Hz"),
         ("receive→publish median / p95", f"{summary['latency_ms_median']} / {p95} ms",
-         f"p95 ≤ {TARGETS['latency_ms_p95']:g} ms: {met(p95 is not None and p95 <= TARGETS['latency_ms_p95'])}"),
+         f"p95 ≤ {TARGETS['latency_ms_p95']:g} ms: {met(ok['latency_ms_p95'])}"),
         ("stamp age median / p95 (sim time)", f"{summary['stamp_age_ms_median']} / {summary['stamp_age_ms_p95']} ms", ""),
         ("backend / device", f"{summary['backend']} / {summary['device']}", ""),
         ("Abs Rel, median-scaled / metric", f"{summary['abs_rel_median_scaled']} / {summary['abs_rel_metric']}", ""),
