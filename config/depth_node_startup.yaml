@@ -7,7 +7,7 @@
   ros__parameters:
     model: ""                # exported model file (.pt) or official MonoPCC weights folder; "" = bundled model (read-only)
     device: auto             # auto | cpu | cuda | cuda:N (read-only; resolved_device says what it resolved to)
-    backend: auto            # auto (measured) | fp32 | channels_last | bf16 | compile | cuda | onnx | openvino (read-only; see resolved_backend)
+    backend: auto            # auto (measured) | fp32 | channels_last | bf16 | compile | cuda | onnx | openvino | openvino-int8 (read-only; see resolved_backend)
     input_width: 0           # network input size, multiples of 32, both 0 or both set; 0 = the model's (read-only)
     input_height: 0
     depth_unit: auto         # the model's depth unit: auto (from the model file) | m | mm; output is metres (read-only)

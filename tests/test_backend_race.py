@@ -1,5 +1,5 @@
-"""The openvino backend (parity on the bundled model, its cache) and backend `auto`'s race (parity decides who
-may run, the fastest of those is taken, the result is cached per model and size)."""
+"""The openvino and openvino-int8 backends (parity on the bundled model, their caches) and backend `auto`'s race
+(parity decides who may run, the fastest of those is taken, the result is cached per model and size)."""
 import copy
 import importlib.util
 import json
@@ -71,6 +71,46 @@ def test_openvino_asked_for_but_not_installed_says_how_to_install(nets, monkeypa
     with pytest.raises(BackendUnavailable, match=r"needs openvino, which is not installed: pip install"):
         _engine(nets, backend="openvino")
     assert "openvino" not in race_candidates("cpu")
+
+
+def test_openvino_int8_keeps_parity_on_real_frames_of_the_bundled_model_at_256x320(tmp_path):
+    """Its depth departs from fp32 (int8 ran) by less than the 1 % bound on the sample bag's frames, which its
+    calibration (random textures) never saw; the pose is openvino's fp32."""
+    model = resolve_model(bundled_model_path())
+    size = dict(input_height=256, input_width=320)
+    engine = Engine.from_model(model, backend="openvino-int8", cache_dir=tmp_path, **size)
+    reference = Engine.from_model(model, backend="fp32", **size)
+    assert engine.backend == "openvino-int8" and engine.parity.accepted, engine.parity
+    departures = []
+    for frame in sample_frames(SAMPLE_BAG, 5):
+        got, want = engine.infer(frame), reference.infer(frame)
+        departures.append(abs_rel(got.depth, want.depth))
+    assert 1e-4 < np.mean(departures) < 0.01, departures
+    np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-5)
+
+
+def test_openvino_int8_is_cached_apart_from_openvino_and_not_raced(nets, tmp_path):
+    """Its DepthNet is compiled under a key of its own (the PoseNet's is openvino's); the second build loads both
+    and writes nothing; `auto` leaves it out."""
+    _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    _engine(nets, backend="openvino-int8", cache_dir=tmp_path, check_parity=False)
+    compiled = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")}
+    assert len([p for p in compiled if p.name.startswith("depth-")]) == 2 and len(compiled) == 3
+    int8 = _engine(nets, backend="openvino-int8", cache_dir=tmp_path, check_parity=False)
+    assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")} == compiled
+    fp32 = _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    frame = int8._frames_for_checks[0]
+    assert abs_rel(int8.infer(frame).depth, fp32.infer(frame).depth) > 1e-4  # the cached int8 model, not fp32's
+    assert "openvino-int8" not in race_candidates("cpu") and "openvino" in race_candidates("cpu")
+
+
+def test_openvino_int8_without_nncf_says_how_to_install(nets, monkeypatch):
+    find_spec = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "nncf" else find_spec(name, *a))
+    needs = r"needs nncf, which is not installed: pip install 'monopcc_ros\[openvino-int8\]'"
+    with pytest.raises(BackendUnavailable, match=needs):
+        _engine(nets, backend="openvino-int8")
+    assert "openvino" in race_candidates("cpu")
 
 
 def test_auto_takes_the_fastest_of_the_backends_that_pass_parity(nets, race_dir):

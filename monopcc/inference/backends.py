@@ -4,9 +4,9 @@
 and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best CPU setting under `torch.compile`
 with frozen weights: the fastest here, minutes at start-up); "cuda" (fp32, fp16 or bf16 on an NVIDIA GPU);
 "onnx" (onnxruntime) and "openvino" (OpenVINO's CPU plugin, fp32), both on the same ONNX export, when
-installed. "auto" takes cuda on a GPU; on a CPU it races `race_candidates` (the engine measures them at
-start-up and keeps the result), of which `default_backend` (bf16 where the CPU has it, else channels_last)
-is always one.
+installed; "openvino-int8" (that, with the DepthNet's decoder in int8 through NNCF, when installed). "auto"
+takes cuda on a GPU; on a CPU it races `race_candidates` (the engine measures them at start-up and keeps the
+result), of which `default_backend` (bf16 where the CPU has it, else channels_last) is always one.
 """
 from __future__ import annotations
 
@@ -16,6 +16,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from monopcc.inference.heads import DepthHead
 from monopcc.inference.onnx import missing_package, onnx_runner, openvino_runner
 
 
@@ -134,10 +135,10 @@ class _Onnx(Backend):
     """onnxruntime's CPU provider on a float32 export of the head (exported once per model and size)."""
 
     name, fold, layout = "onnx", False, torch.contiguous_format
-    runtime = "onnxruntime"
+    runtimes = ("onnxruntime",)
 
     def unavailable(self):
-        if (package := missing_package(self.runtime)) is not None:
+        if (package := missing_package(*self.runtimes)) is not None:
             return (f"backend {self.name!r} needs {package}, which is not installed: "
                     f"pip install 'monopcc_ros[{self.name}]'")
         return None
@@ -149,14 +150,27 @@ class _Onnx(Backend):
 class _OpenVino(_Onnx):
     """OpenVINO's CPU plugin in fp32 on the same export as "onnx", compiled at the input size and cached."""
 
-    name = runtime = "openvino"
+    name = "openvino"
+    runtimes = ("openvino",)
 
     def build(self, head, example, cache_dir):
         return openvino_runner(head, example, cache_dir, torch.get_num_threads())
 
 
+class _OpenVinoInt8(_OpenVino):
+    """"openvino" with the DepthNet's decoder convolutions in int8 and its encoder in fp32
+    (`monopcc.inference.onnx.int8_decoder_settings`), quantised by NNCF at the first build and cached; the
+    PoseNet as in "openvino"."""
+
+    name = "openvino-int8"
+    runtimes = ("openvino", "nncf")
+
+    def build(self, head, example, cache_dir):
+        return openvino_runner(head, example, cache_dir, torch.get_num_threads(), int8=isinstance(head, DepthHead))
+
+
 STRATEGIES = {backend.name: backend for backend in
-              (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx(), _OpenVino())}
+              (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx(), _OpenVino(), _OpenVinoInt8())}
 BACKENDS = ("auto",) + tuple(STRATEGIES)
 RACED_RUNTIMES = ("openvino", "onnx")  # what `auto` races against the default on a CPU, where installed
 

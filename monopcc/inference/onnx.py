@@ -1,15 +1,18 @@
 """ONNX export of the two heads, and the two runtimes that run that one exported graph: onnxruntime (the
-"onnx" backend) and OpenVINO (the "openvino" backend). Both keep what they build in a cache folder
-(`monopcc.inference.cache`) under a key of the model's weights, the input size and the versions."""
+"onnx" backend) and OpenVINO (the "openvino" backend, and "openvino-int8" with the DepthNet's decoder in
+int8). All keep what they build in a cache folder (`monopcc.inference.cache`) under a key of the model's
+weights, the input size and the versions."""
 from __future__ import annotations
 
 import copy
 import functools
+import importlib.metadata
 import importlib.util
 import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -17,13 +20,14 @@ from monopcc.inference.cache import cpu_fingerprint, digest, weights_digest, wri
 from monopcc.inference.heads import DepthHead, PoseHead
 
 OPSET = 17
-_PIP_NAMES = {"onnx": "onnx", "onnxruntime": "onnxruntime", "openvino": "openvino"}
+_PIP_NAMES = {"onnx": "onnx", "onnxruntime": "onnxruntime", "openvino": "openvino", "nncf": "nncf"}
+INT8_CALIBRATION_FRAMES = 8
 
 
-def missing_package(runtime: str) -> str | None:
-    """Which of the packages needed to export (onnx) and run (`runtime`: onnxruntime or openvino) is not
-    installed, or None."""
-    for package in ("onnx", runtime):
+def missing_package(*runtimes: str) -> str | None:
+    """Which of the packages needed to export (onnx) and run (`runtimes`: onnxruntime, or openvino and for
+    int8 nncf) is not installed, or None."""
+    for package in ("onnx", *runtimes):
         if importlib.util.find_spec(package) is None:
             return _PIP_NAMES[package]
     return None
@@ -119,22 +123,54 @@ def _openvino_core():
     return openvino.Core()
 
 
+def int8_decoder_settings(model) -> dict:
+    """`nncf.quantize` keyword arguments that put the convolutions of a DepthNet graph's decoder in int8 and
+    leave its encoder in fp32, with NNCF's overflow fix on every layer: 7-bit weights, so that a CPU without
+    VNNI, whose int8 multiply-add saturates at 16 bits, computes what the quantised graph means. The split
+    that holds parity with fp32 (benchmarks/int8.py: int8 in the encoder too departed by 2–3 %)."""
+    import nncf
+    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
+    encoder = [op.get_friendly_name() for op in model.get_ordered_ops()
+               if op.get_type_name() in ("Convolution", "GroupConvolution") and "/encoder/" in op.get_friendly_name()]
+    return {"ignored_scope": nncf.IgnoredScope(names=encoder),
+            "advanced_parameters": AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE)}
+
+
+def int8_decoder(model, example: torch.Tensor):
+    """The OpenVINO DepthNet `model` with `int8_decoder_settings`, calibrated on
+    `INT8_CALIBRATION_FRAMES` smooth random textures at the example's size (other ones than the engine's
+    parity check sees)."""
+    import logging
+
+    import nncf
+    from monopcc.inference.engine import warmup_frames
+    nncf.set_log_level(logging.ERROR)
+    height, width = example.shape[2:]
+    frames = [(frame.transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float32)
+              for frame in warmup_frames(height, width, INT8_CALIBRATION_FRAMES, seed=1)]
+    return nncf.quantize(model, nncf.Dataset(frames), subset_size=len(frames), **int8_decoder_settings(model))
+
+
 def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int,
-                    pinned: bool = False) -> _OpenVinoRunner:
+                    pinned: bool = False, int8: bool = False) -> _OpenVinoRunner:
     """OpenVINO's CPU plugin in fp32, `threads` threads, on the head's ONNX export (the file the "onnx"
     backend runs), compiled for the example's fixed shape. The compiled model is kept in `cache_dir`
     under the export's key, the OpenVINO version and this CPU: the next build loads it and compiles nothing.
     `pinned`: each thread bound to a core (OpenVINO's own default); off, they float, which was faster where
-    other processes share the cores (benchmarks/threads.py --pinning)."""
+    other processes share the cores (benchmarks/threads.py --pinning). `int8` (a DepthNet head): its decoder
+    in int8 (`int8_decoder`; a few seconds at the first build), cached under a key of its own."""
     import openvino
     core = _openvino_core()
     runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": pinned}
-    key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint())
+    precision = ("int8-decoder", str(INT8_CALIBRATION_FRAMES), importlib.metadata.version("nncf")) if int8 else ()
+    key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint(), *precision)
     blob = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{key}.openvino"
     if blob.is_file():
         return _OpenVinoRunner(core.import_model(blob.read_bytes(), "CPU", runtime))
     model = core.read_model(str(_cached_export(head, example, cache_dir)))
     model.reshape(list(example.shape))
+    if int8:
+        model = int8_decoder(model, example)
     compiled = core.compile_model(model, "CPU", {**runtime, "PERFORMANCE_HINT": "LATENCY",
                                                  "INFERENCE_PRECISION_HINT": "f32"})
     write_atomically(blob, lambda f: f.write(compiled.export_model().getvalue()))
