@@ -28,8 +28,10 @@ size). With `--fine-tune-steps N`, also int8 by quantisation-aware fine-tuning (
 of distillation from the fp32 head on the frames of `--fine-tune-bags`, then exported to OpenVINO; NNCF
 builds a small C++ extension the first time, which needs a compiler). Printed per variant: its depth's Abs Rel
 against the fp32 depth (the parity bound is 1 %) on the validation scene (choose a variant there) and on each
-held-out scene, and each one's median-scaled Abs Rel against ground truth; then all run in alternating
-rounds of `--repeats` frames: median and minimum ms of the DepthNet forward, and the ratio.
+held-out scene, and each one's median-scaled Abs Rel against ground truth; with "openvino-int8" among the
+variants, what that backend's audit on real frames (`monopcc.inference.engine.Audit`) decides on each scene's
+frames in order (kept, or fallen back to openvino); then all run in alternating rounds of `--repeats` frames:
+median and minimum ms of the DepthNet forward, and the ratio.
 """
 from __future__ import annotations
 
@@ -255,6 +257,15 @@ def main(argv: list[str] | None = None) -> int:
                 bound = "" if change <= 0.01 else " (ABOVE)"
                 cells.append(f"{scene} {100 * change:.2f} %{bound} | {truth:.4f}")
             print(f"  {name:34s} " + "; ".join(cells))
+        if "openvino-int8" in args.variants.split(","):
+            print("  the openvino-int8 backend's audit on each scene's frames, in order:")
+            with tempfile.TemporaryDirectory() as cache:
+                for scene, pairs in scenes.items():
+                    audited = Engine.from_model(model, input_height=height, input_width=width,
+                                                backend="openvino-int8", cache_dir=cache)
+                    for rgb, _ in pairs:
+                        audited.infer(rgb, pose=False)
+                    print(f"    {scene}: {audited.audit}")
         images = images["validation"]
         times = {name: [] for name in variants}
         for i in range(args.repeats + 1):

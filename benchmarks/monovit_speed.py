@@ -4,7 +4,10 @@ Every mode runs the same weights on the same image; modes alternate repeat by re
 on the machine hits them alike. For each mode it prints the median and minimum latency, frames per
 second, the ratio to fp32 eager, the largest disparity difference to fp32 eager (all four scales) and the
 depth's Abs Rel against fp32 eager (the engine's parity measure, refused above 1 %). The int8 mode is
-dynamic quantisation of the Linear layers after Conv+BatchNorm folding.
+dynamic quantisation of the Linear layers after Conv+BatchNorm folding. With `--openvino`, also the network
+as the openvino backends run it (the scale-0 disparity only, so the difference columns compare that scale):
+OpenVINO fp32; "openvino-int8" (`monopcc.inference.onnx.int8_decoder`: the decoder in int8, calibrated on
+textures); and every layer in int8 (NNCF's transformer preset, its overflow fix, calibrated alike).
 
 Weights: an official folder (`--weights`, e.g. the released MonoPCC models), else the deterministic
 reference weights rebuilt from the key TSVs beside the checkout, whose official outputs are known:
@@ -13,22 +16,28 @@ network definition itself side by side, imported from a checkout of adam99goat/M
 
     .venv/bin/python -m benchmarks.monovit_speed                 # 256×320, 2 threads, CPU (+ GPU if any)
     .venv/bin/python -m benchmarks.monovit_speed --repeats 20 --official-root ~/src/MonoPCC
+    .venv/bin/python -m benchmarks.monovit_speed --openvino --repeats 10 --warmup 1
 """
 import argparse
 import copy
 import statistics
 import sys
+import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-import torch
+from monopcc.inference.threads import wait_passively
 
-from monopcc.geometry import disp_to_depth
-from monopcc.inference.backends import cpu_supports_bf16, fold_batch_norm
-from monopcc.inference.engine import abs_rel
-from monopcc.networks.monovit import MonoViTDepthNet
-from monopcc.networks.official import load_official_folder
+wait_passively()  # before torch is loaded: torch's and OpenVINO's workers do not spin against each other
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from monopcc.geometry import disp_to_depth  # noqa: E402
+from monopcc.inference.backends import cpu_supports_bf16, fold_batch_norm  # noqa: E402
+from monopcc.inference.engine import abs_rel  # noqa: E402
+from monopcc.networks.monovit import MonoViTDepthNet  # noqa: E402
+from monopcc.networks.official import load_official_folder  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_REFERENCE = REPO.parent / "shared" / "reference" / "official_monopcc"
@@ -70,6 +79,39 @@ def make_modes(net: MonoViTDepthNet, image: torch.Tensor) -> dict:
         half = copy.deepcopy(net).cuda().half().to(memory_format=torch.channels_last)
         modes["cuda fp16 weights channels_last"] = (
             lambda x: half(x), gpu_image.half().contiguous(memory_format=torch.channels_last))
+    return modes
+
+
+def openvino_modes(net: MonoViTDepthNet, image: torch.Tensor, threads: int) -> dict:
+    """{mode name: (callable, input)}: the DepthNet's ONNX export in OpenVINO fp32 and in int8, compiled as the
+    openvino backends compile it; each callable gives [scale-0 disparity]."""
+    import nncf
+    import openvino
+    from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
+
+    from monopcc.inference.engine import warmup_frames
+    from monopcc.inference.onnx import INT8_CALIBRATION_FRAMES, export_onnx, int8_decoder
+    from monopcc.networks import PoseNet
+
+    height, width = image.shape[2:]
+    core = openvino.Core()
+    with tempfile.TemporaryDirectory() as scratch:
+        graph = core.read_model(str(export_onnx(net, PoseNet(), scratch, height, width)[0]))
+    graph.reshape([1, 3, height, width])
+    textures = [(frame.transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float32)
+                for frame in warmup_frames(height, width, INT8_CALIBRATION_FRAMES, seed=1)]
+    every_layer = nncf.quantize(graph, nncf.Dataset(textures), subset_size=len(textures),
+                                model_type=nncf.ModelType.TRANSFORMER,
+                                advanced_parameters=AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE))
+    graphs = {"openvino fp32": graph, "openvino-int8 (decoder int8)": int8_decoder(graph, image),
+              "openvino int8 every layer": every_layer}
+    config = {"INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+              "INFERENCE_PRECISION_HINT": "f32"}
+    modes = {}
+    for name, model in graphs.items():
+        compiled = core.compile_model(model, "CPU", config)
+        modes[name] = (lambda x, compiled=compiled: [torch.from_numpy(next(iter(compiled(x.numpy()).values())))],
+                       image)
     return modes
 
 
@@ -120,6 +162,7 @@ def main() -> None:
     parser.add_argument("--weights", type=Path, help="official MonoPCC weights folder")
     parser.add_argument("--reference", type=Path, default=DEFAULT_REFERENCE, help="reference data folder")
     parser.add_argument("--official-root", type=Path, help="checkout of adam99goat/MonoPCC to time side by side")
+    parser.add_argument("--openvino", action="store_true", help="also OpenVINO fp32 and int8 (needs openvino, nncf)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -141,6 +184,8 @@ def main() -> None:
     modes = make_modes(net, image)
     if args.official_root:
         modes["official definition cpu fp32"] = (official_network(args.official_root, net), image)
+    if args.openvino:
+        modes.update(openvino_modes(net, image, args.threads))
     print(f"MonoViT DepthNet forward, batch 1, {args.height}x{args.width}, torch {torch.__version__}, "
           f"{args.threads} CPU threads ({torch.backends.cpu.get_cpu_capability()}), "
           f"GPU: {torch.cuda.get_device_name() if torch.cuda.is_available() else 'none'}")

@@ -290,12 +290,7 @@ class DepthNodeCore:
         if (reason := check_input_size(values["input_width"], values["input_height"])) is not None:
             raise ValueError(reason)
         self._build_engine(values)
-        self._internal_setter = threading.get_ident()
-        try:
-            self.set_parameters([Parameter("resolved_backend", value=str(self.engine.backend)),
-                                 Parameter("resolved_device", value=str(self.engine.device))])
-        finally:
-            self._internal_setter = None
+        self._report_engine()
         self.depth_pub = self._create_output(Image, DEPTH_TOPIC)
         self.info_pub = self._create_output(CameraInfo, DEPTH_INFO_TOPIC)
         self.colored_pub = self._create_output(Image, COLORED_TOPIC)
@@ -404,7 +399,18 @@ class DepthNodeCore:
                        f"{self.engine.width}×{self.engine.height}, backend {self.engine.backend} on {self.engine.device}, "
                        f"start-up {self.engine.startup_seconds:.1f} s"
                        + (f" ({self.engine.parity})" if self.engine.parity else "")
-                       + (f"; {self.engine.race}" if self.engine.race else ""))
+                       + (f"; {self.engine.race}" if self.engine.race else "")
+                       + (f"; its depth audited on real frames against {self.engine.audit.against}'s"
+                          if self.engine.audit else ""))
+
+    def _report_engine(self) -> None:
+        """Set the REPORTED parameters to what the engine runs."""
+        self._internal_setter = threading.get_ident()
+        try:
+            self.set_parameters([Parameter("resolved_backend", value=str(self.engine.backend)),
+                                 Parameter("resolved_device", value=str(self.engine.device))])
+        finally:
+            self._internal_setter = None
 
     # -------------------------------------------------------------------------------------- parameters
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -499,6 +505,8 @@ class DepthNodeCore:
                 "clock": "sim time (/clock)" if self.get_parameter("use_sim_time").value else "ROS time",
                 "ignored camera_info": str(self.problems.counts["camera_info"]),
                 "backend race": str(self.engine.race or "none (backend named)")}
+        if self.engine.audit is not None:
+            info["backend audit"] = str(self.engine.audit)
         estimate = self.scale_estimate
         if estimate is not None:
             info.update({"scale (m per model unit)": f"{estimate.value:.6g}", "scale source": estimate.source,
@@ -603,6 +611,9 @@ class DepthNodeCore:
         previous_stamp = self.odometry.last_stamp_ns
         posenet_scale = self._scale_input is not None and self.param("scale_method") == "posenet"
         prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom") or posenet_scale)
+        if self.engine.backend != self.get_parameter("resolved_backend").value:  # a lossy backend's audit refused it
+            self._log.warning(str(self.engine.audit))
+            self._report_engine()
         scale = self._measure_scale(previous_stamp, stamp, self._travelled(stamp, rgb, prediction, K_normalised))
         depth = prediction.depth
         if scale.value != self.engine.metres_per_depth:

@@ -1,5 +1,6 @@
-"""The openvino and openvino-int8 backends (parity on the bundled model, their caches) and backend `auto`'s race
-(parity decides who may run, the fastest of those is taken, the result is cached per model and size)."""
+"""The openvino and openvino-int8 backends (parity on the bundled model, their caches, int8's audit on real
+frames) and backend `auto`'s race (parity decides who may run, the fastest of those is taken, the result is cached
+per model and size)."""
 import copy
 import importlib.util
 import json
@@ -10,8 +11,9 @@ import torch
 from torch import nn
 
 from benchmarks.common import SAMPLE_BAG, sample_frames
+from monopcc.inference import engine as engine_module
 from monopcc.inference.backends import BackendUnavailable, default_backend, race_candidates
-from monopcc.inference.engine import Engine, abs_rel
+from monopcc.inference.engine import AUDIT_FIRST_FRAMES, Engine, abs_rel
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.networks import PoseNet, build_depth_net
 
@@ -73,25 +75,62 @@ def test_openvino_asked_for_but_not_installed_says_how_to_install(nets, monkeypa
     assert "openvino" not in race_candidates("cpu")
 
 
-def test_openvino_int8_keeps_parity_on_real_frames_of_the_bundled_model_at_256x320(tmp_path):
+def test_openvino_int8_keeps_parity_on_real_frames_of_the_bundled_model_at_256x320(tmp_path, monkeypatch):
     """Its depth departs from fp32 (int8 ran) by less than the 1 % bound on the sample bag's frames, which its
-    calibration (random textures) never saw; the pose is openvino's fp32."""
+    calibration (random textures) never saw; the pose is openvino's fp32. Its audit measures the same departure
+    from openvino's depth on the first frames, accepts it, and then audits one frame in AUDIT_EVERY."""
+    monkeypatch.setattr(engine_module, "AUDIT_EVERY", 5)
     model = resolve_model(bundled_model_path())
     size = dict(input_height=256, input_width=320)
     engine = Engine.from_model(model, backend="openvino-int8", cache_dir=tmp_path, **size)
     reference = Engine.from_model(model, backend="fp32", **size)
+    twin = Engine.from_model(model, backend="openvino", cache_dir=tmp_path, **size)
     assert engine.backend == "openvino-int8" and engine.parity.accepted, engine.parity
-    departures = []
-    for frame in sample_frames(SAMPLE_BAG, 5):
+    assert twin.audit is None and reference.audit is None and not engine.audit.abs_rels
+    departures, from_twin, audit_times, audit_counts = [], [], [], []
+    for frame in sample_frames(SAMPLE_BAG, AUDIT_FIRST_FRAMES + 3):
         got, want = engine.infer(frame), reference.infer(frame)
         departures.append(abs_rel(got.depth, want.depth))
+        from_twin.append(abs_rel(got.depth, twin.infer(frame).depth))
+        audit_times.append(got.timings["audit"])
+        audit_counts.append(engine.audit.frames)
     assert 1e-4 < np.mean(departures) < 0.01, departures
     np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-5)
+    audit = engine.audit
+    assert engine.backend == "openvino-int8" and audit.accepted and audit.fell_back_to is None, audit
+    assert audit.frames == AUDIT_FIRST_FRAMES + 1  # the first 8, then frame 10 (one in 5)
+    audited = list(range(AUDIT_FIRST_FRAMES)) + [10]
+    assert [i for i, t in enumerate(audit_times) if t > 0] == audited
+    assert [i for i, n in enumerate(audit_counts) if n > (audit_counts[i - 1] if i else 0)] == audited
+    np.testing.assert_allclose(list(audit.abs_rels), [from_twin[i] for i in audited[1:]], rtol=1e-5)
+    assert "accepted" in str(audit)
 
 
-def test_openvino_int8_is_cached_apart_from_openvino_and_not_raced(nets, tmp_path):
+def test_openvino_int8_falls_back_to_openvino_when_its_audit_on_real_frames_refuses(tmp_path, monkeypatch):
+    """With a bound below int8's real departure (the start-up check on textures has passed), the audit decides
+    after AUDIT_FIRST_FRAMES real frames, refuses, and the engine goes on with openvino: the same depth and pose
+    as an openvino engine's from then on."""
+    model = resolve_model(bundled_model_path())
+    size = dict(input_height=128, input_width=160)
+    engine = Engine.from_model(model, backend="openvino-int8", cache_dir=tmp_path, **size)
+    twin = Engine.from_model(model, backend="openvino", cache_dir=tmp_path, **size)
+    monkeypatch.setattr(engine_module, "PARITY_MAX_ABS_REL", 1e-5)
+    frames = sample_frames(SAMPLE_BAG, AUDIT_FIRST_FRAMES + 2)
+    backends = []
+    for frame in frames:
+        got, want = engine.infer(frame), twin.infer(frame)
+        backends.append(engine.backend)
+    assert backends == ["openvino-int8"] * (AUDIT_FIRST_FRAMES - 1) + ["openvino"] * 3, backends
+    assert engine.audit.fell_back_to == "openvino" and not engine.audit.accepted, engine.audit
+    assert engine.audit.frames == AUDIT_FIRST_FRAMES and "fell back to openvino" in str(engine.audit)
+    np.testing.assert_array_equal(got.depth, want.depth)
+    np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-6)
+    assert got.timings["audit"] == 0
+
+
+def test_openvino_int8_is_cached_apart_from_openvino_and_raced(nets, tmp_path):
     """Its DepthNet is compiled under a key of its own (the PoseNet's is openvino's); the second build loads both
-    and writes nothing; `auto` leaves it out."""
+    and writes nothing; `auto` races it."""
     _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     _engine(nets, backend="openvino-int8", cache_dir=tmp_path, check_parity=False)
     compiled = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")}
@@ -101,7 +140,7 @@ def test_openvino_int8_is_cached_apart_from_openvino_and_not_raced(nets, tmp_pat
     fp32 = _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     frame = int8._frames_for_checks[0]
     assert abs_rel(int8.infer(frame).depth, fp32.infer(frame).depth) > 1e-4  # the cached int8 model, not fp32's
-    assert "openvino-int8" not in race_candidates("cpu") and "openvino" in race_candidates("cpu")
+    assert {"openvino-int8", "openvino"} <= set(race_candidates("cpu"))
 
 
 def test_openvino_int8_without_nncf_says_how_to_install(nets, monkeypatch):
@@ -110,7 +149,7 @@ def test_openvino_int8_without_nncf_says_how_to_install(nets, monkeypatch):
     needs = r"needs nncf, which is not installed: pip install 'monopcc_ros\[openvino-int8\]'"
     with pytest.raises(BackendUnavailable, match=needs):
         _engine(nets, backend="openvino-int8")
-    assert "openvino" in race_candidates("cpu")
+    assert "openvino" in race_candidates("cpu") and "openvino-int8" not in race_candidates("cpu")
 
 
 def test_auto_takes_the_fastest_of_the_backends_that_pass_parity(nets, race_dir):

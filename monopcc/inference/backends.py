@@ -4,9 +4,10 @@
 and activations, on CPUs with avx512_bf16 or AMX); "compile" (the best CPU setting under `torch.compile`
 with frozen weights: the fastest here, minutes at start-up); "cuda" (fp32, fp16 or bf16 on an NVIDIA GPU);
 "onnx" (onnxruntime) and "openvino" (OpenVINO's CPU plugin, fp32), both on the same ONNX export, when
-installed; "openvino-int8" (that, with the DepthNet's decoder in int8 through NNCF, when installed). "auto"
-takes cuda on a GPU; on a CPU it races `race_candidates` (the engine measures them at start-up and keeps the
-result), of which `default_backend` (bf16 where the CPU has it, else channels_last) is always one.
+installed; "openvino-int8" (that, with the DepthNet's decoder in int8 through NNCF, when installed; a lossy
+backend, whose depth the engine audits on real frames against "openvino"'s). "auto" takes cuda on a GPU; on a
+CPU it races `race_candidates` (the engine measures them at start-up and keeps the result), of which
+`default_backend` (bf16 where the CPU has it, else channels_last) is always one.
 """
 from __future__ import annotations
 
@@ -50,7 +51,9 @@ class Backend:
     """One backend as a strategy: where it runs, its dtype and memory layout, and how it builds a head.
 
     Subclasses override what differs. `fold`: Conv+BatchNorm folded first. `layout`: memory format of
-    the weights and the prepared frames. `unavailable()`: why it cannot run here, or None.
+    the weights and the prepared frames. `audited_against`: for a lossy backend, the backend (same dtype and
+    layout) whose depth it is audited against on real frames (`monopcc.inference.engine.Audit`), else None.
+    `unavailable()`: why it cannot run here, or None.
     `dtype(cuda_dtype)`: dtype of weights and frames. `build(head, example, cache_dir)`: the callable
     that runs a head (already folded, cast and moved) on inputs shaped like `example`.
     """
@@ -59,6 +62,7 @@ class Backend:
     on_gpu = False
     fold = True
     layout = torch.channels_last
+    audited_against: str | None = None
 
     def unavailable(self) -> str | None:
         return None
@@ -160,10 +164,12 @@ class _OpenVino(_Onnx):
 class _OpenVinoInt8(_OpenVino):
     """"openvino" with the DepthNet's decoder convolutions in int8 and its encoder in fp32
     (`monopcc.inference.onnx.int8_decoder_settings`), quantised by NNCF at the first build and cached; the
-    PoseNet as in "openvino"."""
+    PoseNet as in "openvino". Its parity at start-up is checked on textures only, which can miss a departure on
+    real frames, so the engine also audits it on real frames against "openvino"."""
 
     name = "openvino-int8"
     runtimes = ("openvino", "nncf")
+    audited_against = "openvino"
 
     def build(self, head, example, cache_dir):
         return openvino_runner(head, example, cache_dir, torch.get_num_threads(), int8=isinstance(head, DepthHead))
@@ -172,7 +178,7 @@ class _OpenVinoInt8(_OpenVino):
 STRATEGIES = {backend.name: backend for backend in
               (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx(), _OpenVino(), _OpenVinoInt8())}
 BACKENDS = ("auto",) + tuple(STRATEGIES)
-RACED_RUNTIMES = ("openvino", "onnx")  # what `auto` races against the default on a CPU, where installed
+RACED_RUNTIMES = ("openvino", "openvino-int8", "onnx")  # what `auto` races against the default on a CPU, where installed
 
 
 def default_backend(device: str) -> str:

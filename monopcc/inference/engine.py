@@ -13,6 +13,10 @@ its depth departs by more than 1 % Abs Rel. Backend "auto" on a CPU races the ca
 rounds for about `RACE_SECONDS`, and the one with the fastest frame of those that passed is taken (on a shared
 machine the fastest frame is the closest to the uncontended cost). The result is kept per CPU, model,
 input size and library versions in the cache folder (`monopcc.inference.cache`): the next start reads it.
+A lossy backend (`Backend.audited_against`: int8), whose start-up check sees only textures, is audited on the
+real frames as well (`Audit`): the first `AUDIT_FIRST_FRAMES`, then one in `AUDIT_EVERY`, are also run on its
+precise twin, and where the mean Abs Rel of the last `AUDIT_FIRST_FRAMES` audited frames passes the bound the
+engine goes on with the twin.
 """
 from __future__ import annotations
 
@@ -22,6 +26,7 @@ import json
 import logging
 import math
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -41,6 +46,8 @@ PARITY_MAX_ABS_REL = 0.01
 RACE_SECONDS = 3.0  # timed rounds of the `auto` race, after building and parity
 RACE_ROUNDS = (3, 30)  # at least, at most
 RACE_VERSION = 2  # part of a race's cache key: raise it when the racing or a racer's settings change
+AUDIT_FIRST_FRAMES = 8  # a lossy backend's first real frames, each also run on its precise twin
+AUDIT_EVERY = 300  # then one frame in this many (0.3 % more network time at 256×320 with openvino-int8)
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +96,42 @@ def parity(engine: "Engine", reference: "Engine", frames) -> Parity:
     reference.reset()
     diffs = np.concatenate(diffs) if diffs else np.array([math.inf])
     return Parity(engine.backend, float(diffs.max()), float(np.median(diffs)), float(np.mean(rels)))
+
+
+@dataclass
+class Audit:
+    """A lossy backend's depth against its precise twin's on real frames: the Abs Rel of each of the last
+    `AUDIT_FIRST_FRAMES` audited frames, how many were audited, and the backend taken if it was refused."""
+
+    backend: str
+    against: str
+    abs_rels: deque = field(default_factory=lambda: deque(maxlen=AUDIT_FIRST_FRAMES))
+    frames: int = 0
+    fell_back_to: str | None = None
+
+    @property
+    def abs_rel(self) -> float:
+        return float(np.mean(self.abs_rels)) if self.abs_rels else math.nan
+
+    @property
+    def decided(self) -> bool:
+        return len(self.abs_rels) == self.abs_rels.maxlen
+
+    @property
+    def accepted(self) -> bool:
+        return self.abs_rel <= PARITY_MAX_ABS_REL if self.decided else True
+
+    def add(self, abs_rel_of_frame: float) -> None:
+        self.abs_rels.append(abs_rel_of_frame)
+        self.frames += 1
+
+    def __str__(self) -> str:
+        if not self.abs_rels:
+            return f"{self.backend} audit against {self.against}: no real frame yet"
+        verdict = ("refused: fell back to " + self.fell_back_to if self.fell_back_to else
+                   "accepted" if self.decided else "deciding")
+        return (f"{self.backend} audit against {self.against} on real frames: Abs Rel {self.abs_rel:.2e} over the "
+                f"last {len(self.abs_rels)} of {self.frames} audited ({verdict})")
 
 
 def warmup_frames(height: int, width: int, count: int = 2, seed: int = 0) -> list[np.ndarray]:
@@ -146,7 +189,8 @@ class Prediction:
 
     depth: (H_out, W_out) float32 metres, NaN where invalid. T_prev_to_curr: (4, 4) float64 mapping points
     in the previous frame's camera into the current one's, None for the first frame (or `pose=False`).
-    timings: seconds per stage: prepare, depth_forward, pose_forward, postprocess. range_saturation: the
+    timings: seconds per stage: prepare, depth_forward, pose_forward, postprocess, audit (the twin's depth on
+    a frame a lossy backend's `Audit` takes, else 0). range_saturation: the
     shares of the network's depth at the near and the far limit of its range (`saturated_shares`).
     """
 
@@ -175,6 +219,7 @@ class Engine:
     or "auto" (`resolve_device`). `startup_seconds`: building, compiling and warming up, parity excluded.
     cache_dir: where ONNX exports, compiled models and `auto`'s races are kept (default
     `monopcc.inference.cache.user_cache_dir()`). `race`: what `auto` measured (a `Race`), else None.
+    `check_parity`: False skips the start-up check and the audit. `audit`: a lossy backend's `Audit`, else None.
     """
 
     def __init__(self, depth_net: nn.Module, pose_net: nn.Module, *, input_height: int, input_width: int,
@@ -200,11 +245,15 @@ class Engine:
         self._frames_for_checks = warmup_frames(self.height, self.width, count=max(warmup, 2))
         self._warmup = warmup
         self.race = None
+        self.audit, self._twin, self._real_frames = None, None, 0
         if backend == "auto" and len(candidates := race_candidates(device)) > 1:
             self.race = self._race(candidates)
             log.info("%s", self.race)
         self._start(self.race.choice if self.race else resolve_backend(backend, device), device)
         self.parity = self.check_parity() if check_parity and self.backend != "fp32" else None
+        if check_parity and (twin := self.strategy.audited_against) is not None:
+            self.audit = Audit(self.backend, twin)
+            self._twin = (twin, self._build(STRATEGIES[twin]))
 
     def _start(self, backend: str, device: str) -> None:
         """Build the heads for `backend`, allocate the frame buffers and warm up (timed as start-up)."""
@@ -292,15 +341,17 @@ class Engine:
         return cls(model.depth_net, model.pose_net, **settings)
 
     # ------------------------------------------------------------------------------------------- building
-    def _build(self) -> tuple:
-        """(depth head, pose head) as the strategy runs them: copied, folded, cast, laid out, built."""
+    def _build(self, strategy=None) -> tuple:
+        """(depth head, pose head) as the strategy (default the engine's) runs them: copied, folded, cast, laid
+        out, built."""
+        strategy = strategy or self.strategy
         heads = []
         for wrap, net, example in zip((DepthHead, PoseHead), self._source_nets, (self._frames[0], self._pair)):
             head = wrap(copy.deepcopy(net).float().eval())
-            if self.strategy.fold:
+            if strategy.fold:
                 head = fold_batch_norm_in_place(head)
             head = head.to(self.device, self.dtype).to(memory_format=self.memory_format)
-            heads.append(self.strategy.build(head, torch.rand_like(example), self._cache_dir))
+            heads.append(strategy.build(head, torch.rand_like(example), self._cache_dir))
         return tuple(heads)
 
     def _allocate(self) -> None:
@@ -379,8 +430,27 @@ class Engine:
                                                                            else "pose") + " for this frame")
         self._has_previous = True
         t4 = time.perf_counter()
-        timings.update(prepare=t1 - t0, depth_forward=t2 - t1, pose_forward=t3 - t2, postprocess=t4 - t3)
+        audited = self._twin is not None and self._audit_frame(frame, depth)
+        timings.update(prepare=t1 - t0, depth_forward=t2 - t1, pose_forward=t3 - t2, postprocess=t4 - t3,
+                       audit=time.perf_counter() - t4 if audited else 0.0)
         return Prediction(depth, T, timings, saturation)
+
+    def _audit_frame(self, frame: torch.Tensor, depth: np.ndarray) -> bool:
+        """Add this real frame (prepared (1,3,h,w); its depth (H_out, W_out)) to the audit when it is one of the
+        first `AUDIT_FIRST_FRAMES` or one in `AUDIT_EVERY`; where the audit refuses, go on with the twin.
+        Returns whether the frame was audited."""
+        index, self._real_frames = self._real_frames, self._real_frames + 1
+        if index >= AUDIT_FIRST_FRAMES and index % AUDIT_EVERY:
+            return False
+        twin, (twin_depth_head, twin_pose_head) = self._twin
+        reference, _ = self._metric_depth(twin_depth_head(frame), *depth.shape)
+        self.audit.add(abs_rel(depth, reference))
+        if not self.audit.accepted:
+            self.audit.fell_back_to = twin
+            log.warning("%s", self.audit)
+            self.backend, self.strategy, self._twin = twin, STRATEGIES[twin], None
+            self._depth, self._pose = twin_depth_head, twin_pose_head
+        return True
 
     def _metric_depth(self, disp, out_h: int, out_w: int) -> tuple[np.ndarray, tuple]:
         """(1,1,h,w) sigmoid disparity → (out_h, out_w) float32 metres, resized as disparity (as evaluation does),

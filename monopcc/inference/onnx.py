@@ -125,13 +125,15 @@ def _openvino_core():
 
 def int8_decoder_settings(model) -> dict:
     """`nncf.quantize` keyword arguments that put the convolutions of a DepthNet graph's decoder in int8 and
-    leave its encoder in fp32, with NNCF's overflow fix on every layer: 7-bit weights, so that a CPU without
-    VNNI, whose int8 multiply-add saturates at 16 bits, computes what the quantised graph means. The split
-    that holds parity with fp32 (benchmarks/int8.py: int8 in the encoder too departed by 2–3 %)."""
+    leave its encoder (convolutions and, in MonoViT, attention's matrix products) in fp32, with NNCF's overflow
+    fix on every layer: 7-bit weights, so that a CPU without VNNI, whose int8 multiply-add saturates at 16
+    bits, computes what the quantised graph means. The split that holds parity with fp32 (benchmarks/int8.py:
+    int8 in the encoder too departed by 2–3 %)."""
     import nncf
     from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
     encoder = [op.get_friendly_name() for op in model.get_ordered_ops()
-               if op.get_type_name() in ("Convolution", "GroupConvolution") and "/encoder/" in op.get_friendly_name()]
+               if op.get_type_name() in ("Convolution", "GroupConvolution", "MatMul")
+               and "/encoder/" in op.get_friendly_name()]
     return {"ignored_scope": nncf.IgnoredScope(names=encoder),
             "advanced_parameters": AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE)}
 
