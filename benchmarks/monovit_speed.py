@@ -89,8 +89,7 @@ def openvino_modes(net: MonoViTDepthNet, image: torch.Tensor, threads: int) -> d
     import openvino
     from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
 
-    from monopcc.inference.engine import warmup_frames
-    from monopcc.inference.onnx import INT8_CALIBRATION_FRAMES, export_onnx, int8_decoder
+    from monopcc.inference.onnx import calibration_textures, export_onnx, int8_decoder
     from monopcc.networks import PoseNet
 
     height, width = image.shape[2:]
@@ -98,8 +97,7 @@ def openvino_modes(net: MonoViTDepthNet, image: torch.Tensor, threads: int) -> d
     with tempfile.TemporaryDirectory() as scratch:
         graph = core.read_model(str(export_onnx(net, PoseNet(), scratch, height, width)[0]))
     graph.reshape([1, 3, height, width])
-    textures = [(frame.transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float32)
-                for frame in warmup_frames(height, width, INT8_CALIBRATION_FRAMES, seed=1)]
+    textures = calibration_textures(height, width)
     every_layer = nncf.quantize(graph, nncf.Dataset(textures), subset_size=len(textures),
                                 model_type=nncf.ModelType.TRANSFORMER,
                                 advanced_parameters=AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE))

@@ -128,9 +128,9 @@ def test_openvino_int8_falls_back_to_openvino_when_its_audit_on_real_frames_refu
     assert got.timings["audit"] == 0
 
 
-def test_openvino_int8_is_cached_apart_from_openvino_and_raced(nets, tmp_path):
+def test_openvino_int8_is_cached_apart_from_openvino_and_not_raced(nets, tmp_path):
     """Its DepthNet is compiled under a key of its own (the PoseNet's is openvino's); the second build loads both
-    and writes nothing; `auto` races it."""
+    and writes nothing; `auto` leaves it out."""
     _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     _engine(nets, backend="openvino-int8", cache_dir=tmp_path, check_parity=False)
     compiled = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")}
@@ -140,7 +140,7 @@ def test_openvino_int8_is_cached_apart_from_openvino_and_raced(nets, tmp_path):
     fp32 = _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     frame = int8._frames_for_checks[0]
     assert abs_rel(int8.infer(frame).depth, fp32.infer(frame).depth) > 1e-4  # the cached int8 model, not fp32's
-    assert {"openvino-int8", "openvino"} <= set(race_candidates("cpu"))
+    assert "openvino-int8" not in race_candidates("cpu") and "openvino" in race_candidates("cpu")
 
 
 def test_openvino_int8_without_nncf_says_how_to_install(nets, monkeypatch):
@@ -149,7 +149,7 @@ def test_openvino_int8_without_nncf_says_how_to_install(nets, monkeypatch):
     needs = r"needs nncf, which is not installed: pip install 'monopcc_ros\[openvino-int8\]'"
     with pytest.raises(BackendUnavailable, match=needs):
         _engine(nets, backend="openvino-int8")
-    assert "openvino" in race_candidates("cpu") and "openvino-int8" not in race_candidates("cpu")
+    assert "openvino" in race_candidates("cpu")
 
 
 def test_auto_takes_the_fastest_of_the_backends_that_pass_parity(nets, race_dir):

@@ -178,7 +178,9 @@ class _OpenVinoInt8(_OpenVino):
 STRATEGIES = {backend.name: backend for backend in
               (_Fp32(), _ChannelsLast(), _Bf16(), _Compile(), _Cuda(), _Onnx(), _OpenVino(), _OpenVinoInt8())}
 BACKENDS = ("auto",) + tuple(STRATEGIES)
-RACED_RUNTIMES = ("openvino", "openvino-int8", "onnx")  # what `auto` races against the default on a CPU, where installed
+RACED_RUNTIMES = ("openvino", "onnx")  # what `auto` races against the default on a CPU, where installed
+# ("openvino-int8" is not: at the bundled model's own input size it departs from fp32 by more than the bound on a
+# validation scene, where its start-up check on textures and its audit's first frames both accepted it)
 
 
 def default_backend(device: str) -> str:

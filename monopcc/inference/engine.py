@@ -47,7 +47,7 @@ RACE_SECONDS = 3.0  # timed rounds of the `auto` race, after building and parity
 RACE_ROUNDS = (3, 30)  # at least, at most
 RACE_VERSION = 2  # part of a race's cache key: raise it when the racing or a racer's settings change
 AUDIT_FIRST_FRAMES = 8  # a lossy backend's first real frames, each also run on its precise twin
-AUDIT_EVERY = 300  # then one frame in this many (0.3 % more network time at 256×320 with openvino-int8)
+AUDIT_EVERY = 100  # then one frame in this many (about 1 % more network time with openvino-int8)
 
 log = logging.getLogger(__name__)
 
