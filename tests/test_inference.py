@@ -52,7 +52,8 @@ def test_depth_and_pose_match_the_networks_called_directly(nets):
         T = pose_target_to_source(pose_net, x0, x1, offset=1)[0].double().numpy()
     np.testing.assert_allclose(b.depth, want, rtol=1e-5)
     np.testing.assert_allclose(b.T_prev_to_curr, T, atol=1e-6)
-    assert set(b.timings) == {"prepare", "depth_forward", "pose_forward", "postprocess"}
+    assert set(b.timings) == {"prepare", "depth_forward", "pose_forward", "postprocess", "audit"}
+    assert b.timings["audit"] == 0.0  # fp32 is not lossy: nothing audits it
 
 
 @pytest.mark.parametrize("bias, near, far", [(60.0, 1.0, 0.0), (-60.0, 0.0, 1.0)])
