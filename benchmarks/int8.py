@@ -18,7 +18,8 @@ it, read by OpenVINO at each size and compiled with the same settings: fp32 as t
 after `nncf.quantize` with `--calibration-frames` frames of the sample bag (bags/synthetic_colon), prepared
 as the engine prepares them, in each of `--variants` (VARIANTS: NNCF's defaults; its overflow fix on every
 layer instead of the first only; that with the stem convolution left in fp32; that with only the encoder's
-or only the decoder's convolutions in int8; NNCF's mixed preset; and "openvino-int8", what that backend
+or only the decoder's convolutions in int8, or only those of the decoder's last, full-resolution stage;
+NNCF's mixed preset; and "openvino-int8", what that backend
 builds: the decoder's convolutions in int8, calibrated on smooth random textures instead of the sample
 bag). The overflow fix keeps weights to 7 bits, so that an AVX2 CPU without VNNI, whose int8 multiply-add
 sums pairs of products into 16 bits with saturation, computes what the quantised graph means.
@@ -110,7 +111,10 @@ def quantisation_settings(variant: str, graph) -> dict:
                     if op.get_type_name() in ("Convolution", "GroupConvolution")]
     in_fp32 = {"default": [], "mixed-preset": [], "overflow-fix-all": [],
                "overflow-fix-all-stem-fp32": convolutions[:1],  # the stem: the one layer that reads the image
-               "encoder-only": [name for name in convolutions if "/decoder/" in name]}[variant]
+               "encoder-only": [name for name in convolutions if "/decoder/" in name],
+               "decoder-full-resolution": [name for name in convolutions  # int8 only in the last upsampling stage
+                                           if not any(f"/decoder/{conv}.0/" in name
+                                                      for conv in ("upconv_in", "upconv_out"))]}[variant]
     settings = {"ignored_scope": nncf.IgnoredScope(names=in_fp32)} if in_fp32 else {}
     if variant == "mixed-preset":
         settings["preset"] = nncf.QuantizationPreset.MIXED
@@ -166,7 +170,7 @@ def fine_tuned_int8(model, calibration: list[np.ndarray], training: torch.Tensor
 
 
 VARIANTS = ("default", "overflow-fix-all", "overflow-fix-all-stem-fp32", "encoder-only", "decoder-only",
-            "mixed-preset", "openvino-int8")
+            "decoder-full-resolution", "mixed-preset", "openvino-int8")
 
 
 def main(argv: list[str] | None = None) -> int:
