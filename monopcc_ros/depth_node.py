@@ -249,6 +249,7 @@ class DepthNodeCore:
         if (reason := check_parameters(self._values())) is not None:
             raise ValueError(reason)
         self._internal_setter = None  # thread that may set REPORTED parameters
+        self._audit_logged = False  # whether the engine's audit has been logged since it decided
         self.engine = self.model = None
         self._inputs, self._periodic, self._outputs = [], {}, []
         self.add_on_set_parameters_callback(self._on_set_parameters)
@@ -411,6 +412,19 @@ class DepthNodeCore:
                                  Parameter("resolved_device", value=str(self.engine.device))])
         finally:
             self._internal_setter = None
+
+    def _report_audit(self) -> None:
+        """A lossy backend's audit in the log: once when it first decides, and when it refuses (the engine then
+        runs its twin, which the REPORTED parameters then say)."""
+        audit = self.engine.audit
+        if audit is None:
+            return
+        if self.engine.backend != self.get_parameter("resolved_backend").value:
+            self._log.warning(str(audit))
+            self._report_engine()
+        elif audit.decided and not self._audit_logged:
+            self._log.info(str(audit))
+        self._audit_logged = audit.decided
 
     # -------------------------------------------------------------------------------------- parameters
     def _on_set_parameters(self, parameters) -> SetParametersResult:
@@ -611,9 +625,7 @@ class DepthNodeCore:
         previous_stamp = self.odometry.last_stamp_ns
         posenet_scale = self._scale_input is not None and self.param("scale_method") == "posenet"
         prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom") or posenet_scale)
-        if self.engine.backend != self.get_parameter("resolved_backend").value:  # a lossy backend's audit refused it
-            self._log.warning(str(self.engine.audit))
-            self._report_engine()
+        self._report_audit()
         scale = self._measure_scale(previous_stamp, stamp, self._travelled(stamp, rgb, prediction, K_normalised))
         depth = prediction.depth
         if scale.value != self.engine.metres_per_depth:

@@ -228,32 +228,38 @@ def test_diagnostics_warn_when_the_depth_sits_at_a_limit_of_the_model_s_range(gr
         assert "100% of the depth at the model's near limit (1 mm) over the last 3 frames" in statuses[-1].message
 
 
-def test_a_lossy_backend_refused_by_its_audit_is_reported_and_replaced_while_the_node_runs(graph, monkeypatch,
-                                                                                          capfd):
-    """openvino-int8 passes the start-up check on textures; with a bound below its real departure, its audit on
-    the first real frames refuses it: the node goes on with openvino, says so in the log's warning, in
-    resolved_backend and in /diagnostics, and keeps publishing."""
+def test_a_lossy_backend_s_audit_is_logged_and_a_refusal_replaces_it_while_the_node_runs(graph, monkeypatch, capfd):
+    """openvino-int8 on the sample bag's frames: its audit accepts the first 8 (an INFO line). With a bound below
+    its real departure and an audit every other frame, the next audited frame refuses it: the node goes on with
+    openvino, says so in a WARN line, in resolved_backend and in /diagnostics, and keeps publishing."""
     from benchmarks.common import sample_frames
     from monopcc.inference import engine as engine_module
     context, add = graph
     node = add(_depth_node(context, bundled_model_path(), backend="openvino-int8", input_width=160,
                            input_height=128, diagnostics_period=0.2))
     assert node.get_parameter("resolved_backend").value == "openvino-int8" and node.engine.audit is not None
-    monkeypatch.setattr(engine_module, "PARITY_MAX_ABS_REL", 1e-5)
     client = add(rclpy.create_node("camera", context=context))
     images = client.create_publisher(Image, "image", 10)
     statuses, depth = [], []
     client.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.extend(m.status), 10)
     client.create_subscription(Image, "depth/image_rect", depth.append, 10)
     assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
-    frames = sample_frames(SAMPLE_BAG, engine_module.AUDIT_FIRST_FRAMES + 2)
+    first = engine_module.AUDIT_FIRST_FRAMES
+    frames = sample_frames(SAMPLE_BAG, first + 2)
     for second, rgb in enumerate(frames, start=1):
+        if second == first + 1:
+            assert node.engine.backend == "openvino-int8" and node.engine.audit.accepted, node.engine.audit
+            assert re.search(r"INFO.*openvino-int8 audit against openvino.*of 8 audited \(accepted\)",
+                             capfd.readouterr().err)
+            monkeypatch.setattr(engine_module, "PARITY_MAX_ABS_REL", 1e-5)
+            monkeypatch.setattr(engine_module, "AUDIT_EVERY", 2)
         msg = Image(height=rgb.shape[0], width=rgb.shape[1], encoding="rgb8", step=3 * rgb.shape[1],
                     data=rgb.tobytes())
         msg.header.stamp.sec, msg.header.frame_id = second, "cam"
         images.publish(msg)
         assert wait_for(lambda: node.stats.processed == second, 20.0), node.stats.summary()
     assert node.engine.backend == "openvino" == node.get_parameter("resolved_backend").value
+    assert node.engine.audit.frames == first + 1 and node.engine.audit.fell_back_to == "openvino"
     assert wait_for(lambda: len(depth) == len(frames), 10.0)
     assert wait_for(lambda: statuses and "fell back to openvino" in
                     diagnostics.status_values(statuses[-1]).get("backend audit", ""), 10.0)
