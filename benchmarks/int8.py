@@ -61,7 +61,8 @@ from monopcc.inference.backends import fold_batch_norm_in_place  # noqa: E402
 from monopcc.inference.engine import Engine, abs_rel  # noqa: E402
 from monopcc.inference.heads import DepthHead  # noqa: E402
 from monopcc.inference.model_file import bundled_model_path, resolve_model  # noqa: E402
-from monopcc.inference.onnx import export_onnx, int8_decoder, int8_decoder_settings  # noqa: E402
+from monopcc.inference.onnx import (export_onnx, int8_decoder, int8_decoder_settings,  # noqa: E402
+                                    openvino_settings)
 
 
 def held_out(bag: Path, count: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -208,8 +209,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{SAMPLE_BAG.name}; validation: {args.validation}; held out: {args.held_out}; "
           f"{args.held_out_frames} frames each")
     core = openvino.Core()
-    config = {"INFERENCE_NUM_THREADS": args.threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-              "INFERENCE_PRECISION_HINT": "f32"}
+    config = openvino_settings(args.threads)
     for size in args.sizes.split(","):
         height, width = (int(v) for v in size.split("x"))
         with tempfile.TemporaryDirectory() as scratch:

@@ -89,7 +89,7 @@ def openvino_modes(net: MonoViTDepthNet, image: torch.Tensor, threads: int) -> d
     import openvino
     from nncf.quantization.advanced_parameters import AdvancedQuantizationParameters, OverflowFix
 
-    from monopcc.inference.onnx import calibration_textures, export_onnx, int8_decoder
+    from monopcc.inference.onnx import calibration_textures, export_onnx, int8_decoder, openvino_settings
     from monopcc.networks import PoseNet
 
     height, width = image.shape[2:]
@@ -103,11 +103,9 @@ def openvino_modes(net: MonoViTDepthNet, image: torch.Tensor, threads: int) -> d
                                 advanced_parameters=AdvancedQuantizationParameters(overflow_fix=OverflowFix.ENABLE))
     graphs = {"openvino fp32": graph, "openvino-int8 (decoder int8)": int8_decoder(graph, image),
               "openvino int8 every layer": every_layer}
-    config = {"INFERENCE_NUM_THREADS": threads, "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
-              "INFERENCE_PRECISION_HINT": "f32"}
     modes = {}
     for name, model in graphs.items():
-        compiled = core.compile_model(model, "CPU", config)
+        compiled = core.compile_model(model, "CPU", openvino_settings(threads))
         modes[name] = (lambda x, compiled=compiled: [torch.from_numpy(next(iter(compiled(x.numpy()).values())))],
                        image)
     return modes

@@ -245,7 +245,7 @@ class Engine:
         self._frames_for_checks = warmup_frames(self.height, self.width, count=max(warmup, 2))
         self._warmup = warmup
         self.race = None
-        self.audit, self._twin, self._real_frames = None, None, 0
+        self.audit, self._twin_heads, self._real_frames = None, None, 0
         if backend == "auto" and len(candidates := race_candidates(device)) > 1:
             self.race = self._race(candidates)
             log.info("%s", self.race)
@@ -253,7 +253,7 @@ class Engine:
         self.parity = self.check_parity() if check_parity and self.backend != "fp32" else None
         if check_parity and (twin := self.strategy.audited_against) is not None:
             self.audit = Audit(self.backend, twin)
-            self._twin = (twin, self._build(STRATEGIES[twin]))
+            self._twin_heads = self._build(STRATEGIES[twin])
 
     def _start(self, backend: str, device: str) -> None:
         """Build the heads for `backend`, allocate the frame buffers and warm up (timed as start-up)."""
@@ -430,7 +430,7 @@ class Engine:
                                                                            else "pose") + " for this frame")
         self._has_previous = True
         t4 = time.perf_counter()
-        audited = self._twin is not None and self._audit_frame(frame, depth)
+        audited = self._twin_heads is not None and self._audit_frame(frame, depth)
         timings.update(prepare=t1 - t0, depth_forward=t2 - t1, pose_forward=t3 - t2, postprocess=t4 - t3,
                        audit=time.perf_counter() - t4 if audited else 0.0)
         return Prediction(depth, T, timings, saturation)
@@ -442,14 +442,13 @@ class Engine:
         index, self._real_frames = self._real_frames, self._real_frames + 1
         if index >= AUDIT_FIRST_FRAMES and index % AUDIT_EVERY:
             return False
-        twin, (twin_depth_head, twin_pose_head) = self._twin
-        reference, _ = self._metric_depth(twin_depth_head(frame), *depth.shape)
+        reference, _ = self._metric_depth(self._twin_heads[0](frame), *depth.shape)
         self.audit.add(abs_rel(depth, reference))
         if not self.audit.accepted:
-            self.audit.fell_back_to = twin
+            twin = self.audit.fell_back_to = self.audit.against
             log.warning("%s", self.audit)
-            self.backend, self.strategy, self._twin = twin, STRATEGIES[twin], None
-            self._depth, self._pose = twin_depth_head, twin_pose_head
+            self.backend, self.strategy = twin, STRATEGIES[twin]
+            (self._depth, self._pose), self._twin_heads = self._twin_heads, None
         return True
 
     def _metric_depth(self, disp, out_h: int, out_w: int) -> tuple[np.ndarray, tuple]:

@@ -157,6 +157,13 @@ def int8_decoder(model, example: torch.Tensor):
     return nncf.quantize(model, nncf.Dataset(frames), subset_size=len(frames), **int8_decoder_settings(model))
 
 
+def openvino_settings(threads: int) -> dict:
+    """What the openvino backends compile with (thread pinning aside): `threads` threads, one stream, the
+    latency hint, fp32 arithmetic."""
+    return {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_PRECISION_HINT": "f32"}
+
+
 def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, threads: int,
                     pinned: bool = False, int8: bool = False) -> _OpenVinoRunner:
     """OpenVINO's CPU plugin in fp32, `threads` threads, on the head's ONNX export (the file the "onnx"
@@ -177,7 +184,6 @@ def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, thr
     model.reshape(list(example.shape))
     if int8:
         model = int8_decoder(model, example)
-    compiled = core.compile_model(model, "CPU", {**runtime, "PERFORMANCE_HINT": "LATENCY",
-                                                 "INFERENCE_PRECISION_HINT": "f32"})
+    compiled = core.compile_model(model, "CPU", {**openvino_settings(threads), "ENABLE_CPU_PINNING": pinned})
     write_atomically(blob, lambda f: f.write(compiled.export_model().getvalue()))
     return _OpenVinoRunner(compiled)
