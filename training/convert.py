@@ -4,6 +4,7 @@
     python -m training.convert hamlyn   rectified01         out/hamlyn01
     python -m training.convert simcol3d SyntheticColon_I/Frames_S1 out/simcol_s1
     python -m training.convert folder   frames_or_video.mp4 out/mine --intrinsics 0.82 1.02 0.5 0.5
+    python -m training.convert colmap   colmap/sparse/0 colmap/images out/mine_sfm
 
 Every bag gets /endoscope/image_raw (or .../compressed), /endoscope/camera_info and, where the dataset has
 them, /ground_truth/depth (metres) and /ground_truth/odom; stamps at --fps from the first frame.
@@ -21,6 +22,11 @@ How each layout maps:
   cam.txt beside the folder, poses from SavedPosition_XN.txt (cm) and SavedRotationQuaternion_XN.txt
   (x y z w) in Unity's left-handed frame, made right-handed by mirroring y (T → S·T·S, S = diag(1, −1, 1, 1)).
 - folder: images in name order, or the frames of a video file, with the given normalised K.
+- colmap: a COLMAP model (cameras, images, points3D; .bin or .txt) and its image folder: structure-from-motion
+  truth (`monopcc.data.sfm`). Every image of the folder becomes a frame; the registered ones get sparse
+  /ground_truth/depth (each point the frame observes at its observed pixel, 0 elsewhere) and their pose on
+  /ground_truth/odom, at SfM's own scale, which the bag's metadata states (such bags are scored median-scaled
+  only). Frames of a camera with distortion are undistorted to a pinhole camera of the same size.
 """
 from __future__ import annotations
 
@@ -36,8 +42,8 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from monopcc.data.bag import RecordingWriter
-
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+from monopcc.data.images import IMAGE_SUFFIXES, image_files, read_rgb
+from monopcc.data.sfm import read_colmap, sfm_model, write_sfm_bag
 
 
 class Sequence:
@@ -63,28 +69,12 @@ class Sequence:
         return None if self.poses is None else self.poses[i]
 
 
-def read_rgb(path: Path) -> np.ndarray:
-    """An image file → (H, W, 3) uint8 RGB; a clear error when it is not an image."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{path}: not a readable image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
 def read_unchanged(path: Path) -> np.ndarray:
     """A depth image file as stored (16-bit png, float tiff …)."""
     data = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if data is None:
         raise ValueError(f"{path}: not a readable depth image")
     return data
-
-
-def image_files(folder: Path, pattern: str = "*") -> list[Path]:
-    """Image files in `folder` matching `pattern`, in natural name order (frame2 before frame10)."""
-    def key(path: Path):
-        return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
-
-    return sorted((p for p in folder.glob(pattern) if p.suffix.lower() in IMAGE_SUFFIXES), key=key)
 
 
 def millimetres_to_metres(depth_mm: np.ndarray) -> np.ndarray:
@@ -246,17 +236,38 @@ def write_bag(sequence: Sequence, output: Path, fps: float = 30.0, storage: str 
     return output
 
 
+def convert_colmap(sparse_dir: Path, images_dir: Path, output: Path, fps: float, storage: str,
+                   start_stamp_ns: int = 1_700_000_000_000_000_000) -> dict:
+    """A COLMAP model and its images → an SfM bag (`monopcc.data.sfm.write_sfm_bag`); returns the model's stats."""
+    if not images_dir.is_dir():
+        raise ValueError(f"{images_dir}: not a folder of images")
+    files = image_files(images_dir, "**/*")
+    if not files:
+        raise ValueError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
+    model = sfm_model(read_colmap(sparse_dir), [p.relative_to(images_dir).as_posix() for p in files])
+    stamps = [start_stamp_ns + int(round(i * 1e9 / fps)) for i in range(len(files))]
+    with tqdm(total=len(files), unit="frame", desc="writing the SfM bag") as bar:
+        write_sfm_bag(model, [read_rgb(p) for p in files], stamps, output, storage,
+                      progress=lambda done: bar.update(done - bar.n))
+    return model.stats
+
+
 def parse_args(argv=None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="dataset", required=True)
     for name, help_text in (("scared", "a SCARED keyframe directory"), ("hamlyn", "a Hamlyn rectified sequence"),
                             ("simcol3d", "a SimCol3D Frames_* directory"),
-                            ("folder", "a folder of images or a video file")):
+                            ("folder", "a folder of images or a video file"),
+                            ("colmap", "a COLMAP model (SPARSE_DIR) and its images (IMAGES_DIR): SfM truth")):
         command = sub.add_parser(name, help=help_text)
-        command.add_argument("input", type=Path)
+        command.add_argument("input", type=Path, metavar="SPARSE_DIR" if name == "colmap" else "input")
+        if name == "colmap":
+            command.add_argument("images", type=Path, metavar="IMAGES_DIR")
         command.add_argument("output", type=Path, help="bag directory to create (must not exist)")
         command.add_argument("--fps", type=float, default=30.0, help="frame rate of the stamps")
         command.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+        if name == "colmap":
+            continue
         command.add_argument("--compressed", action="store_true", help="jpeg images and zstd storage compression")
         command.add_argument("--size", type=int, nargs=2, metavar=("WIDTH", "HEIGHT"), help="resize the frames")
         if name == "folder":
@@ -283,6 +294,17 @@ def sequence_from_args(args: argparse.Namespace) -> Sequence:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.dataset == "colmap":
+        try:
+            stats = convert_colmap(args.input, args.images, args.output, args.fps, args.storage)
+        except (ValueError, FileExistsError) as error:  # an SfmError is a ValueError
+            print(f"convert colmap: {error}", file=sys.stderr)
+            return 2
+        print(f"wrote {stats['frames']} frames to {args.output}: {stats['registered']} registered, "
+              f"{stats['observations_per_frame']:.0f} points per frame, camera {stats['camera_model']}"
+              + (" (frames undistorted to a pinhole camera)" if stats["camera_model"] not in ("PINHOLE", "SIMPLE_PINHOLE")
+                 else "") + "; scale: SfM's own (scored median-scaled only)")
+        return 0
     try:
         sequence = sequence_from_args(args)
     except (ValueError, FileNotFoundError) as error:

@@ -42,7 +42,9 @@ from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corruption_list
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory, degradation_test,
                                         evaluate_corruptions, evaluate_model, paired_test)
-from monopcc.evaluation.visualize import colorize_depth, colorize_error
+from monopcc.evaluation.visualize import colorize_depth, colorize_error, sparse_truth_panel
+
+SPARSE_SHARE = 0.05  # ground truth on fewer of a frame's pixels than this is drawn as points (structure from motion)
 from monopcc.inference.live import SCALE_WINDOWS
 from monopcc.inference.model_file import resolve_model
 
@@ -79,10 +81,13 @@ def write_pictures(evaluation: Evaluation, report: Path) -> None:
     for name, image, pred, gt in evaluation.pictures:
         valid = np.isfinite(gt) & (gt > 0)
         low, high = np.percentile(gt[valid], (2, 98)) if valid.any() else (None, None)
-        abs_rel = np.where(valid, np.abs(pred - gt) / np.where(valid, gt, 1.0), np.nan)
-        cv2.imwrite(str(report / "error_maps" / f"{name}.png"), colorize_error(abs_rel, 0.5))
-        panel = np.concatenate([cv2.cvtColor(image, cv2.COLOR_RGB2BGR), colorize_depth(pred, low, high),
-                                colorize_depth(gt, low, high)], axis=1)
+        if valid.any() and valid.mean() < SPARSE_SHARE:  # input │ prediction │ prediction with the true points
+            truth, error_map = sparse_truth_panel(pred, gt, low, high)
+        else:
+            error_map = colorize_error(np.where(valid, np.abs(pred - gt) / np.where(valid, gt, 1.0), np.nan), 0.5)
+            truth = colorize_depth(gt, low, high)
+        cv2.imwrite(str(report / "error_maps" / f"{name}.png"), error_map)
+        panel = np.concatenate([cv2.cvtColor(image, cv2.COLOR_RGB2BGR), colorize_depth(pred, low, high), truth], axis=1)
         cv2.imwrite(str(report / "previews" / f"{name}.png"), panel)
 
 
@@ -97,9 +102,10 @@ def summary_markdown(summaries: list[dict], comparison: dict | None, settings: E
              f"depth per frame, median-scaled; correlation: Pearson's r of predicted and true depth per frame; "
              f"range_saturation_near/_far: the share of valid pixels predicted at the model's nearest / farthest "
              f"depth.", "",
-             "| model | frames | " + " | ".join(columns) + " |", "|---|---|" + "---|" * len(columns)]
+             "| model | frames | points/frame | " + " | ".join(columns) + " |", "|---|---|---|" + "---|" * len(columns)]
     for s in summaries:
-        lines.append(f"| {s['model']} | {s['frames']} | " + " | ".join(_fmt(s.get(c)) for c in columns) + " |")
+        points = "–" if s.get("points_per_frame") is None else f"{s['points_per_frame']:.0f}"
+        lines.append(f"| {s['model']} | {s['frames']} | {points} | " + " | ".join(_fmt(s.get(c)) for c in columns) + " |")
     if comparison:
         lines += ["", "Paired t-test (A = first model, B = second):", "",
                   "| metric | A | B | p-value | n |", "|---|---|---|---|---|"]
@@ -214,6 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--image-topic")
     parser.add_argument("--depth-topic")
     parser.add_argument("--pose-topic")
+    parser.add_argument("--fov-mask", help="score only the field of view: auto (the bag folder's fov_mask.png, else "
+                                           "the dark frame all its images share) or a mask image (non-zero inside)")
     parser.add_argument("--corruption", nargs="+", metavar="KIND",
                         help="also evaluate under these corruptions of the test images, every severity: "
                              f"all, {', '.join(CORRUPTION_LEVELS)}")
@@ -229,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                             gt_min_depth=args.gt_min_depth,
                             gt_max_depth=cap, frame_step=args.frame_step, max_frames=args.max_frames,
                             pictures=args.pictures, image_topic=args.image_topic, depth_topic=args.depth_topic,
-                            pose_topic=args.pose_topic, device=args.device)
+                            pose_topic=args.pose_topic, device=args.device, fov_mask=args.fov_mask)
     paths = [args.model] if args.model else list(args.compare)
     try:
         corruptions = corruption_list(args.corruption) if args.corruption else []

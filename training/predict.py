@@ -24,9 +24,9 @@ from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.engine import Engine, NonFiniteOutput
 from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.data.images import IMAGE_SUFFIXES, image_files, read_rgb
 from monopcc.messages import stamp_to_ns
 
-IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff"}
 VIDEO_SUFFIXES = {".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".webm"}
 
 
@@ -36,14 +36,11 @@ def is_bag(path: Path) -> bool:
 
 def read_folder(folder: Path) -> Iterator[tuple[str, np.ndarray]]:
     """(file stem, uint8 RGB) for every image in `folder`, in name order."""
-    files = sorted(p for p in folder.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+    files = image_files(folder)
     if not files:
-        raise FileNotFoundError(f"{folder}: no images ({', '.join(sorted(IMAGE_SUFFIXES))})")
+        raise FileNotFoundError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)})")
     for path in files:
-        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise ValueError(f"{path}: not a readable image")
-        yield path.stem, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        yield path.stem, read_rgb(path)
 
 
 def read_video(path: Path) -> Iterator[tuple[str, np.ndarray]]:

@@ -10,6 +10,9 @@ The endoscope recording layout shared by the synthetic renderer, the converters 
 | `/ground_truth/depth` | sensor_msgs/Image 32FC1 | z-depth in metres, NaN invalid (optional) |
 | `/ground_truth/depth/compressedDepth` | sensor_msgs/CompressedImage | inverse-depth png, instead of the above |
 | `/ground_truth/odom` | nav_msgs/Odometry | pose `odom` → `endoscope_optical_frame` (optional) |
+
+Depth and poses are in metres unless the bag's metadata says otherwise under `DEPTH_SCALE_KEY` (custom_data):
+structure from motion writes its own scale there (`monopcc.data.sfm`), and such depth is scored median-scaled only.
 """
 from __future__ import annotations
 
@@ -39,6 +42,7 @@ DEPTH_GT_TOPIC = "/ground_truth/depth"
 COMPRESSED_DEPTH_GT_TOPIC = DEPTH_GT_TOPIC + "/compressedDepth"
 ODOM_GT_TOPIC = "/ground_truth/odom"
 CAMERA_FRAME = "endoscope_optical_frame"
+DEPTH_SCALE_KEY = "monopcc.depth_scale"  # custom_data: the scale of depth and poses where it is not metres
 ODOM_FRAME = "odom"
 
 IMAGE_TYPE = "sensor_msgs/msg/Image"
@@ -201,6 +205,12 @@ class BagReader(_Closing):
         except Exception as error:  # rosbags raises ReaderError, FileNotFoundError, sqlite3 and struct errors
             raise BagError(f"cannot open bag {self.path}: {error}") from error
         self.topics = {topic: info.msgtype for topic, info in self._reader.topics.items()}
+        self.custom_data = dict(getattr(getattr(self._reader.storage, "metadata", None), "custom", None) or {})
+
+    @property
+    def depth_scale(self) -> str | None:
+        """What the bag's depth and poses are scaled by where not metres (its `DEPTH_SCALE_KEY`), else None."""
+        return self.custom_data.get(DEPTH_SCALE_KEY)
 
     def close(self) -> None:
         """Release the storage handles."""
@@ -261,6 +271,10 @@ class BagWriter(_Closing):
     def close(self) -> None:
         """Write the index and metadata.yaml."""
         self._writer.close()
+
+    def describe(self, key: str, value: str) -> None:
+        """One entry of metadata.yaml's custom_data (written on `close`)."""
+        self._writer.set_custom_data(key, value)
 
     def write(self, topic: str, msg, timestamp_ns: int | None = None) -> None:
         """Serialise `msg` onto `topic` at `timestamp_ns` (its header stamp when not given)."""

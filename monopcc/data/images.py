@@ -7,10 +7,14 @@ invalid (REP 118).
 """
 from __future__ import annotations
 
+import re
 import struct
+from pathlib import Path
 
 import cv2
 import numpy as np
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 
 
 class ImageDecodeError(ValueError):
@@ -230,3 +234,21 @@ def decode_compressed_depth(format: str, data) -> np.ndarray:
         depth[valid] = a / (q[valid].astype(np.float32) - b)
     depth[~(np.isfinite(depth) & (depth > 0))] = np.nan
     return depth
+
+
+# ------------------------------------------------------------------------------------------------ files
+def image_files(folder: str | Path, pattern: str = "*") -> list[Path]:
+    """Image files in `folder` matching `pattern`, in natural name order (frame2 before frame10)."""
+    def key(path: Path):
+        return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", str(path))]
+
+    return sorted((p for p in Path(folder).glob(pattern) if p.suffix.lower() in IMAGE_SUFFIXES and p.is_file()),
+                  key=key)
+
+
+def read_rgb(path: str | Path) -> np.ndarray:
+    """An image file → (H, W, 3) uint8 RGB; a clear error when it is not an image."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise ValueError(f"{path}: not a readable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

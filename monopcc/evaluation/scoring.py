@@ -23,6 +23,7 @@ from torch import nn
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
+from monopcc.data.fov import recording_mask
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, two_view_length
@@ -71,6 +72,8 @@ def summarise(rows: list[dict]) -> dict:
     out = {name: float(np.mean([r[name] for r in rows])) for name in DEPTH_ERROR_NAMES + DIAGNOSTIC_NAMES
            if all(name in r for r in rows)}
     out["frames"] = len(rows)
+    if all("points" in r for r in rows):
+        out["points_per_frame"] = float(np.mean([r["points"] for r in rows]))
     out["median_ratio"] = float(np.median([r["ratio"] for r in rows]))
     return out
 
@@ -111,6 +114,7 @@ class EvalSettings:
     device: str = "cpu"
     scale_from_odometry: bool = False  # metric depth at the scale `OdometryScale` measures live from the poses
     scale_method: str = "triangulation"  # how it measures the path in model units (`SCALE_WINDOWS`)
+    fov_mask: str | None = None  # field of view: None/"none" all pixels, "auto" (`recording_mask`) or a mask file
 
 
 @dataclass
@@ -135,8 +139,14 @@ def _pick_topic(reader: BagReader, given: str | None, candidates: tuple, require
 
 
 def read_sequence(bag: str | Path, settings: EvalSettings) -> list[SequenceFrame]:
-    """Every `frame_step`-th image of a bag (up to `max_frames`) with the ground truth of the same stamp."""
+    """Every `frame_step`-th image of a bag (up to `max_frames`) with the ground truth of the same stamp.
+    A bag whose depth is not in metres (structure from motion: `BagReader.depth_scale`) is refused unless
+    `settings.median_scaling`."""
     with BagReader(bag) as reader:
+        if reader.depth_scale is not None and not settings.median_scaling:
+            raise ValueError(f"bag {reader.path}: its depth and poses are at a scale of their own ({reader.depth_scale}),"
+                             " not metres: score it median-scaled (without --no-median-scaling or "
+                             "--scale-from-odometry)")
         image_topic = _pick_topic(reader, settings.image_topic, (IMAGE_TOPIC, COMPRESSED_IMAGE_TOPIC), True)
         depth_topic = _pick_topic(reader, settings.depth_topic, (DEPTH_GT_TOPIC, COMPRESSED_DEPTH_GT_TOPIC), False)
         pose_topic = _pick_topic(reader, settings.pose_topic, (ODOM_GT_TOPIC,), False)
@@ -234,13 +244,23 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
     """Depth errors per frame and pose errors per snippet over all bags, for a `LoadedModel`; with
     `corruption` (kind, severity) the images are corrupted first (drawn from `seed` per bag and frame).
     With `settings.scale_from_odometry` each frame's depth is metric at `odometry_scales`' scale (rows then
-    carry `frame_index`, `scale` and `scale_source`)."""
+    carry `frame_index`, `scale` and `scale_source`). Each row counts the ground-truth pixels scored (`points`:
+    all valid pixels of dense truth, the points of sparse truth); with `settings.fov_mask` only those inside the
+    field of view count. The path ratio is left out where the bag's poses are not in metres."""
     result = Evaluation(name or str(model.path))
     to_metres = metres_per_model_unit(model)
     if settings.scale_from_odometry and settings.median_scaling:
         raise ValueError("scale_from_odometry scores metric depth: switch median scaling off")
     for bag_index, bag in enumerate(bags):
         frames = read_sequence(bag, settings)
+        with BagReader(bag) as reader:
+            metric_poses = reader.depth_scale is None
+        mask = recording_mask(bag, [f.image for f in frames], settings.fov_mask) if frames else None
+        if mask is not None:
+            for frame in frames:
+                if frame.depth is not None:
+                    frame.depth = np.where(cv2.resize(mask.astype(np.uint8), frame.depth.shape[::-1],
+                                                      interpolation=cv2.INTER_NEAREST) > 0, frame.depth, np.nan)
         if corruption is not None:
             for i, frame in enumerate(frames):
                 frame.image = corrupt(frame.image, *corruption, np.random.default_rng([seed, bag_index, i]))
@@ -263,7 +283,11 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                     extra = {"frame_index": start + offset, "scale": scale, "scale_source": source}
                 errors, ratio = evaluate_depth_image(frame.depth, disp, settings.gt_min_depth, settings.gt_max_depth,
                                                      settings.median_scaling, scale)
+                with np.errstate(invalid="ignore"):
+                    points = int(np.count_nonzero((frame.depth > settings.gt_min_depth)
+                                                  & (frame.depth < settings.gt_max_depth)))
                 result.rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors, "ratio": ratio, **extra,
+                                    "points": points,
                                     **collapse_diagnostics(frame.depth, disp, settings.gt_min_depth,
                                                            settings.gt_max_depth),
                                     **range_saturation(frame.depth, disp, model.min_depth, model.max_depth,
@@ -283,7 +307,8 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
             ates, res = evaluate_pose_snippets(gt_local, pred_local)
             result.snippets["ate"] += ates.tolist()
             result.snippets["re"] += res.tolist()
-            result.snippets["path_ratio"] += path_length_ratios(gt_local, pred_local).tolist()
+            if metric_poses:
+                result.snippets["path_ratio"] += path_length_ratios(gt_local, pred_local).tolist()
             result.trajectories.append((str(bag), gt, pred_local))
     if not result.rows and not result.snippets["ate"]:
         raise ValueError(f"no ground truth (depth or pose) in {', '.join(map(str, bags))}")

@@ -40,3 +40,28 @@ def colorize_error(error: np.ndarray, max_error: float) -> np.ndarray:
     colored = cv2.applyColorMap((level * 255.0).astype(np.uint8), cv2.COLORMAP_JET)
     colored[~known] = 0
     return colored
+
+
+def overlay_points(background: np.ndarray, points: np.ndarray, colours: np.ndarray, radius: int = 2) -> np.ndarray:
+    """`(H, W, 3)` uint8 BGR `background` with a dot per point: `points (N, 2)` (u, v) px, `colours (N, 3)` uint8 BGR,
+    each ringed in black so that it stands out on any colour."""
+    out = background.copy()
+    for (u, v), colour in zip(np.rint(points).astype(int), colours):
+        cv2.circle(out, (int(u), int(v)), radius + 1, (0, 0, 0), -1, cv2.LINE_AA)
+        cv2.circle(out, (int(u), int(v)), radius, tuple(int(c) for c in colour), -1, cv2.LINE_AA)
+    return out
+
+
+def sparse_truth_panel(pred: np.ndarray, gt: np.ndarray, low: float, high: float, max_error: float = 0.5
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Pictures of a prediction against sparse truth (structure from motion), both `(H, W)` depth, gt NaN or 0 where
+    no point: (the prediction with each point drawn in the colour of its true depth, same scale: a point that
+    stands out from its surroundings is a depth the prediction misses; the per-point Abs Rel as dots,
+    `colorize_error` colours, over the dimmed prediction)."""
+    valid = np.isfinite(gt) & (gt > 0)
+    v, u = np.nonzero(valid)
+    coloured = colorize_depth(pred, low, high)
+    truth = colorize_depth(np.where(valid, gt, np.nan), low, high)[v, u]
+    error = colorize_error((np.abs(pred - gt) / np.where(valid, gt, 1.0))[v, u][None], max_error)[0]
+    points = np.stack([u, v], 1)
+    return overlay_points(coloured, points, truth), overlay_points(coloured // 3, points, error)

@@ -1,0 +1,319 @@
+"""Structure from motion of a recording (COLMAP through pycolmap): geometric truth and camera motion on real video.
+
+A monocular endoscope has no depth sensor; the field takes its truth and its motion from the video itself. COLMAP
+finds SIFT features, matches each frame with its sequential neighbours, and registers the frames incrementally with
+bundle adjustment. What comes out is, per registered frame, the camera pose and the sparse points it observes, all
+at one scale of its own: SfM has no metres, so depth from it is scored median-scaled only.
+
+Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
+COLMAP's put it at (0.5, 0.5), and `_COLMAP_PIXEL` converts. Poses `cam_T_world` map world points into the camera
+(REP 103 optical frame). A model is brought to its own scale: the median depth of all observed points is 1
+(`SCALE_NOTE`). Where the camera has distortion the frames are undistorted to a pinhole camera of the same size
+and the same fx, fy, cx, cy (`undistortion_maps`), and the observations with them.
+
+pycolmap is imported where it is used, so that the rest of the library runs without it.
+"""
+from __future__ import annotations
+
+import json
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+_COLMAP_PIXEL = 0.5  # COLMAP's pixel coordinate of the centre of pixel (0, 0)
+SCALE_NOTE = "arbitrary: structure from motion, median point depth 1"
+SFM_STATS_KEY = "monopcc.sfm"  # custom_data of an SfM bag: the model's stats, JSON
+DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
+                    "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
+
+
+class SfmError(ValueError):
+    """A recording or model that structure from motion cannot use; the message says why."""
+
+
+@dataclass(frozen=True)
+class SfmSettings:
+    """What `run_sfm` asks of COLMAP."""
+
+    overlap: int = 10                # sequential neighbours each frame is matched with
+    max_features: int = 4096         # SIFT features per frame
+    min_frames: int = 3
+    seed: int = 0                    # COLMAP's random seed (RANSAC, initial pair): runs repeat exactly
+    refine_intrinsics: bool = False  # with known intrinsics: keep them fixed (True: let bundle adjustment refine them)
+    max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
+    #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
+
+
+@dataclass
+class SparseView:
+    """One frame of a model: `cam_T_world (4, 4)` (None where the frame was not registered) and `points (N, 3)`,
+    the model's points it observes as (u, v) pixels in the undistorted frame and z, their depth in its camera."""
+
+    name: str
+    cam_T_world: np.ndarray | None
+    points: np.ndarray
+
+    @property
+    def registered(self) -> bool:
+        return self.cam_T_world is not None
+
+
+@dataclass
+class SfmModel:
+    """A reconstruction in frame order: pinhole `K (3, 3)` at (`width`, `height`) px, one `SparseView` per frame,
+    the undistortion of the frames (`undistort`: (H, W, C) → (H, W, C), None for a pinhole camera), and
+    `stats` (frames, registered, points, mean track length, mean reprojection error in px, camera model)."""
+
+    K: np.ndarray
+    width: int
+    height: int
+    views: list[SparseView]
+    undistort: Callable[[np.ndarray], np.ndarray] | None = None
+    stats: dict = field(default_factory=dict)
+
+    def odom_T_cam(self) -> list[np.ndarray | None]:
+        """Each frame's camera pose in `odom`, the first registered camera (REP 105: camera to world), None where
+        not registered."""
+        first = next((v.cam_T_world for v in self.views if v.registered), None)
+        if first is None:
+            return [None] * len(self.views)
+        return [None if v.cam_T_world is None else first @ np.linalg.inv(v.cam_T_world) for v in self.views]
+
+    def sparse_depth(self, index: int) -> np.ndarray | None:
+        """`(H, W)` float32 depth of frame `index` at the pixels its points fall on (the nearest where several
+        do), 0 elsewhere; None where the frame was not registered."""
+        view = self.views[index]
+        if not view.registered:
+            return None
+        return sparse_depth_map(view.points, self.height, self.width)
+
+
+def sparse_depth_map(points: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N, 3) rows (u, v px, z) → `(H, W)` float32 depth, each point at its nearest pixel, the nearest point where
+    several share one, 0 where none."""
+    depth = np.zeros((height, width), np.float32)
+    if len(points) == 0:
+        return depth
+    u, v = np.rint(points[:, 0]).astype(int), np.rint(points[:, 1]).astype(int)
+    z = points[:, 2].astype(np.float32)
+    keep = (u >= 0) & (u < width) & (v >= 0) & (v < height) & np.isfinite(z) & (z > 0)
+    order = np.argsort(-z[keep])  # far first, so the nearest is written last
+    depth[v[keep][order], u[keep][order]] = z[keep][order]
+    return depth
+
+
+# ------------------------------------------------------------------------------------------ COLMAP models
+def read_colmap(sparse_dir: str | Path):
+    """A COLMAP model folder (cameras, images, points3D as .bin or .txt) → pycolmap.Reconstruction."""
+    import pycolmap
+
+    sparse_dir = Path(sparse_dir)
+    if not sparse_dir.is_dir():
+        raise SfmError(f"{sparse_dir}: not a folder")
+    for suffix in (".bin", ".txt"):
+        present = [(sparse_dir / f"{name}{suffix}").is_file() for name in ("cameras", "images", "points3D")]
+        if all(present):
+            break
+    else:
+        raise SfmError(f"{sparse_dir}: a COLMAP model needs cameras, images and points3D (.bin or .txt); "
+                       f"found {sorted(p.name for p in sparse_dir.iterdir()) or 'nothing'}")
+    reconstruction = pycolmap.Reconstruction()
+    try:
+        reconstruction.read(sparse_dir)
+    except Exception as error:  # pycolmap raises RuntimeError or ValueError for a damaged file
+        raise SfmError(f"{sparse_dir}: cannot read the COLMAP model: {error}") from error
+    return reconstruction
+
+
+def undistortion_maps(camera) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray] | None]:
+    """A pycolmap camera → (pinhole K (3, 3) in ROS pixels, (map_x, map_y) float32 for `cv2.remap` from the
+    distorted frame, or None where the model has no distortion). The pinhole camera keeps the size and the
+    focal lengths and principal point of the distorted one."""
+    fx, fy = camera.focal_length_x, camera.focal_length_y
+    cx, cy = camera.principal_point_x - _COLMAP_PIXEL, camera.principal_point_y - _COLMAP_PIXEL
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    if camera.model_name not in DISTORTED_MODELS:
+        return K, None
+    v, u = np.mgrid[0:camera.height, 0:camera.width].astype(np.float64)
+    rays = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1).reshape(-1, 3)
+    distorted = camera.img_from_cam(rays, False) - _COLMAP_PIXEL
+    maps = distorted.reshape(camera.height, camera.width, 2).astype(np.float32)
+    return K, (np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1]))
+
+
+def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.ndarray, max_error: float
+                  ) -> np.ndarray:
+    """(N, 3) (u, v, z) of the points `image` observes whose mean reprojection error is at most `max_error` px:
+    the observed pixel, undistorted, and the point's depth."""
+    points2D = [p for p in image.points2D if p.has_point3D() and reconstruction.point3D(p.point3D_id).error <= max_error]
+    if not points2D:
+        return np.zeros((0, 3))
+    xy = np.array([p.xy for p in points2D], np.float64)
+    normalised = camera.cam_from_img(xy)  # (N, 2) on the plane z = 1, distortion removed
+    uv = normalised @ K[:2, :2].T + K[:2, 2]
+    world = np.array([reconstruction.point3D(p.point3D_id).xyz for p in points2D])
+    z = world @ cam_T_world[2, :3] + cam_T_world[2, 3]
+    return np.column_stack([uv, z])
+
+
+def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSettings.max_point_error) -> SfmModel:
+    """A pycolmap.Reconstruction → `SfmModel` over the frames `names` in that order (frames the model does not
+    hold count as not registered), at its own scale (`SCALE_NOTE`), with the points of a mean reprojection error
+    up to `max_point_error` px. One camera model for all frames."""
+    by_name = {image.name: image for image in reconstruction.images.values()}
+    cameras = {image.camera_id for image in by_name.values() if image.name in set(names)}
+    if not cameras:
+        raise SfmError(f"the model holds none of the {len(names)} frames (its images: "
+                       f"{', '.join(sorted(by_name)[:5]) or 'none'}…)")
+    params = {tuple(reconstruction.camera(c).params) + (reconstruction.camera(c).model_name,
+                                                        reconstruction.camera(c).width, reconstruction.camera(c).height)
+              for c in cameras}
+    if len(params) > 1:
+        raise SfmError(f"the model's frames have {len(params)} different cameras; one camera per recording")
+    camera = reconstruction.camera(next(iter(cameras)))
+    K, maps = undistortion_maps(camera)
+    views = []
+    for name in names:
+        image = by_name.get(name)
+        if image is None or not image.has_pose:
+            views.append(SparseView(name, None, np.zeros((0, 3))))
+            continue
+        cam_T_world = np.eye(4)
+        cam_T_world[:3] = image.cam_from_world().matrix()
+        views.append(SparseView(name, cam_T_world, _observations(reconstruction, image, camera, K, cam_T_world,
+                                                                        max_point_error)))
+    depths = np.concatenate([v.points[:, 2] for v in views if v.registered])
+    depths = depths[depths > 0]
+    if depths.size == 0:
+        raise SfmError("the model's registered frames observe no point in front of the camera")
+    scale = 1.0 / float(np.median(depths))
+    for view in views:
+        if view.registered:
+            view.cam_T_world[:3, 3] *= scale
+            view.points[:, 2] *= scale
+    undistort = None if maps is None else \
+        (lambda frame: cv2.remap(frame, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+    registered = [v for v in views if v.registered]
+    stats = {"frames": len(views), "registered": len(registered), "points": int(reconstruction.num_points3D()),
+             "observations_per_frame": float(np.mean([len(v.points) for v in registered])),
+             "mean_track_length": float(reconstruction.compute_mean_track_length()),
+             "reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()),
+             "camera_model": camera.model_name}
+    return SfmModel(K, int(camera.width), int(camera.height), views, undistort, stats)
+
+
+# ---------------------------------------------------------------------------------------------- running
+def _quiet_colmap() -> None:
+    """COLMAP's own log: errors only (its INFO lines are per image and per bundle adjustment)."""
+    import pycolmap
+
+    pycolmap.logging.minloglevel = 2
+    pycolmap.logging.stderrthreshold = 2
+
+
+def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndarray | None = None,
+            settings: SfmSettings = SfmSettings(), progress: Callable[[str, int, int], None] | None = None,
+            workdir: str | Path | None = None) -> SfmModel:
+    """Structure from motion of a sequence: SIFT features, sequential matching, incremental mapping, the model
+    with the most registered frames.
+
+    frames: F (H, W, 3) uint8 RGB frames of one size, in recording order; K: pixel intrinsics (3, 3) at that
+    size (fixed unless `settings.refine_intrinsics`), or None to let COLMAP find a SIMPLE_RADIAL camera (frames
+    then come back undistorted through `SfmModel.undistort`); mask: (H, W) bool, True where the frames see tissue
+    (features only there). `progress(stage, done, total)` is called per frame of each stage ("features",
+    "matching", "mapping"). The database and images are written to `workdir` (a temporary folder by default).
+    """
+    import pycolmap
+
+    if len(frames) < settings.min_frames:
+        raise SfmError(f"structure from motion needs at least {settings.min_frames} frames, got {len(frames)}")
+    shapes = {frame.shape for frame in frames}
+    if len(shapes) > 1 or len(next(iter(shapes))) != 3:
+        raise SfmError(f"the frames must be (H, W, 3) of one size, got {sorted(shapes)[:4]}")
+    height, width = frames[0].shape[:2]
+    if mask is not None and mask.shape != (height, width):
+        raise SfmError(f"the field-of-view mask is {mask.shape[::-1]} (width, height), the frames "
+                       f"{(width, height)}")
+    _quiet_colmap()
+    pycolmap.set_random_seed(settings.seed)
+    report = progress or (lambda stage, done, total: None)
+    with tempfile.TemporaryDirectory(prefix="monopcc_sfm_") as scratch:
+        root = Path(workdir or scratch)
+        images = root / "images"
+        images.mkdir(parents=True, exist_ok=True)
+        names = [f"{i:06d}.png" for i in range(len(frames))]
+        for name, frame in zip(names, frames):
+            cv2.imwrite(str(images / name), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+        database = root / "database.db"
+        database.unlink(missing_ok=True)
+        reader = pycolmap.ImageReaderOptions()
+        if K is not None:
+            reader.camera_model = "PINHOLE"
+            reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2] + _COLMAP_PIXEL,
+                                                                    K[1, 2] + _COLMAP_PIXEL))
+        if mask is not None:
+            cv2.imwrite(str(root / "mask.png"), np.where(mask, 255, 0).astype(np.uint8))
+            reader.camera_mask_path = str(root / "mask.png")
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.sift.max_num_features = settings.max_features
+        chunk = 16
+        for start in range(0, len(names), chunk):
+            pycolmap.extract_features(database, images, image_names=names[start:start + chunk],
+                                      camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                      extraction_options=extraction, device=pycolmap.Device.cpu)
+            report("features", min(start + chunk, len(names)), len(names))
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = settings.overlap
+        pycolmap.match_sequential(database, pairing_options=pairing, device=pycolmap.Device.cpu)
+        report("matching", len(names), len(names))
+        options = pycolmap.IncrementalPipelineOptions()
+        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = settings.seed
+        if K is not None and not settings.refine_intrinsics:
+            options.ba_refine_focal_length = options.ba_refine_extra_params = False
+            options.ba_refine_principal_point = False
+            options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = False
+        registered = [0]
+
+        def next_image():
+            registered[0] += 1
+            report("mapping", min(registered[0], len(names)), len(names))
+
+        (root / "sparse").mkdir(exist_ok=True)
+        models = pycolmap.incremental_mapping(database, images, root / "sparse", options=options,
+                                              next_image_callback=next_image)
+        report("mapping", len(names), len(names))
+    if not models:
+        raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
+                       "parallax between them")
+    best = max(models.values(), key=lambda model: model.num_reg_images())
+    return sfm_model(best, names, settings.max_point_error)
+
+
+# ---------------------------------------------------------------------------------------------- writing
+def write_sfm_bag(model: SfmModel, frames: list[np.ndarray], stamps_ns: list[int], output: str | Path,
+                  storage: str = "mcap", progress: Callable[[int], None] | None = None) -> Path:
+    """The recording with its SfM truth as a new bag (`monopcc.data.bag` layout): every frame (undistorted where
+    the camera has distortion) with CameraInfo of the pinhole K, and for registered frames the sparse 32FC1 depth
+    (`SfmModel.sparse_depth`, 0 where no point) and the pose on /ground_truth/odom (`SfmModel.odom_T_cam`). Its
+    metadata says the scale is SfM's (`DEPTH_SCALE_KEY`) and holds the model's `stats` (`SFM_STATS_KEY`)."""
+    from .bag import DEPTH_SCALE_KEY, RecordingWriter
+
+    if len(frames) != len(model.views) or len(stamps_ns) != len(frames):
+        raise SfmError(f"{len(frames)} frames and {len(stamps_ns)} stamps for a model of {len(model.views)} frames")
+    odom_T_cam = model.odom_T_cam()
+    with RecordingWriter(output, storage, compress=True) as writer:
+        writer.describe(DEPTH_SCALE_KEY, SCALE_NOTE)
+        writer.describe(SFM_STATS_KEY, json.dumps(model.stats, sort_keys=True))
+        for index, (frame, stamp) in enumerate(zip(frames, stamps_ns)):
+            if frame.shape[:2] != (model.height, model.width):
+                raise SfmError(f"frame {index} is {frame.shape[1]}×{frame.shape[0]}, the model's camera "
+                               f"{model.width}×{model.height}")
+            image = model.undistort(frame) if model.undistort is not None else frame
+            writer.write_frame(int(stamp), image, model.K, model.sparse_depth(index), odom_T_cam[index])
+            if progress is not None:
+                progress(index + 1)
+    return Path(output)
