@@ -9,7 +9,8 @@ import torch
 
 from monopcc.geometry import SCARED_K_NORMALISED, disp_to_depth
 from monopcc.inference.backends import BackendUnavailable, cpu_supports_bf16, default_backend, resolve_backend
-from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity, warmup_frames
+from monopcc.inference.engine import Engine, NonFiniteOutput, abs_rel, parity
+from monopcc.inference.textures import warmup_frames
 from monopcc.networks import PoseNet, build_depth_net, pose_target_to_source
 
 H, W = 64, 96

@@ -1,6 +1,6 @@
 """The import graph, read from the source with `ast`: every arrow goes down the layers that
-docs/ARCHITECTURE.md draws, the library never imports ROS or a command-line module, and the ROS layer and
-the tools never import a command-line module as a library."""
+docs/ARCHITECTURE.md draws, no modules of a room import one another round a circle, the library never imports
+ROS or a command-line module, and the ROS layer and the tools never import a command-line module as a library."""
 import ast
 from pathlib import Path
 
@@ -64,6 +64,27 @@ def layer_violations(path: Path, root: Path = REPO) -> list[str]:
     return problems
 
 
+def module_graph(root: Path = REPO) -> dict[str, set[str]]:
+    """monopcc's modules, each with the other monopcc modules it imports (at the top or inside a function)."""
+    paths = {".".join(p.relative_to(root).with_suffix("").parts).removesuffix(".__init__"): p
+             for p in sorted((root / "monopcc").rglob("*.py"))}
+    return {name: {n for n in imports(path, root) if n in paths and n != name} for name, path in paths.items()}
+
+
+def circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The groups of modules that reach one another through their imports: each a circle, sorted."""
+    reach = {}
+    for start in graph:
+        seen, todo = set(), [start]
+        while todo:
+            found = graph[todo.pop()] - seen
+            seen |= found
+            todo += found
+        reach[start] = seen
+    return sorted({tuple(sorted(m for m in graph if m in reach[name] and name in reach[m]))
+                   for name in graph if name in reach[name]})
+
+
 @pytest.mark.parametrize("path", _sources("monopcc"), ids=lambda p: str(p.relative_to(REPO)))
 def test_the_library_imports_only_down_and_never_ros(path):
     assert layer_violations(path) == []
@@ -92,3 +113,18 @@ def test_the_layering_check_finds_upward_and_sideways_arrows_and_ros(tmp_path):
         "(method) imports monopcc.training.trainer (training): not a downward arrow",
         "(method) imports monopcc.training.trainer.train (training): not a downward arrow",
         "imports rclpy"]
+
+
+def test_no_modules_of_the_library_import_one_another_round_a_circle():
+    assert circles(module_graph()) == []
+
+
+def test_the_circle_check_finds_a_circle_through_a_lazy_import(tmp_path):
+    room = tmp_path / "monopcc" / "inference"
+    room.mkdir(parents=True)
+    (room / "engine.py").write_text("from monopcc.inference.backends import STRATEGIES\n")
+    (room / "backends.py").write_text("from monopcc.inference.onnx import onnx_runner\n")
+    (room / "onnx.py").write_text("def frames():\n    from monopcc.inference.engine import warmup_frames\n")
+    (room / "heads.py").write_text("from torch import nn\n")
+    assert circles(module_graph(tmp_path)) == [
+        ("monopcc.inference.backends", "monopcc.inference.engine", "monopcc.inference.onnx")]

@@ -7,7 +7,8 @@ with frozen weights: the fastest here, minutes at start-up); "cuda" (fp32, fp16 
 installed; "openvino-int8" (that, with the DepthNet's decoder in int8 through NNCF, when installed; a lossy
 backend, whose depth the engine audits on real frames against "openvino"'s). "auto" takes cuda on a GPU; on a
 CPU it races `race_candidates` (the engine measures them at start-up and keeps the result), of which
-`default_backend` (bf16 where the CPU has it, else channels_last) is always one.
+`default_backend` (bf16 where the CPU has it, else channels_last) is always one. Under the engine, over the
+runtimes of `monopcc.inference.onnx`.
 """
 from __future__ import annotations
 

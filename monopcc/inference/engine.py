@@ -40,6 +40,7 @@ from monopcc.inference.backends import (STRATEGIES, BackendRejected, fold_batch_
                                         resolve_backend, resolve_device)
 from monopcc.inference.cache import cpu_fingerprint, digest, user_cache_dir, weights_digest, write_atomically
 from monopcc.inference.heads import DepthHead, PoseHead
+from monopcc.inference.textures import warmup_frames
 
 DEPTH_UNIT_METRES = {"m": 1.0, "mm": 1e-3}
 PARITY_MAX_ABS_REL = 0.01
@@ -132,14 +133,6 @@ class Audit:
                    "accepted" if self.decided else "deciding")
         return (f"{self.backend} audit against {self.against} on real frames: Abs Rel {self.abs_rel:.2e} over the "
                 f"last {len(self.abs_rels)} of {self.frames} audited ({verdict})")
-
-
-def warmup_frames(height: int, width: int, count: int = 2, seed: int = 0) -> list[np.ndarray]:
-    """Smooth random uint8 RGB textures, shifted a little from frame to frame, for warm-up and parity."""
-    rng = np.random.default_rng(seed)
-    base = cv2.resize(rng.integers(0, 256, (height // 8 + 2, width // 8 + 2, 3), dtype=np.uint8),
-                      (width + 8 * count, height), interpolation=cv2.INTER_CUBIC)
-    return [np.ascontiguousarray(base[:, 8 * i: 8 * i + width]) for i in range(count)]
 
 
 @dataclass

@@ -18,6 +18,7 @@ from torch import nn
 
 from monopcc.inference.cache import cpu_fingerprint, digest, weights_digest, write_atomically
 from monopcc.inference.heads import DepthHead, PoseHead
+from monopcc.inference.textures import warmup_frames
 
 OPSET = 17
 _PIP_NAMES = {"onnx": "onnx", "onnxruntime": "onnxruntime", "openvino": "openvino", "nncf": "nncf"}
@@ -141,7 +142,6 @@ def int8_decoder_settings(model) -> dict:
 def calibration_textures(height: int, width: int) -> list[np.ndarray]:
     """`INT8_CALIBRATION_FRAMES` smooth random textures as prepared frames (1,3,H,W) float32 in [0, 1]: what int8
     is calibrated on at start-up (other ones than the engine's parity check sees)."""
-    from monopcc.inference.engine import warmup_frames
     return [(frame.transpose(2, 0, 1)[None] / np.float32(255.0)).astype(np.float32)
             for frame in warmup_frames(height, width, INT8_CALIBRATION_FRAMES, seed=1)]
 
