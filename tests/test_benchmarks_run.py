@@ -1,7 +1,7 @@
 """The benchmarks of benchmarks/ run as a user runs them (`python -m`), at toy size, on the sample bag and the
 bundled model; what needs hardware this machine may lack (a GPU, several processes' worth of cores) runs its
-CPU path. inference, gpu_suite, pcc_ablation, two_view and training_curves have tests of their own; demo_runs
-reads the run of the demo's own test (tests/test_depth_node.py), and its table is tested here."""
+CPU path. inference, gpu_suite and pcc_ablation have tests of their own; the probes of benchmarks/probes/ are
+tested in tests/test_probes_run.py."""
 import math
 import re
 import subprocess
@@ -175,23 +175,8 @@ def test_rearrange_regroups_named_axes_as_reshape_and_permute_do():
         rearrange(x, "B (h Ch) H W -> B h Ch H W")
 
 
-def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros_domain):
-    run = benchmark("threads", "--model", str(MODEL), "--backends", "channels_last", "--policies", "passive",
-                    "--blocks", "1", "--seconds", "2", "--frames", "3", "--input-size", "64x64", "--rate", "10")
-    row = re.search(r"^\s+0\s+channels_last\s+passive\s+([\d.]+)\s+(\d+)/(\d+)\s+([\d.]+)/([\d.]+)\s+([\d.]+)/([\d.]+)"
-                    r"\s+([\d.]+)\s+([\d.]+)$", run.stdout, re.M)
-    assert row, run.stdout
-    out_hz, dropped, received, _, p95, in_node, _, alone, gap = row.groups()
-    assert 0 < float(out_hz) <= 12 and 0 <= int(dropped) < int(received)
-    assert float(gap) == pytest.approx(float(in_node) / float(alone), abs=0.01)  # the gap is the two times' ratio
-    assert "channels_last    passive: gap" in run.stdout
 
 
-def test_depth_range_lists_the_ground_truth_depth_quantiles_of_each_set():
-    run = benchmark("depth_range", str(REPO / "bags" / "synthetic_colon"), "--every", "20")
-    row = next(line for line in run.stdout.splitlines() if "synthetic_colon" in line).split("|")
-    nearest, *_, farthest = (float(cell) for cell in row[2:-1])
-    assert 5 < nearest < farthest <= 150.0 + 1e-3, run.stdout  # mm; the renderer's far cap is 150 mm
 
 
 def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_topic(ros_domain):
@@ -204,30 +189,3 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
         # a toy run (rate 1 on a loaded machine drops frames, which the posenet method suffers from): sane numbers
         assert int(frames) > 0 and all(0 < float(v) < 100 for v in (metric, median_scaled, ratio, oracle))
     assert "scale at the end: estimated" in run.stdout and "scale at the end: stored" in run.stdout
-
-
-def test_first_contact_times_a_publisher_and_subscriber_pair_per_transport(ros_domain):
-    # ros_domain sets ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST, under which rmw_fastrtps would use shared memory
-    # whatever FASTDDS_BUILTIN_TRANSPORTS says: the UDPv4 trials must still run without it
-    run = benchmark("first_contact", "--trials", "2", "--messages", "10", timeout=300)
-    trials = re.findall(r"trial\s+\d (\S+)\s+longest publish\(\)\s+([\d.]+) ms, longest reception gap\s+([\d.]+) ms, "
-                        r"received (\d+)/(\d+), shared memory (yes|no)", run.stdout)
-    assert {t[0] for t in trials} == {"DEFAULT", "UDPv4"}, run.stdout  # a pair that hangs is reported, not fatal
-    for transport, publish_ms, gap_ms, received, sent, shared_memory in trials:
-        assert int(sent) == 10 and 0 < int(received) <= 10, run.stdout  # the pair did talk, over each transport
-        assert float(publish_ms) > 0 and float(gap_ms) > 0
-        assert shared_memory == ("yes" if transport == "DEFAULT" else "no"), run.stdout
-    rows = re.findall(r"^\| (DEFAULT|UDPv4) \| 2 \| ([012]) \| ([012]) \| ([012]) \| ([012]) \| ([01]) \|",
-                      run.stdout, re.M)
-    assert [r[0] for r in rows] == ["DEFAULT", "UDPv4"], run.stdout
-
-
-def test_demo_runs_tests_each_preroll_against_the_first():
-    from benchmarks.demo_runs import table
-    rows = ([{"preroll": 3.0, "met": True, "stalled": False, "p95_ms": 20.0}] * 10
-            + [{"preroll": 0.0, "met": i >= 6, "stalled": True, "p95_ms": 30.0} for i in range(10)]
-            + [{"preroll": 0.0, "failed": "demo: …"}])
-    lines = table(rows, [3.0, 0.0]).splitlines()
-    assert lines[2] == "| 3 s | 10 | 10 | 0 | 0 | 20.0 | 1 / 1 |"
-    # 6 misses of 10 against none of 10: Fisher p 0.0108; all 10 stalled against none: p 1.08e-05
-    assert lines[3] == "| 0 s | 10 | 4 | 10 | 1 | 30.0 | 0.0108 / 1.08e-05 |"

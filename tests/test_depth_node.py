@@ -486,8 +486,8 @@ def test_demo_runs_player_node_and_recorder_as_processes_and_scores_the_recordin
     assert "frames processed" in printed and "receive→publish median / p95" in printed and "pictures:" in printed
     assert "gap between input frames, median / longest" in printed
     assert summary["odometry_path_ratio"] > 0 and "odometry path ÷ true path" in printed
-    # what benchmarks/demo_runs.py reads of a run; the images the recording lacks against the node's own total
-    from benchmarks.demo_runs import read_run
+    # what benchmarks/probes/demo_runs.py reads of a run; the images the recording lacks against the node's own total
+    from benchmarks.probes.demo_runs import read_run
     row = read_run(out)
     assert row["preroll"] == 3.0 and row["processed"] == summary["processed_share"]
     assert row["met"] == (summary["processed_share"] >= 0.95 and summary["latency_ms_p95"] <= 60)

@@ -150,7 +150,7 @@ def test_monopcc_train_with_flow_motion_trains_on_a_bag_without_poses(tmp_path, 
     assert (tmp_path / "run" / "model.pt").is_file()
     import subprocess
     import sys
-    curves = subprocess.run([sys.executable, "-m", "benchmarks.training_curves", str(tmp_path / "run"), "--plot",
+    curves = subprocess.run([sys.executable, "-m", "benchmarks.probes.training_curves", str(tmp_path / "run"), "--plot",
                              str(tmp_path / "curves.png"), "--json", str(tmp_path / "curves.json")], cwd=REPO,
                             capture_output=True, text=True, timeout=120)
     assert curves.returncode == 0, curves.stderr
@@ -181,10 +181,10 @@ def test_triangulated_inliers_give_the_translation_length_against_the_true_depth
     assert len(ratios) >= 5 and 0.75 < np.median(ratios) < 1.25
 
 
-def test_two_view_benchmark_runs_as_a_user_would(tmp_path):
+def test_two_view_probe_runs_as_a_user_would(tmp_path):
     import subprocess
     import sys
-    out = subprocess.run([sys.executable, "-m", "benchmarks.two_view", str(SAMPLE_BAG), "--size", "160", "128",
+    out = subprocess.run([sys.executable, "-m", "benchmarks.probes.two_view", str(SAMPLE_BAG), "--size", "160", "128",
                           "--json", str(tmp_path / "rows.json")], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     assert "| synthetic_colon | 160×128 | 99 |" in out.stdout

@@ -170,7 +170,7 @@ def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, thr
     backend runs), compiled for the example's fixed shape. The compiled model is kept in `cache_dir`
     under the export's key, the OpenVINO version and this CPU: the next build loads it and compiles nothing.
     `pinned`: each thread bound to a core (OpenVINO's own default); off, they float, which was faster where
-    other processes share the cores (benchmarks/threads.py --pinning). `int8` (a DepthNet head): its decoder
+    other processes share the cores (benchmarks/probes/threads.py --pinning). `int8` (a DepthNet head): its decoder
     in int8 (`int8_decoder`; a few seconds at the first build), cached under a key of its own."""
     import openvino
     core = _openvino_core()

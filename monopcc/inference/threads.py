@@ -3,7 +3,7 @@
 torch's intra-op pool is OpenMP's (libgomp). When a parallel region ends, its workers by default spin for a
 while before they sleep; OpenVINO's and onnxruntime's pools do the same. On two cores, a pool that spins
 while another runtime, the ROS executor or the bag player has work takes that core from them: measured in
-benchmarks/threads.py and benchmarks/RESULTS.md ("Issue 27"). OpenMP reads its wait policy once, when torch
+benchmarks/probes/threads.py and benchmarks/RESULTS.md ("Issue 27"). OpenMP reads its wait policy once, when torch
 first loads it, so `wait_passively` must run before the first `import torch` of a process.
 """
 from __future__ import annotations

@@ -1,7 +1,9 @@
-"""How often the demo meets its targets, and what a miss looks like: `python -m monopcc_ros.demo` run again and
-again, the pre-roll alternating run by run.
+"""How often does the demo meet its targets, with the pre-roll and without, and what does a miss look like?
+Answer: benchmarks/RESULTS.md, "The pre-roll: every first contact before the first frame".
 
-    .venv/bin/python -m benchmarks.demo_runs --runs 20 --prerolls 3,0
+`python -m monopcc_ros.demo` run again and again, the pre-roll alternating run by run.
+
+    .venv/bin/python -m benchmarks.probes.demo_runs --runs 20 --prerolls 3,0
 
 Each run is `python -m monopcc_ros.demo --out OUT/NNN --preroll P` (the command `make demo` runs, with the
 pre-roll set) in a process of its own. Per run: both targets met or not, frames processed, receive→publish p95,

@@ -1,4 +1,5 @@
-"""How exact the two-view motion of optical flow is, against the recorded camera motion of bags that have one.
+"""How exact is the two-view motion of optical flow, against the recorded camera motion of bags that have one?
+Answer: benchmarks/RESULTS.md, "The two-view motion itself".
 
 For each bag, every `--every`-th pair of neighbouring frames: the rotation error (degrees, the angle of
 R_true·R⁻¹) and the translation direction error (degrees) of `monopcc.data.two_view.estimate_motion` over the
@@ -8,8 +9,8 @@ are all usable (`monopcc.evaluation.metrics.evaluate_pose_snippets`; RE sees rot
 frames are read at the bag's own size unless `--size` is given; `--perturbation` applies MonoPCC's brightness
 perturbations first, as `monopcc-train --perturbation` would.
 
-    .venv/bin/python -m benchmarks.two_view data/varied/val/seq_2000 data/varied/val/seq_2001 --every 2
-    .venv/bin/python -m benchmarks.two_view data/varied/val/seq_2000 --size 160 128 --perturbation global+local
+    .venv/bin/python -m benchmarks.probes.two_view data/varied/val/seq_2000 data/varied/val/seq_2001 --every 2
+    .venv/bin/python -m benchmarks.probes.two_view data/varied/val/seq_2000 --size 160 128 --perturbation global+local
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from benchmarks.common import machine  # noqa: E402
 from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, image_from_msg  # noqa: E402

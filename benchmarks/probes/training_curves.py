@@ -1,11 +1,12 @@
-"""Validation curves of training runs, and whether each collapsed: the final validation Abs Rel against the run's best.
+"""Did each training run hold its best validation, or collapse: its final validation Abs Rel against its best?
+Answer: benchmarks/RESULTS.md, "Training without camera pose".
 
 Reads each run directory's log.jsonl (the trainer's validations) and prints, per run, the validation Abs Rel
 at every validation step, its best and final values with their ratio (a run "holds" when the final is at
 most `--tolerance` × its best), the constant-depth floor and the per-frame correlation at the end. With
 `--plot`, a PNG of the curves (Abs Rel against step, the floor dashed).
 
-    .venv/bin/python -m benchmarks.training_curves runs/flow_posenet runs/flow_triangulation --plot out/curves.png
+    .venv/bin/python -m benchmarks.probes.training_curves runs/flow_posenet runs/flow_triangulation --plot out/curves.png
 """
 from __future__ import annotations
 

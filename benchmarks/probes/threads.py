@@ -1,10 +1,13 @@
-"""depth_node's thread policy, measured: the network time inside the node against the same engine in a
-process of its own, per backend and policy, side by side in alternating blocks.
+"""How much slower does the network run inside depth_node than alone, under each thread policy?
+Answer: benchmarks/RESULTS.md, "depth_node: the demo, and the network time in the node" and "OpenVINO's threads".
 
-    .venv/bin/python -m benchmarks.threads                     # bundled model, 256×320, 30 Hz, 3 blocks
-    .venv/bin/python -m benchmarks.threads --backends openvino --policies spinning,passive --blocks 2
-    .venv/bin/python -m benchmarks.threads --pinning --busy 1    # OpenVINO threads pinned or floating
-    .venv/bin/python -m benchmarks.threads --demo --backends channels_last,auto --policies spinning,passive
+The network time inside the node against the same engine in a process of its own, per backend and policy,
+side by side in alternating blocks.
+
+    .venv/bin/python -m benchmarks.probes.threads                     # bundled model, 256×320, 30 Hz, 3 blocks
+    .venv/bin/python -m benchmarks.probes.threads --backends openvino --policies spinning,passive --blocks 2
+    .venv/bin/python -m benchmarks.probes.threads --pinning --busy 1    # OpenVINO threads pinned or floating
+    .venv/bin/python -m benchmarks.probes.threads --demo --backends channels_last,auto --policies spinning,passive
 
 A policy is the environment of the node's process and of the engine's own process:
 - `spinning`: GOMP_SPINCOUNT=300000, which is what libgomp (torch's OpenMP) does when no wait policy is set:
@@ -38,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))
 
 POLICIES = {
@@ -101,7 +104,7 @@ def pinning(args, model: str) -> None:
     try:
         for block in range(args.blocks):
             for pinned in results:
-                run = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--openvino-alone", str(int(pinned)),
+                run = subprocess.run([sys.executable, "-m", "benchmarks.probes.threads", "--openvino-alone", str(int(pinned)),
                                       "--model", model, "--input-size", args.input_size, "--frames", str(args.frames)],
                                      capture_output=True, text=True, cwd=REPO, env=environment("passive"), check=True)
                 results[pinned].append(json.loads(run.stdout.strip().splitlines()[-1])["network_ms"])
@@ -116,7 +119,7 @@ def pinning(args, model: str) -> None:
 
 def own_process(model: str, backend: str, input_size: str, frames: int, env: dict) -> dict:
     """(1): {"network_ms", "backend"} of the engine alone in a fresh process with `env`."""
-    alone = subprocess.run([sys.executable, "-m", "benchmarks.threads", "--engine-alone", "--model", model,
+    alone = subprocess.run([sys.executable, "-m", "benchmarks.probes.threads", "--engine-alone", "--model", model,
                             "--backends", backend, "--input-size", input_size, "--frames", str(frames)],
                            capture_output=True, text=True, cwd=REPO, env=env, check=True)
     return json.loads(alone.stdout.strip().splitlines()[-1])

@@ -1,8 +1,10 @@
-"""The cost of a publisher's first messages to a subscriber in a process it has not sent to before, per Fast DDS
-transport: how long `publish()` blocks, and the longest gap between the messages the subscriber receives.
+"""What do a publisher's first messages to a process it has not sent to before cost, per Fast DDS transport?
+Answer: benchmarks/RESULTS.md, "The ~330 ms stalls, caught".
 
-    .venv/bin/python -m benchmarks.first_contact                          # 20 trials per transport
-    .venv/bin/python -m benchmarks.first_contact --trials 40 --transports DEFAULT,UDPv4
+How long `publish()` blocks, and the longest gap between the messages the subscriber receives.
+
+    .venv/bin/python -m benchmarks.probes.first_contact                          # 20 trials per transport
+    .venv/bin/python -m benchmarks.probes.first_contact --trials 40 --transports DEFAULT,UDPv4
 
 Each trial starts two fresh processes on this machine: a subscriber (reliable, depth 5, as bag_record
 subscribes to depth_node's outputs) and a publisher, which waits until it is matched, then publishes
@@ -109,7 +111,7 @@ def trial(transport: str, messages: int, rate: float) -> dict:
     longest gap between received messages, in ms, how many arrived, whether either used shared memory; or
     only `hung` when the publisher did not finish."""
     env = _environment(transport)
-    me = [sys.executable, "-m", "benchmarks.first_contact"]
+    me = [sys.executable, "-m", "benchmarks.probes.first_contact"]
     listen_s = MATCH_TIMEOUT_S + messages / rate + 1.0
     sub = subprocess.Popen(me + ["--role", "subscriber", "--seconds", str(listen_s), "--messages", str(messages)],
                            env=env, stdout=subprocess.PIPE, text=True)

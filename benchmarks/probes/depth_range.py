@@ -1,6 +1,7 @@
-"""The ground-truth depths of recordings, to choose a model's depth range (`--min-depth`, `--max-depth`).
+"""Which depths do the recordings hold, to choose a model's depth range (`--min-depth`, `--max-depth`) from?
+Answer: benchmarks/RESULTS.md, "A range made for endoscopes".
 
-    .venv/bin/python -m benchmarks.depth_range "data/varied/train/*" "data/narrow/train/*" bags/synthetic_colon
+    .venv/bin/python -m benchmarks.probes.depth_range "data/varied/train/*" "data/narrow/train/*" bags/synthetic_colon
 
 Per set of bags (a path or a glob), the nearest and farthest valid ground-truth depth and the 0.1, 1, 50, 99
 and 99.9 % quantiles, in millimetres, over every `--every`-th frame and every 13th valid pixel of it.
@@ -15,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from monopcc.evaluation.scoring import EvalSettings, read_sequence  # noqa: E402
 
