@@ -16,7 +16,7 @@ import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
 from monopcc.inference.backends import race_candidates
-from readme import readme_command
+from readme import guides_text, readme_command
 
 REPO = Path(__file__).resolve().parents[1]
 ROS_EXECUTABLES = sorted(p.name for p in (REPO / "scripts").iterdir())
@@ -169,17 +169,16 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
 
 
 def test_training_tools_run_as_the_readme_says_under_colcon(colcon_workspace, tmp_path):
-    text = " ".join((REPO / "README.md").read_text().split())
-    command = re.search(r"`(ros2 run monopcc_ros monopcc-train --help)`", text)
-    assert command, "README.md does not say how to run the training tools in a colcon workspace"
+    command = re.search(r"`(ros2 run monopcc_ros monopcc-train --help)`", guides_text())
+    assert command, "neither README.md nor docs/ says how to run the training tools in a colcon workspace"
     process = in_workspace(colcon_workspace, command.group(1), tmp_path / "train.log", workspace_env(colcon_workspace))
     assert process.wait(timeout=120) == 0, (tmp_path / "train.log").read_text()
     assert "usage: monopcc-train" in (tmp_path / "train.log").read_text()
 
 
 def test_training_tools_are_on_path_after_pip_install():
-    text = " ".join((REPO / "README.md").read_text().split())
-    assert "After `pip install .` (and in the `.venv` that `make` creates) the `monopcc-*` commands are on PATH" in text
+    assert ("After `pip install .` (and in the `.venv` that `make` creates) the `monopcc-*` commands are on PATH"
+            in guides_text())
     bin_dir = Path(sys.prefix) / "bin"
     found = shutil.which("monopcc-train", path=str(bin_dir))
     assert found, f"monopcc-train is not in {bin_dir}"

@@ -28,7 +28,7 @@ from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.depth_node import DepthNode, ManagedDepthNode
 from launch_file import declared_arguments, launch
-from readme import readme_blocks, readme_commands
+from readme import guides_text, readme_blocks, readme_commands
 from ros_graph import rgb8_image, spinning_graph, wait_for
 from random_model import random_model_file
 
@@ -177,7 +177,7 @@ def test_every_live_parameter_set_one_at_a_time_and_loaded_from_a_file(graph, mo
 
 
 def _param_load_lines() -> list[str]:
-    """The `ros2 param load` command lines of README.md and of the comments in config/."""
+    """The `ros2 param load` command lines of README.md and docs/, and of the comments in config/."""
     comments = [line[line.index("ros2 param load"):] for path in sorted((REPO / "config").glob("*.yaml"))
                 for line in path.read_text().splitlines() if line.startswith("#") and "ros2 param load" in line]
     return readme_commands("ros2 param load ") + comments
@@ -341,7 +341,7 @@ def test_readme_launch_lines_and_the_bag_on_its_clock(graph, model):
         assert set(names) <= set(declared), line
     block = next((b for b in readme_blocks() if any(line.startswith(LAUNCH_LINE) and "use_sim_time:=true" in line
                                                     for line in b)), None)
-    assert block, "README.md has no launch line with use_sim_time:=true"
+    assert block, "neither README.md nor docs/ has a launch line with use_sim_time:=true"
     assert any(line.startswith("ros2 run monopcc_ros bag_play ") and "--clock" in line for line in block), block
     launch_line = next(line for line in block if line.startswith(LAUNCH_LINE) and "use_sim_time:=true" in line)
     arguments = dict(word.split(":=", 1) for word in shlex.split(launch_line, comments=True)[4:])
@@ -389,7 +389,7 @@ def test_camera_info_topic_and_output_size_helpers():
 
 # -------------------------------------------------------------------------------- odometry covariance (9)
 def test_readme_states_the_odometry_covariance_that_is_published():
-    text = " ".join((REPO / "README.md").read_text().split())
+    text = guides_text()
     assert "unknown (−1)" not in text and "Both covariance matrices are all zeros" in text
     msg = cv.odometry(np.eye(4), Image().header, "odom", "cam")
     assert list(msg.pose.covariance) == [0.0] * 36 and list(msg.twist.covariance) == [0.0] * 36

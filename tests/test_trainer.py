@@ -65,8 +65,8 @@ def test_schedule_phases_and_learning_rates():
 
 
 def test_every_readme_training_command_gives_valid_settings(monkeypatch, capsys):
-    """Each monopcc-train command of README.md, as a user pastes it, parses and resolves into valid settings: a
-    renamed flag or a value outside its limits fails here."""
+    """Each monopcc-train command of README.md and docs/, as a user pastes it, parses and resolves into valid
+    settings: a renamed flag or a value outside its limits fails here."""
     monkeypatch.chdir(REPO)  # the commands name the repository's models/
     refused = []
     for line in readme_commands("monopcc-train "):
