@@ -239,12 +239,11 @@ def write_bag(sequence: Sequence, output: Path, fps: float = 30.0, storage: str 
 def convert_colmap(sparse_dir: Path, images_dir: Path, output: Path, fps: float, storage: str,
                    start_stamp_ns: int = 1_700_000_000_000_000_000) -> dict:
     """A COLMAP model and its images → an SfM bag (`monopcc.data.sfm.write_sfm_bag`); returns the model's stats."""
-    if not images_dir.is_dir():
-        raise ValueError(f"{images_dir}: not a folder of images")
-    files = image_files(images_dir, "**/*")
+    reconstruction = read_colmap(sparse_dir)
+    files = image_files(images_dir, "**/*") if images_dir.is_dir() else []
     if not files:
         raise ValueError(f"{images_dir}: no images ({', '.join(IMAGE_SUFFIXES)})")
-    model = sfm_model(read_colmap(sparse_dir), [p.relative_to(images_dir).as_posix() for p in files])
+    model = sfm_model(reconstruction, [p.relative_to(images_dir).as_posix() for p in files])
     stamps = [start_stamp_ns + int(round(i * 1e9 / fps)) for i in range(len(files))]
     with tqdm(total=len(files), unit="frame", desc="writing the SfM bag") as bar:
         write_sfm_bag(model, [read_rgb(p) for p in files], stamps, output, storage,

@@ -21,6 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from monopcc.data.fov import SHAPES as FIELD_OF_VIEW_SHAPES
 from monopcc.data.synthetic import PERTURBATIONS, SCENE_FAMILIES, random_config, write_synthetic_bag
 
 SPLIT_SEEDS = {"train": 1000, "val": 2000, "test": 3000}
@@ -44,6 +45,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--family", choices=sorted(SCENE_FAMILIES), default="colon",
                         help="the scene family the sequences are drawn from (monopcc.data.synthetic.SCENE_FAMILIES)")
     parser.add_argument("--workers", type=int, default=1, help="processes rendering frames")
+    parser.add_argument("--fov-shape", choices=FIELD_OF_VIEW_SHAPES, default="full",
+                        help="render every sequence inside this field of view, in a black frame (a real endoscope's "
+                             "circle, octagon or rounded rectangle)")
+    parser.add_argument("--fov-extent", type=float, default=0.95, help="the field of view's height ÷ the image's "
+                                                                       "(above 1 the shape is cropped by the sensor)")
+    parser.add_argument("--speed-scale", type=float, default=1.0,
+                        help="× every sequence's drawn camera speed (e.g. 0.25: the slow motion of a hand-held scope)")
     return parser.parse_args(argv)
 
 
@@ -58,6 +66,8 @@ def main(argv=None) -> int:
                                    family=args.family)
             if args.image_size:
                 config = dataclasses.replace(config, width=args.image_size[0], height=args.image_size[1])
+            config = dataclasses.replace(config, fov_shape=args.fov_shape, fov_extent=args.fov_extent,
+                                         speed=config.speed * args.speed_scale)
             plan.append((split, args.output / split / f"seq_{seed:04d}", config))
     args.output.mkdir(parents=True, exist_ok=True)
     scenes = {str(path.relative_to(args.output)): dataclasses.asdict(config) for _, path, config in plan}

@@ -40,7 +40,10 @@ class SfmSettings:
     """What `run_sfm` asks of COLMAP."""
 
     overlap: int = 10                # sequential neighbours each frame is matched with
-    max_features: int = 4096         # SIFT features per frame
+    max_features: int = 8192         # SIFT features per frame
+    peak_threshold: float = 0.002    # SIFT's contrast threshold (COLMAP's default 0.0067 finds too few on wet tissue)
+    equalise: bool = True            # features on CLAHE-equalised lightness (the truth is the frames' own)
+    min_inliers: int = 30            # inlier matches of the initial pair (COLMAP: 100) and 15 of a frame to register
     min_frames: int = 3
     seed: int = 0                    # COLMAP's random seed (RANSAC, initial pair): runs repeat exactly
     refine_intrinsics: bool = False  # with known intrinsics: keep them fixed (True: let bundle adjustment refine them)
@@ -208,11 +211,20 @@ def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSett
 
 # ---------------------------------------------------------------------------------------------- running
 def _quiet_colmap() -> None:
-    """COLMAP's own log: errors only (its INFO lines are per image and per bundle adjustment)."""
+    """COLMAP's own log: fatal errors only (its INFO lines are per image and per bundle adjustment; what fails is
+    raised as an `SfmError` that says why)."""
     import pycolmap
 
-    pycolmap.logging.minloglevel = 2
-    pycolmap.logging.stderrthreshold = 2
+    pycolmap.logging.minloglevel = 3
+    pycolmap.logging.stderrthreshold = 3
+
+
+def equalised(frame: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 RGB with its lightness (CIE L*) equalised by CLAHE: the faint texture of wet tissue,
+    which SIFT misses at its own contrast, brought out for the features."""
+    lab = cv2.cvtColor(frame, cv2.COLOR_RGB2LAB)
+    lab[..., 0] = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(lab[..., 0])
+    return cv2.cvtColor(lab, cv2.COLOR_LAB2RGB)
 
 
 def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndarray | None = None,
@@ -247,7 +259,8 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         images.mkdir(parents=True, exist_ok=True)
         names = [f"{i:06d}.png" for i in range(len(frames))]
         for name, frame in zip(names, frames):
-            cv2.imwrite(str(images / name), cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+            cv2.imwrite(str(images / name), cv2.cvtColor(equalised(frame) if settings.equalise else frame,
+                                                         cv2.COLOR_RGB2BGR))
         database = root / "database.db"
         database.unlink(missing_ok=True)
         reader = pycolmap.ImageReaderOptions()
@@ -260,6 +273,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             reader.camera_mask_path = str(root / "mask.png")
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.max_num_features = settings.max_features
+        extraction.sift.peak_threshold = settings.peak_threshold
         chunk = 16
         for start in range(0, len(names), chunk):
             pycolmap.extract_features(database, images, image_names=names[start:start + chunk],
@@ -272,6 +286,11 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         report("matching", len(names), len(names))
         options = pycolmap.IncrementalPipelineOptions()
         options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = settings.seed
+        options.min_num_matches = 10
+        options.mapper.init_min_num_inliers = settings.min_inliers
+        options.mapper.abs_pose_min_num_inliers = max(settings.min_inliers // 2, 6)
+        options.mapper.abs_pose_min_inlier_ratio = 0.1
+        options.mapper.init_min_tri_angle = 4.0
         if K is not None and not settings.refine_intrinsics:
             options.ba_refine_focal_length = options.ba_refine_extra_params = False
             options.ba_refine_principal_point = False

@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from ..geometry import SCARED_K_NORMALISED
+from .fov import SHAPES as FIELD_OF_VIEW_SHAPES, shape_mask
 
 PERTURBATIONS = ("none", "global", "global+local")
 SCENE_QUANTUM = 0.25  # metres: tube lengths are rounded up to a multiple of this
@@ -55,6 +56,8 @@ class SyntheticConfig:
     specular: float = 0.25
     shininess: float = 40.0
     vignetting: float = 0.45
+    fov_shape: str = "full"       # the optics' field of view in a black frame (`monopcc.data.fov.SHAPES`)
+    fov_extent: float = 0.95      # its height ÷ the image's (`monopcc.data.fov.shape_mask`)
     start_stamp_ns: int = 1_700_000_000_000_000_000
 
     def __post_init__(self):
@@ -62,6 +65,9 @@ class SyntheticConfig:
             raise ValueError(f"perturbation must be one of {PERTURBATIONS}, got {self.perturbation!r}")
         if self.width <= 0 or self.height <= 0 or self.frames <= 0 or self.fps <= 0:
             raise ValueError(f"width, height, frames and fps must be positive: {self}")
+        if self.fov_shape not in FIELD_OF_VIEW_SHAPES or not 0.2 <= self.fov_extent <= 1.5:
+            raise ValueError(f"fov_shape must be one of {FIELD_OF_VIEW_SHAPES} and fov_extent in [0.2, 1.5], got "
+                             f"{self.fov_shape!r}, {self.fov_extent}")
 
     @property
     def K(self) -> np.ndarray:
@@ -503,6 +509,7 @@ class Scene:
     gains: np.ndarray                             # (frames,) exposure
     rays: np.ndarray = field(repr=False)          # (H·W, 3) K⁻¹·(u, v, 1): camera rays with unit z
     vignette: np.ndarray = field(repr=False)      # (H, W)
+    field_of_view: np.ndarray = field(repr=False)  # (H, W) bool, True where the optics see the scene
 
 
 def make_scene(config: SyntheticConfig) -> Scene:
@@ -527,8 +534,9 @@ def make_scene(config: SyntheticConfig) -> Scene:
     v, u = np.mgrid[0:config.height, 0:config.width]
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
     rays = pixels @ np.linalg.inv(config.K).T
-    return Scene(config, field, mucosa, world_T_cam, gains, rays, vignetting(config.height, config.width,
-                                                                                config.vignetting))
+    return Scene(config, field, mucosa, world_T_cam, gains, rays,
+                 vignetting(config.height, config.width, config.vignetting),
+                 shape_mask(config.fov_shape, config.height, config.width, config.fov_extent))
 
 
 def render_frame(scene: Scene, index: int) -> Frame:
@@ -559,6 +567,8 @@ def render_frame(scene: Scene, index: int) -> Frame:
     image = perturb_brightness(sensor_response(radiance, rng, config.noise_std), config.perturbation, rng)
     depth = t.reshape(config.height, config.width).astype(np.float32)
     depth[~(depth <= config.max_depth)] = np.nan
+    image[~scene.field_of_view] = 0  # the black frame around the optics' field of view: no scene, no depth
+    depth[~scene.field_of_view] = np.nan
     odom_T_cam = np.linalg.inv(scene.world_T_cam[0]) @ world_T_cam
     stamp_ns = config.start_stamp_ns + int(round(index * 1e9 / config.fps))
     return Frame(image, depth, odom_T_cam, config.K, stamp_ns)

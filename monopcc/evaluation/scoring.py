@@ -382,3 +382,52 @@ def degradation_test(clean_a: Evaluation, corrupted_a: Evaluation, clean_b: Eval
     return {"degradation_a": float(a.mean()), "degradation_b": float(b.mean()),
             "ratio": float(a.mean() / b.mean()) if b.mean() != 0 else None,
             "p_value": float(test.pvalue) if np.isfinite(test.pvalue) else None, "n": int(len(a))}
+
+
+# ----------------------------------------------------------------------------------- structure from motion
+def rotation_angle_deg(R: np.ndarray) -> float:
+    """The angle (degrees) of a rotation matrix (3, 3)."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def sfm_agreement(model, odom_T_cam: list, depths: list) -> dict:
+    """How an `monopcc.data.sfm.SfmModel` agrees with a recording's truth: per frame the true pose (4, 4) in
+    `odom` and the true depth (H, W) metres (NaN invalid) at the model's size, in the model's frame order.
+
+    registered: the share of frames registered; rotation_error_deg: median over consecutive registered pairs of
+    the angle between their SfM and true relative rotations (true_rotation_deg: the true one's median);
+    direction_error_deg: the same for the translation's direction; depth_abs_rel: the sparse depth's Abs Rel
+    against the dense truth at its pixels after one scale for the whole sequence (the median ratio), with
+    points_per_frame scored."""
+    sfm = model.odom_T_cam()
+    rotation, direction, truth_rotation = [], [], []
+    for a, b in zip(range(len(sfm) - 1), range(1, len(sfm))):
+        if sfm[a] is None or sfm[b] is None:
+            continue
+        estimated = np.linalg.inv(sfm[a]) @ sfm[b]
+        true = np.linalg.inv(odom_T_cam[a]) @ odom_T_cam[b]
+        rotation.append(rotation_angle_deg(estimated[:3, :3].T @ true[:3, :3]))
+        truth_rotation.append(rotation_angle_deg(true[:3, :3]))
+        t_e, t_t = estimated[:3, 3], true[:3, 3]
+        if np.linalg.norm(t_e) > 0 and np.linalg.norm(t_t) > 0:
+            cosine = t_e @ t_t / np.linalg.norm(t_e) / np.linalg.norm(t_t)
+            direction.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
+    estimated_depth, true_depth, counts = [], [], []
+    for index, depth in enumerate(depths):
+        sparse = model.sparse_depth(index)
+        if sparse is None:
+            continue
+        with np.errstate(invalid="ignore"):
+            both = (sparse > 0) & np.isfinite(depth) & (depth > 0)
+        estimated_depth.append(sparse[both])
+        true_depth.append(depth[both])
+        counts.append(int(both.sum()))
+    estimated_depth, true_depth = np.concatenate(estimated_depth or [[]]), np.concatenate(true_depth or [[]])
+    scale = float(np.median(true_depth / estimated_depth)) if true_depth.size else float("nan")
+    return {"frames": len(sfm), "registered": float(np.mean([p is not None for p in sfm])),
+            "rotation_error_deg": float(np.median(rotation)) if rotation else None,
+            "true_rotation_deg": float(np.median(truth_rotation)) if truth_rotation else None,
+            "direction_error_deg": float(np.median(direction)) if direction else None,
+            "depth_abs_rel": float(np.mean(np.abs(estimated_depth * scale - true_depth) / true_depth))
+            if true_depth.size else None,
+            "points_per_frame": float(np.mean(counts)) if counts else 0.0}

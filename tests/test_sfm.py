@@ -1,0 +1,138 @@
+"""Structure from motion on real pycolmap runs: `monopcc-sfm` on the sample bag's frames against their exact
+truth, `convert colmap` on COLMAP's own model files, undistortion, and the errors of input it cannot use."""
+import json
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+
+from monopcc.data.bag import BagReader
+from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, read_colmap, run_sfm, sfm_model, undistortion_maps,
+                              write_sfm_bag)
+from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, sfm_agreement
+from monopcc.inference.model_file import bundled_model_path, resolve_model
+from monopcc.messages import K_pixels
+from training import convert, sfm
+
+SAMPLE = "bags/synthetic_colon"
+FRAMES = 30
+
+
+@pytest.fixture(scope="module")
+def sample(request, tmp_path_factory):
+    """The sample bag's first FRAMES frames with their truth, and the bag monopcc-sfm makes of them."""
+    root = request.config.rootpath
+    truth = read_sequence(root / SAMPLE, EvalSettings(max_frames=FRAMES))
+    out = tmp_path_factory.mktemp("sfm") / "sample_sfm"
+    assert sfm.main([str(root / SAMPLE), str(out), "--max-frames", str(FRAMES)]) == 0
+    return truth, out
+
+
+def test_monopcc_sfm_agrees_with_the_bags_truth(sample):
+    truth, out = sample
+    with BagReader(out) as reader:
+        assert reader.depth_scale == SCALE_NOTE
+        stats = json.loads(reader.custom_data[SFM_STATS_KEY])
+    assert stats["registered"] == FRAMES and stats["camera_model"] == "PINHOLE"
+    frames = read_sequence(out, EvalSettings())
+    assert [f.stamp_ns for f in frames] == [f.stamp_ns for f in truth]  # the recording's own stamps
+    assert all(np.array_equal(a.image, b.image) for a, b in zip(frames, truth))
+    sfm_poses = [f.odom_T_cam for f in frames]
+    true_poses = [np.linalg.inv(truth[0].odom_T_cam) @ f.odom_T_cam for f in truth]
+    relative = [(np.linalg.inv(a) @ b, np.linalg.inv(c) @ d)
+                for a, b, c, d in zip(sfm_poses, sfm_poses[1:], true_poses, true_poses[1:])]
+    rotation = [np.degrees(np.arccos(np.clip((np.trace(e[:3, :3].T @ t[:3, :3]) - 1) / 2, -1, 1))) for e, t in relative]
+    direction = [np.degrees(np.arccos(np.clip(e[:3, 3] @ t[:3, 3] / np.linalg.norm(e[:3, 3]) / np.linalg.norm(t[:3, 3]),
+                                              -1, 1))) for e, t in relative]
+    assert np.median(rotation) < 0.15, rotation  # the true rotation is about 1° per frame
+    assert np.median(direction) < 8.0, direction
+    sparse = np.concatenate([f.depth[np.isfinite(f.depth)] for f in frames])
+    dense = np.concatenate([t.depth[np.isfinite(f.depth)] for f, t in zip(frames, truth)])
+    assert len(sparse) > 50 * FRAMES
+    scale = np.median(dense / sparse)
+    assert np.mean(np.abs(sparse * scale - dense) / dense) < 0.05
+
+
+def test_sparse_truth_scores_the_bundled_model_as_the_dense_truth_does(sample, request):
+    truth, out = sample
+    model = resolve_model(bundled_model_path(), "cpu")
+    settings = EvalSettings(pictures=0)
+    dense = evaluate_model(model, [request.config.rootpath / SAMPLE], EvalSettings(pictures=0, max_frames=FRAMES))
+    sparse = evaluate_model(model, [out], settings)
+    a, b = dense.summary(), sparse.summary()
+    assert a["frames"] == b["frames"] == FRAMES
+    assert b["points_per_frame"] > 50 and a["points_per_frame"] > 50_000
+    assert abs(a["abs_rel"] - b["abs_rel"]) < 0.02, (a["abs_rel"], b["abs_rel"])
+    assert b["correlation"] > 0.8
+    assert sparse.snippets["path_ratio"] == [] and sparse.snippets["ate"]  # ATE is scale-free, the path ratio is not
+    with pytest.raises(ValueError, match="median-scaled"):
+        evaluate_model(model, [out], EvalSettings(median_scaling=False))
+
+
+def test_convert_colmap_reads_binary_and_text_models(tmp_path, sample):
+    truth, _ = sample
+    frames = [f.image for f in truth[:12]]
+    K = K_pixels(truth[0].K_normalised, *frames[0].shape[:2])
+    model = run_sfm(frames, K, workdir=tmp_path / "colmap")
+    binary = max((p for p in (tmp_path / "colmap" / "sparse").iterdir()),
+                 key=lambda p: read_colmap(p).num_reg_images())
+    text = tmp_path / "text"
+    text.mkdir()
+    read_colmap(binary).write_text(text)
+    assert {"cameras.txt", "images.txt", "points3D.txt"} <= {p.name for p in text.iterdir()}
+    expected = write_sfm_bag(model, frames, [int(f.stamp_ns) for f in truth[:12]], tmp_path / "expected")
+    for name, sparse_dir in (("binary", binary), ("text", text)):
+        out = tmp_path / f"{name}_bag"
+        assert convert.main(["colmap", str(sparse_dir), str(tmp_path / "colmap" / "images"), str(out)]) == 0
+        got, want = read_sequence(out, EvalSettings()), read_sequence(expected, EvalSettings())
+        assert len(got) == len(want) == 12
+        for g, w in zip(got, want):
+            np.testing.assert_allclose(np.nan_to_num(g.depth), np.nan_to_num(w.depth), rtol=1e-5)
+            np.testing.assert_allclose(g.odom_T_cam, w.odom_T_cam, atol=1e-9)
+
+
+def test_undistortion_maps_invert_the_camera_model():
+    camera = pycolmap.Camera.create_from_model_name(1, "OPENCV", 200.0, 160, 128)
+    camera.params = [200.0, 205.0, 80.5, 64.5, -0.25, 0.05, 0.001, -0.002]
+    K, maps = undistortion_maps(camera)
+    assert maps is not None and np.allclose(K, [[200, 0, 80], [0, 205, 64], [0, 0, 1]])
+    v, u = np.mgrid[0:128, 0:160]
+    pinhole = ((np.sin(u / 5.0) + np.cos(v / 7.0)) * 60 + 128).astype(np.float32)  # a pattern in the pinhole view
+    # the distorted frame: each of its pixels shows the pinhole pixel of the same ray
+    normalised = camera.cam_from_img(np.stack([u.ravel(), v.ravel()], 1).astype(np.float64) + 0.5)
+    source = (normalised @ K[:2, :2].T + K[:2, 2]).reshape(128, 160, 2).astype(np.float32)
+    distorted = cv2.remap(pinhole, source[..., 0], source[..., 1], cv2.INTER_LINEAR)
+    undistorted = cv2.remap(distorted, maps[0], maps[1], cv2.INTER_LINEAR)
+    inner = np.s_[24:-24, 24:-24]
+    left = np.abs(undistorted[inner] - pinhole[inner]).mean()
+    assert left < 0.5, left  # grey levels of a 10–250 pattern
+    assert np.abs(distorted[inner] - pinhole[inner]).mean() > 5 * left  # the distortion is far from negligible
+    assert undistortion_maps(pycolmap.Camera.create_from_model_name(2, "PINHOLE", 200.0, 160, 128))[1] is None
+
+
+def test_input_structure_from_motion_cannot_use_is_a_clear_error(tmp_path, sample, capsys):
+    truth, _ = sample
+    frames = [f.image for f in truth]
+    with pytest.raises(SfmError, match="at least 3 frames"):
+        run_sfm(frames[:2])
+    with pytest.raises(SfmError, match="of one size"):
+        run_sfm(frames[:3] + [cv2.resize(frames[3], (160, 128))])
+    with pytest.raises(SfmError, match="registered no pair"):
+        run_sfm([np.full((128, 160, 3), 90, np.uint8)] * 6)
+    with pytest.raises(SfmError, match="mask"):
+        run_sfm(frames[:4], mask=np.ones((10, 10), bool))
+    assert sfm.main([str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert convert.main(["colmap", str(tmp_path), str(tmp_path), str(tmp_path / "bag")]) == 2
+    assert "cameras, images and points3D" in capsys.readouterr().err
+    with pytest.raises(SfmError, match="holds none"):
+        sfm_model(read_colmap_empty(tmp_path), ["a.png"])
+
+
+def read_colmap_empty(tmp_path):
+    """An empty COLMAP model written by pycolmap (no image)."""
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    pycolmap.Reconstruction().write_text(folder)
+    return read_colmap(folder)
