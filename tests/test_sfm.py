@@ -6,10 +6,15 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+import torch
 
-from monopcc.data.bag import BagReader
-from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, read_colmap, run_sfm, sfm_model, undistortion_maps,
-                              write_sfm_bag)
+from monopcc.data.bag import BagReader, RecordingWriter
+from monopcc.data.dataset import BagTripletDataset
+from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, SfmSettings, read_colmap, run_sfm, sfm_model,
+                              undistortion_maps, write_sfm_bag)
+from monopcc.geometry import triangulation_scale
+from monopcc.method.losses import sparse_depth_loss
+from monopcc.method.steps import LossConfig
 from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, sfm_agreement
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_pixels
@@ -136,3 +141,78 @@ def read_colmap_empty(tmp_path):
     folder.mkdir()
     pycolmap.Reconstruction().write_text(folder)
     return read_colmap(folder)
+
+
+def _bag_without_poses(path, truth):
+    """The sample frames with their camera info and depth, no pose topic: what SfM motion trains on."""
+    with RecordingWriter(path, compressed_images=True, compress=True) as writer:
+        for frame in truth:
+            height, width = frame.image.shape[:2]
+            writer.write_frame(frame.stamp_ns, frame.image, K_pixels(frame.K_normalised, height, width), frame.depth)
+    return path
+
+
+def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tmp_path, monkeypatch):
+    """The dataset's SfM motion: the reconstruction's rotation and direction, and points whose z makes the true
+    depth give the pair's true translation length (`triangulation_scale`, as training's warps use it)."""
+    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(tmp_path / "cache"))
+    truth, _ = sample
+    bag = _bag_without_poses(tmp_path / "plain", truth)
+    data = BagTripletDataset(bag, (-1, 1), 256, 320, two_view=SfmSettings(), depth_topic="/ground_truth/depth",
+                             progress=False)
+    assert len(data) == FRAMES - 2 and data.two_view_flags == {None: 2 * (FRAMES - 1)}
+    rotation, direction, length = [], [], []
+    for index in range(0, len(data), 3):
+        item = data[index]
+        target = int(data.samples[index][1])
+        for column, offset in enumerate((-1, 1)):
+            true = np.linalg.inv(truth[target + offset].odom_T_cam) @ truth[target].odom_T_cam  # T_t→s, metres
+            T = item["T_target_to_sources"][column].double().numpy()
+            rotation.append(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1))))
+            direction.append(np.degrees(np.arccos(np.clip(T[:3, 3] @ true[:3, 3] / np.linalg.norm(true[:3, 3]), -1, 1))))
+            scale = triangulation_scale(item["depth_gt"][None].nan_to_num(0.0), item["two_view_points"][None, column])
+            length.append(float(scale[0]) / np.linalg.norm(true[:3, 3]))
+    assert np.median(rotation) < 0.15 and np.median(direction) < 8.0
+    assert abs(np.median(length) - 1.0) < 0.1, np.percentile(length, (10, 50, 90))
+
+
+def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp_path, monkeypatch):
+    """`monopcc-train --motion sfm --sparse-depth-weight …`: trains on a recording with no pose topic, logs the
+    regression and the sparse term, and a second run reuses the cached reconstruction."""
+    from training.train import main
+    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(tmp_path / "cache"))
+    bag = _bag_without_poses(tmp_path / "plain", sample[0])
+    common = [str(bag), "--motion", "sfm", "--sparse-depth-weight", "0.1", "--warmup-steps", "2", "--followup-steps",
+              "1", "--height", "64", "--width", "96", "--batch-size", "2", "--pose-net-kwargs", '{"width": 16}',
+              "--depth-net-kwargs", '{"width": 16}', "--no-progress", "--validate-every", "0"]
+    assert main(common + ["--run-dir", str(tmp_path / "run")]) == 0
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    steps = [entry for entry in log if "sparse_depth" in entry]
+    assert steps and all(entry["sparse_depth"] > 0 and entry["pose"] > 0 for entry in steps)
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["motion_pairs"] == {"usable": 2 * (FRAMES - 1)}
+    cached = sorted((tmp_path / "cache" / "two_view").glob("*.npz"))
+    assert len(cached) == 1
+    written = cached[0].stat().st_mtime_ns
+    assert main(common + ["--run-dir", str(tmp_path / "again")]) == 0
+    assert cached[0].stat().st_mtime_ns == written
+    with pytest.raises(ValueError, match="sparse_depth_weight"):
+        LossConfig(motion="flow", sparse_depth_weight=0.1)
+
+
+def test_sparse_depth_loss_is_blind_to_scale_and_sees_shape():
+    torch.manual_seed(0)
+    depth = torch.rand(2, 1, 16, 20) + 0.5
+    points = torch.full((2, 30, 3), float("nan"))
+    xy = torch.rand(2, 25, 2)
+    sampled = torch.nn.functional.grid_sample(depth, (xy[:, :, None] * 2 - 1), align_corners=True)[:, 0, :, 0]
+    points[:, :25, :2], points[:, :25, 2] = xy, sampled * torch.tensor([[3.0], [0.2]])  # a scale per image
+    assert sparse_depth_loss(depth, points) < 1e-5
+    bent = points.clone()
+    bent[:, :25, 2] *= 1 + xy[..., 0]  # the points lean away from the depth's shape
+    depth.requires_grad_(True)
+    loss = sparse_depth_loss(depth, bent)
+    assert loss > 0.05
+    loss.backward()
+    assert depth.grad.abs().sum() > 0
+    assert sparse_depth_loss(depth, torch.full((2, 5, 3), float("nan"))) == 0

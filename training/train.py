@@ -75,15 +75,18 @@ HELP = {
     "pcp_features": "L_pcp features: ema (the first-warp encoder) or imagenet (a frozen EfficientNet-Lite0)",
     "pcp_levels": "L_pcp feature levels (0 = stride 2 … 4 = stride 32)",
     "motion": "the warps' motion: posenet (self-supervised), odometry (known, from the training bags' "
-              "--pose-topic, e.g. robot kinematics), or flow (two-view geometry on optical flow, no pose topic "
-              "read: rotation and direction from the flow, length by --flow-length); with odometry and flow the "
-              "PoseNet learns the motion by regression",
-    "flow_length": "with --motion flow: the translation's length from triangulated inliers aligned to the depth "
-                   "(triangulation) or the PoseNet's (posenet)",
-    "scale_anchor": "with --motion flow --flow-length triangulation: weight of the term that holds the depth's "
-                    "global scale at √(min depth · max depth), which those warps leave free (0: none)",
-    "flow_fallback": "with --motion flow: pairs the two-view geometry flags move with the PoseNet's motion "
-                     "(posenet) or are left out (skip)",
+              "--pose-topic, e.g. robot kinematics), flow (two-view geometry on optical flow, no pose topic "
+              "read: rotation and direction from the flow, length by --flow-length) or sfm (the same from "
+              "structure from motion of each training bag, pycolmap, cached; frames it does not register are "
+              "left out); with odometry, flow and sfm the PoseNet learns the motion by regression",
+    "flow_length": "with --motion flow or sfm: the translation's length from triangulated inliers (sfm: the "
+                   "reconstruction's points) aligned to the depth (triangulation) or the PoseNet's (posenet)",
+    "scale_anchor": "with --motion flow or sfm and --flow-length triangulation: weight of the term that holds the "
+                    "depth's global scale at √(min depth · max depth), which those warps leave free (0: none)",
+    "flow_fallback": "with --motion flow or sfm: pairs the two-view geometry flags (sfm: a frame not registered) "
+                     "move with the PoseNet's motion (posenet) or are left out (skip)",
+    "sparse_depth_weight": "with --motion sfm: weight of the scale-invariant loss that pulls the depth's shape "
+                           "toward the reconstruction's points (0: none)",
     "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "
                       "metric_scale); pick it so the scene's depths lie well inside --min-depth … --max-depth",
     "depth_net": "lite (ResNet18), efficientnet_lite0 or monovit (MPViT-small)",

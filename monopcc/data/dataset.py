@@ -24,6 +24,8 @@ from .synthetic import PERTURBATIONS, perturb_brightness
 from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
                   bag_digest, depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
+from .fov import recording_mask
+from .sfm import SfmSettings, run_sfm
 from .two_view import TwoViewSettings, cached_sequence_motions, default_cache_dir, motion_cache_key, sequence_motions
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -87,7 +89,10 @@ class BagTripletDataset(Dataset):
     (x, y in [0, 1] of the image, depth for the unit translation; NaN rows pad); it is computed once per bag at the bag's own image size, on
     the frames as `perturbation` changes them, and cached in `two_view_cache` (default
     `monopcc.data.two_view.default_cache_dir()`) under the bag's content, the offsets, the size and the
-    settings. With `require_motion` only targets whose every pair is usable are items.
+    settings. With `require_motion` only targets whose every pair is usable are items. `two_view` may instead be
+    an `SfmSettings`: the same items from structure from motion of the bag (`monopcc.data.sfm.SfmModel.
+    pair_motions`: the reconstruction's rotation and direction, and the target's sparse points, whose z holds the
+    pair's length), with the bag's field-of-view mask; pairs with a frame SfM did not register are not usable.
 
     `image_topic` defaults to `/endoscope/image_raw`, or its `/compressed` when only that exists.
     Intrinsics come from the CameraInfo with the nearest stamp, or from `K` (normalised: fx/W, fy/H, cx/W,
@@ -107,7 +112,7 @@ class BagTripletDataset(Dataset):
                  depth_topic: str | None = None, pose_topic: str | None = None, K=None,
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
                  flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none",
-                 require_poses: bool = False, two_view: TwoViewSettings | None = None, two_view_cache=None,
+                 require_poses: bool = False, two_view: TwoViewSettings | SfmSettings | None = None, two_view_cache=None,
                  require_motion: bool = False, progress: bool = True):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
@@ -221,14 +226,15 @@ class BagTripletDataset(Dataset):
             out[match >= 0] = np.stack(poses)[order][match[match >= 0]]
         return out
 
-    def _add_two_view_motions(self, settings: TwoViewSettings, cache_dir: Path, progress: bool) -> None:
+    def _add_two_view_motions(self, settings: TwoViewSettings | SfmSettings, cache_dir: Path, progress: bool) -> None:
         """Every bag's two-view motions (`BagFrames.two_view`), from the cache or computed with a progress bar;
         `two_view_flags` counts the flags over all bags."""
         gaps = {abs(o) for o in self.frame_offsets}
         pairs = [sum(len(index.stamps) - gap for gap in gaps) for index in self.bags]
         self.two_view_flags = {}
-        with tqdm(total=sum(pairs), unit="pair", desc="two-view motion", disable=not progress,
-                  dynamic_ncols=True) as bar:
+        sfm = isinstance(settings, SfmSettings)
+        with tqdm(total=sum(pairs), unit="pair", desc="structure from motion" if sfm else "two-view motion",
+                  disable=not progress, dynamic_ncols=True) as bar:
             for bag, index in enumerate(self.bags):
                 key = motion_cache_key(bag_digest(index.path), self.frame_offsets, self._native_size(bag),
                                        self.perturbation, settings)
@@ -247,8 +253,9 @@ class BagTripletDataset(Dataset):
         image = self._decode(bag, key, self._messages(bag, [key])[0], image_from_msg)
         return image.shape[1], image.shape[0]
 
-    def _compute_two_view(self, bag: int, settings: TwoViewSettings, progress) -> tuple:
-        """`sequence_motions` of one bag's frames at their own size (after `perturbation`, seeded per frame)."""
+    def _compute_two_view(self, bag: int, settings: TwoViewSettings | SfmSettings, progress) -> tuple:
+        """`sequence_motions` of one bag's frames at their own size (after `perturbation`, seeded per frame), or
+        with `SfmSettings` the pair motions of their reconstruction."""
         index = self.bags[bag]
         reader = self._reader(bag)
         frames = []
@@ -262,6 +269,15 @@ class BagTripletDataset(Dataset):
         height, width = images[0].shape[:2]
         K_normalised = np.broadcast_to(self.K, (len(images), 3, 3)) if self.K is not None else index.K_normalised
         K = np.diag([width, height, 1.0]) @ K_normalised
+        if isinstance(settings, SfmSettings):
+            pairs = sum(len(images) - abs(gap) for gap in {abs(o) for o in self.frame_offsets})
+            try:
+                model = run_sfm(images, K[0], recording_mask(index.path, images), settings,
+                                lambda stage, done, total: progress(int(pairs * done / total)) if stage == "mapping"
+                                else None)
+            except ValueError as error:  # SfmError, FieldOfViewError
+                raise BagError(f"bag {index.path}: structure from motion: {error}") from error
+            return model.pair_motions(self.frame_offsets)
         return sequence_motions(images, K, self.frame_offsets, settings, progress)
 
     def _valid_targets(self, bag: int, require_poses: bool = False, require_motion: bool = False) -> np.ndarray:

@@ -43,12 +43,14 @@ class SfmSettings:
     max_features: int = 8192         # SIFT features per frame
     peak_threshold: float = 0.002    # SIFT's contrast threshold (COLMAP's default 0.0067 finds too few on wet tissue)
     equalise: bool = True            # features on CLAHE-equalised lightness (the truth is the frames' own)
+    mask_highlights: bool = True     # no features on specular highlights (`highlights`): they move with the light
     min_inliers: int = 30            # inlier matches of the initial pair (COLMAP: 100) and 15 of a frame to register
     min_frames: int = 3
     seed: int = 0                    # COLMAP's random seed (RANSAC, initial pair): runs repeat exactly
     refine_intrinsics: bool = False  # with known intrinsics: keep them fixed (True: let bundle adjustment refine them)
     max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
     #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
+    min_point_angle: float = 4.0     # degrees: points seen under a smaller triangulation angle are not kept as truth
 
 
 @dataclass
@@ -85,6 +87,52 @@ class SfmModel:
         if first is None:
             return [None] * len(self.views)
         return [None if v.cam_T_world is None else first @ np.linalg.inv(v.cam_T_world) for v in self.views]
+
+    def sparse_points(self, count: int = 256) -> np.ndarray:
+        """(F, count, 3) each frame's points as (x / (W − 1), y / (H − 1), z), evenly chosen, NaN rows pad (all NaN
+        for a frame not registered): the layout of `monopcc.data.two_view` points, at the model's scale."""
+        out = np.full((len(self.views), count, 3), np.nan)
+        scale = np.array([self.width - 1, self.height - 1, 1.0])
+        for index, view in enumerate(self.views):
+            if len(view.points):
+                chosen = np.linspace(0, len(view.points) - 1, min(count, len(view.points))).round().astype(int)
+                out[index, :len(chosen)] = view.points[chosen] / scale
+        return out
+
+    def pair_motions(self, frame_offsets, count: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """The camera motion of every frame to each of its sources in the layout of
+        `monopcc.data.two_view.sequence_motions`: T (F, S, 4, 4) T_target_to_source with unit translation (NaN
+        where the source is outside the sequence), usable (F, S), points (F, S, count, 3) the target's points
+        (`sparse_points`) with z for the unit translation (z ÷ ‖t‖), and the count of each flag: "unregistered"
+        (either frame), "still" (no translation). The translations' lengths stay in the points: D_t at them gives
+        each pair's length in D_t's units, in the ratios the reconstruction fixed."""
+        offsets = [int(o) for o in frame_offsets]
+        frames = len(self.views)
+        T = np.full((frames, len(offsets), 4, 4), np.nan)
+        usable = np.zeros((frames, len(offsets)), bool)
+        points = np.full((frames, len(offsets), count, 3), np.nan)
+        sparse = self.sparse_points(count)
+        flags: dict = {}
+        for target, view in enumerate(self.views):
+            for column, offset in enumerate(offsets):
+                source = target + offset
+                if not 0 <= source < frames:
+                    continue
+                if not (view.registered and self.views[source].registered):
+                    flags["unregistered"] = flags.get("unregistered", 0) + 1
+                    T[target, column] = np.eye(4)
+                    continue
+                motion = self.views[source].cam_T_world @ np.linalg.inv(view.cam_T_world)
+                length = float(np.linalg.norm(motion[:3, 3]))
+                if length < 1e-9:
+                    flags["still"] = flags.get("still", 0) + 1
+                    T[target, column] = np.eye(4)
+                    continue
+                motion[:3, 3] /= length
+                T[target, column], usable[target, column] = motion, True
+                points[target, column] = sparse[target] / np.array([1.0, 1.0, length])
+                flags[None] = flags.get(None, 0) + 1
+        return T, usable, points, flags
 
     def sparse_depth(self, index: int) -> np.ndarray | None:
         """`(H, W)` float32 depth of frame `index` at the pixels its points fall on (the nearest where several
@@ -148,11 +196,34 @@ def undistortion_maps(camera) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray]
     return K, (np.ascontiguousarray(maps[..., 0]), np.ascontiguousarray(maps[..., 1]))
 
 
-def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.ndarray, max_error: float
+def triangulation_angle_deg(point: np.ndarray, centres: np.ndarray) -> float:
+    """The largest angle (degrees) at a point (3,) between the rays to the camera centres (N, 3) that see it: small
+    angles leave its depth uncertain."""
+    rays = centres - point
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    return float(np.degrees(np.arccos(np.clip((rays @ rays.T).min(), -1.0, 1.0))))
+
+
+def trusted_points(reconstruction, max_error: float, min_angle: float) -> set:
+    """The ids of the points kept as truth: mean reprojection error at most `max_error` px and triangulation angle
+    at least `min_angle` degrees (`triangulation_angle_deg`)."""
+    centres = {image_id: image.projection_center() for image_id, image in reconstruction.images.items()
+               if image.has_pose}
+    kept = set()
+    for point_id, point in reconstruction.points3D.items():
+        if point.error > max_error:
+            continue
+        seen = np.array([centres[e.image_id] for e in point.track.elements if e.image_id in centres])
+        if len(seen) >= 2 and triangulation_angle_deg(point.xyz, seen) >= min_angle:
+            kept.add(point_id)
+    return kept
+
+
+def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.ndarray, trusted: set
                   ) -> np.ndarray:
-    """(N, 3) (u, v, z) of the points `image` observes whose mean reprojection error is at most `max_error` px:
-    the observed pixel, undistorted, and the point's depth."""
-    points2D = [p for p in image.points2D if p.has_point3D() and reconstruction.point3D(p.point3D_id).error <= max_error]
+    """(N, 3) (u, v, z) of the `trusted` points `image` observes: the observed pixel, undistorted, and the point's
+    depth."""
+    points2D = [p for p in image.points2D if p.has_point3D() and p.point3D_id in trusted]
     if not points2D:
         return np.zeros((0, 3))
     xy = np.array([p.xy for p in points2D], np.float64)
@@ -163,10 +234,10 @@ def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.
     return np.column_stack([uv, z])
 
 
-def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSettings.max_point_error) -> SfmModel:
+def sfm_model(reconstruction, names: list[str], settings: SfmSettings = SfmSettings()) -> SfmModel:
     """A pycolmap.Reconstruction → `SfmModel` over the frames `names` in that order (frames the model does not
-    hold count as not registered), at its own scale (`SCALE_NOTE`), with the points of a mean reprojection error
-    up to `max_point_error` px. One camera model for all frames."""
+    hold count as not registered), at its own scale (`SCALE_NOTE`), with the points `trusted_points` keeps by
+    `settings`. One camera model for all frames."""
     by_name = {image.name: image for image in reconstruction.images.values()}
     cameras = {image.camera_id for image in by_name.values() if image.name in set(names)}
     if not cameras:
@@ -179,6 +250,7 @@ def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSett
         raise SfmError(f"the model's frames have {len(params)} different cameras; one camera per recording")
     camera = reconstruction.camera(next(iter(cameras)))
     K, maps = undistortion_maps(camera)
+    trusted = trusted_points(reconstruction, settings.max_point_error, settings.min_point_angle)
     views = []
     for name in names:
         image = by_name.get(name)
@@ -188,7 +260,7 @@ def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSett
         cam_T_world = np.eye(4)
         cam_T_world[:3] = image.cam_from_world().matrix()
         views.append(SparseView(name, cam_T_world, _observations(reconstruction, image, camera, K, cam_T_world,
-                                                                        max_point_error)))
+                                                                        trusted)))
     depths = np.concatenate([v.points[:, 2] for v in views if v.registered])
     depths = depths[depths > 0]
     if depths.size == 0:
@@ -201,7 +273,7 @@ def sfm_model(reconstruction, names: list[str], max_point_error: float = SfmSett
     undistort = None if maps is None else \
         (lambda frame: cv2.remap(frame, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
     registered = [v for v in views if v.registered]
-    stats = {"frames": len(views), "registered": len(registered), "points": int(reconstruction.num_points3D()),
+    stats = {"frames": len(views), "registered": len(registered), "points": len(trusted),
              "observations_per_frame": float(np.mean([len(v.points) for v in registered])),
              "mean_track_length": float(reconstruction.compute_mean_track_length()),
              "reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()),
@@ -217,6 +289,16 @@ def _quiet_colmap() -> None:
 
     pycolmap.logging.minloglevel = 3
     pycolmap.logging.stderrthreshold = 3
+
+
+def highlights(frame: np.ndarray, saturated: int = 230, relative: float = 1.3, radius: int = 15) -> np.ndarray:
+    """(H, W) bool: the specular highlights of an (H, W, 3) uint8 RGB frame, near-saturated pixels and pixels
+    `relative` times brighter than their surroundings' median (a `radius` px box), grown by 3 px. The light rides on
+    the endoscope, so a highlight follows the camera, not the wall: a feature on one triangulates far off."""
+    grey = cv2.cvtColor(frame, cv2.COLOR_RGB2GRAY)
+    surroundings = cv2.medianBlur(grey, 2 * radius + 1).astype(np.float32)
+    bright = (grey >= saturated) | ((grey > 100) & (grey > relative * surroundings))
+    return cv2.dilate(bright.astype(np.uint8), np.ones((7, 7), np.uint8)).astype(bool)
 
 
 def equalised(frame: np.ndarray) -> np.ndarray:
@@ -268,9 +350,15 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             reader.camera_model = "PINHOLE"
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2] + _COLMAP_PIXEL,
                                                                     K[1, 2] + _COLMAP_PIXEL))
-        if mask is not None:
-            cv2.imwrite(str(root / "mask.png"), np.where(mask, 255, 0).astype(np.uint8))
-            reader.camera_mask_path = str(root / "mask.png")
+        if mask is not None or settings.mask_highlights:
+            masks = root / "masks"  # COLMAP's per-image masks: NAME.png for image NAME, 0 = no feature
+            masks.mkdir(exist_ok=True)
+            for name, frame in zip(names, frames):
+                keep = np.ones((height, width), bool) if mask is None else mask.copy()
+                if settings.mask_highlights:
+                    keep &= ~highlights(frame)
+                cv2.imwrite(str(masks / f"{name}.png"), np.where(keep, 255, 0).astype(np.uint8))
+            reader.mask_path = str(masks)
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.max_num_features = settings.max_features
         extraction.sift.peak_threshold = settings.peak_threshold
@@ -309,7 +397,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
                        "parallax between them")
     best = max(models.values(), key=lambda model: model.num_reg_images())
-    return sfm_model(best, names, settings.max_point_error)
+    return sfm_model(best, names, settings)
 
 
 # ---------------------------------------------------------------------------------------------- writing

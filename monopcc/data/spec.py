@@ -23,6 +23,7 @@ from torch.utils.data import ConcatDataset, Dataset
 from monopcc.data.bag import DEPTH_GT_TOPIC, ODOM_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import PERTURBATIONS
+from monopcc.data.sfm import SfmSettings
 from monopcc.data.two_view import TwoViewSettings
 
 TOPIC_KEYS = ("image", "camera_info", "depth", "pose")
@@ -130,18 +131,20 @@ def build_dataset(sources: list, config, augment: bool, ground_truth: bool = Fal
     (validation) the depth topic defaults to the recording layout's. With `motion` "odometry" every item
     carries the camera motion from the bags' pose topic (default: the recording layout's odometry), and only
     triplets with a pose on every frame are items; with "flow", the two-view motion of optical flow (no pose
-    topic is read), without the flagged pairs' triplets when `config.loss.flow_fallback` is "skip"."""
+    topic is read), without the flagged pairs' triplets when `config.loss.flow_fallback` is "skip"; with "sfm"
+    likewise from structure from motion of each bag."""
     groups: dict = {}
     for source in sources:
         topics = ({"depth": DEPTH_GT_TOPIC} if ground_truth else {}) \
             | ({"pose": ODOM_GT_TOPIC} if motion == "odometry" else {}) | source.topics
-        if motion == "flow":
+        if motion in ("flow", "sfm"):
             topics.pop("pose", None)
         groups.setdefault(tuple(sorted(topics.items())), []).append(source.path)
-    flow = motion == "flow"
+    flow = motion in ("flow", "sfm")
+    two_view = TwoViewSettings() if motion == "flow" else SfmSettings() if motion == "sfm" else None
     datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.loss.frame_offsets), height=config.height,
                                   width=config.width, augment=augment, perturbation=perturbation,
-                                  require_poses=motion == "odometry", two_view=TwoViewSettings() if flow else None,
+                                  require_poses=motion == "odometry", two_view=two_view,
                                   require_motion=flow and config.loss.flow_fallback == "skip",
                                   progress=config.progress, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
@@ -152,3 +155,15 @@ def dataset_K_normalised(dataset: Dataset):
     """The normalised intrinsics (3×3) of the first frame of the first bag: what the exported model records."""
     first = dataset.datasets[0] if isinstance(dataset, ConcatDataset) else dataset
     return first.K if first.K is not None else first.bags[0].K_normalised[0]
+
+
+def motion_flags(dataset: Dataset) -> dict:
+    """How many of the training pairs' two-view (or SfM) motions were usable (key "usable") and how many were
+    flagged, by flag, over every bag of the dataset; empty without two-view motion."""
+    parts = dataset.datasets if isinstance(dataset, ConcatDataset) else [dataset]
+    total: dict = {}
+    for part in parts:
+        for flag, count in getattr(part, "two_view_flags", {}).items():
+            key = "usable" if flag is None else str(flag)
+            total[key] = total.get(key, 0) + int(count)
+    return total

@@ -21,10 +21,13 @@ import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass
+from importlib.metadata import version
 from pathlib import Path
 
 import cv2
 import numpy as np
+
+from .sfm import SfmSettings
 
 FLAGS = ("still", "few_inliers", "pure_rotation")
 
@@ -261,13 +264,16 @@ def cached_sequence_motions(cache_dir, key: str, compute) -> tuple:
     return T, usable, points, flags
 
 
-def motion_cache_key(content_digest: str, frame_offsets, size: tuple, perturbation: str,
-                     settings: TwoViewSettings) -> str:
+def motion_cache_key(content_digest: str, frame_offsets, size: tuple, perturbation: str, settings) -> str:
     """The cache name of a sequence's motions: its content, the frame offsets, the image size (width, height),
-    the perturbation the frames saw, the thresholds and the OpenCV version."""
+    the perturbation the frames saw, the settings (a `TwoViewSettings`, or `monopcc.data.sfm.SfmSettings`, with
+    COLMAP's version) and the OpenCV version."""
+    versions = {"opencv": cv2.__version__}
+    if isinstance(settings, SfmSettings):
+        versions["pycolmap"] = version("pycolmap")
     described = json.dumps({"content": content_digest, "offsets": [int(o) for o in frame_offsets],
                             "size": list(size), "perturbation": perturbation, "settings": asdict(settings),
-                            "opencv": cv2.__version__}, sort_keys=True)
+                            "kind": type(settings).__name__, **versions}, sort_keys=True)
     return hashlib.sha256(described.encode()).hexdigest()[:32]
 
 

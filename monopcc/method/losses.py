@@ -118,6 +118,25 @@ def scale_anchor_loss(depth: torch.Tensor, anchor: float) -> torch.Tensor:
     return (depth.mean(dim=(1, 2, 3)).log().mean() - math.log(anchor)) ** 2
 
 
+def sparse_depth_loss(depth: torch.Tensor, points: torch.Tensor) -> torch.Tensor:
+    """Scale-invariant agreement of the depth with sparse points (a reconstruction's, at a scale of their own): per
+    image, r = log D(x, y) − log z at each point, and the mean |r − median(r)|; then the mean over the images that
+    have points (0 where none has). Only the shape of the depth is pulled, never its scale.
+
+    depth (B,1,H,W) > 0; points (B,N,3) rows (x, y in [0, 1] of the image, z > 0), NaN rows pad -> scalar."""
+    grid = (points[:, :, None, :2] * 2 - 1).nan_to_num(0.0)  # align_corners: 0 and 1 are pixel centres
+    sampled = F.grid_sample(depth, grid, mode="bilinear", align_corners=True)[:, 0, :, 0]  # (B,N)
+    residual = sampled.clamp_min(1e-9).log() - points[..., 2].log()
+    valid = torch.isfinite(residual)
+    centre = torch.nanmedian(residual.masked_fill(~valid, float("nan")), dim=1, keepdim=True).values
+    deviation = (residual - centre).abs().masked_fill(~valid, 0.0)
+    counts = valid.sum(dim=1)
+    has = counts > 0
+    if not has.any():
+        return depth.sum() * 0.0
+    return (deviation.sum(dim=1)[has] / counts[has]).mean()
+
+
 def pose_regression_loss(T_predicted: list, T_known: list, points: torch.Tensor) -> torch.Tensor:
     """How far the predicted motion moves the target's points from where the known motion puts them: the
     mean over sources and points of ‖(T_pred − T_known)·X‖, in the points' units. Rotation and translation

@@ -25,7 +25,9 @@ With `motion = "odometry"` every warp (both of the cycle's) moves with the camer
 regression (`pose_regression_loss` on the target's points at the detached D_t), a term only it receives.
 With `motion = "flow"` the warps take their rotation and translation direction from two-view geometry on
 optical flow (`monopcc.data.two_view`, no sensor) and the translation's length from the PoseNet; the PoseNet
-learns that rotation and direction by the same regression.
+learns that rotation and direction by the same regression. `motion = "sfm"` is the same with the motion of a
+structure-from-motion reconstruction of the recording (`monopcc.data.sfm`), whose sparse points may also pull
+the depth's shape (`sparse_depth_loss`, weight `sparse_depth_weight`).
 
 With `pcp_features = "imagenet"` F are the features of a frozen ImageNet EfficientNet-Lite0 on the
 un-augmented I_t and I_s instead (the authors' later runs used a frozen pretrained network at λ ≈ 1e-3).
@@ -44,14 +46,15 @@ import torch.nn.functional as F
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample, triangulation_scale
 from monopcc.method.cycle import warp_features, warp_target_to_source
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
-                                   pose_regression_loss, scale_anchor_loss, smoothness_loss)
+                                   pose_regression_loss, scale_anchor_loss, smoothness_loss, sparse_depth_loss)
 from monopcc.networks.pose import poses_target_to_sources
 
 
 SOURCE_REDUCTIONS = ("min", "mean")
 PCP_DISTANCES = ("cosine", "l1")
 PCP_FEATURES = ("ema", "imagenet")
-MOTIONS = ("posenet", "odometry", "flow")
+MOTIONS = ("posenet", "odometry", "flow", "sfm")
+TWO_VIEW_MOTIONS = ("flow", "sfm")  # the batch carries a rotation, a direction and points that give the length
 FLOW_FALLBACKS = ("posenet", "skip")
 FLOW_LENGTHS = ("posenet", "triangulation")
 
@@ -75,13 +78,15 @@ class LossConfig:
     scale cannot drift and the PoseNet's translation carries the scale.
     motion: the warps move with the nets' motion ("posenet", self-supervised), with the batch's known
     motion ("odometry"), whose translation is divided by `odometry_scale`, metres per model depth unit, or with
-    the batch's two-view motion of optical flow ("flow": rotation and translation direction). flow_length:
+    the batch's two-view motion of optical flow ("flow": rotation and translation direction) or of structure from
+    motion ("sfm": the same from the recording's reconstruction, the flow settings below apply alike). flow_length:
     the translation's length is the PoseNet's ("posenet"), or the scale that aligns the pair's triangulated
     inliers with the current D_t ("triangulation", as TrianFlow). flow_fallback: pairs that two-view geometry
     flagged are left out of the training set ("skip", applied by the dataset), or move with the PoseNet's motion
     ("posenet"). scale_anchor: with flow and a triangulated length, where the warps leave the depth's global
     scale free, the weight of `scale_anchor_loss` towards the middle of the range, √(min_depth · max_depth) (0:
-    the scale drifts; measured in benchmarks/RESULTS.md).
+    the scale drifts; measured in benchmarks/RESULTS.md). sparse_depth_weight: with "sfm", the weight of
+    `sparse_depth_loss` on the reconstruction's points in the target (0: off).
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -107,6 +112,7 @@ class LossConfig:
     flow_fallback: str = "skip"  # measured: trained better than the PoseNet's motion (benchmarks/RESULTS.md)
     flow_length: str = "triangulation"  # measured: far better than the PoseNet's length (benchmarks/RESULTS.md)
     scale_anchor: float = 0.1
+    sparse_depth_weight: float = 0.0
 
     def __post_init__(self):
         checks = {
@@ -119,6 +125,9 @@ class LossConfig:
             "source_reduction": (self.source_reduction in SOURCE_REDUCTIONS, f"one of {SOURCE_REDUCTIONS}"),
             "pcp_weight": (_number(self.pcp_weight) and self.pcp_weight >= 0, "zero or more"),
             "scale_anchor": (_number(self.scale_anchor) and self.scale_anchor >= 0, "zero or more"),
+            "sparse_depth_weight": (_number(self.sparse_depth_weight) and self.sparse_depth_weight >= 0
+                                    and (self.sparse_depth_weight == 0 or self.motion == "sfm"),
+                                    "zero or more, and zero unless motion is sfm (the points are the reconstruction's)"),
             "pcp_distance": (self.pcp_distance in PCP_DISTANCES, f"one of {PCP_DISTANCES}"),
             "pcp_features": (self.pcp_features in PCP_FEATURES, f"one of {PCP_FEATURES}"),
             "motion": (self.motion in MOTIONS and not (self.motion == "odometry" and self.normalise_depth is True),
@@ -139,7 +148,7 @@ class LossConfig:
     @property
     def anchors_scale(self) -> bool:
         """Whether both phases add `scale_anchor_loss` (the warps leave the depth's scale free)."""
-        return self.motion == "flow" and self.flow_length == "triangulation" and self.scale_anchor > 0
+        return self.motion in TWO_VIEW_MOTIONS and self.flow_length == "triangulation" and self.scale_anchor > 0
 
     @property
     def pcp(self) -> bool:
@@ -268,8 +277,8 @@ def two_view_motion(T_predicted: list, batch: dict, depth: torch.Tensor, config:
     batch["two_view_points"] (B,S,N,3), as `BagTripletDataset(two_view=…)` gives them."""
     T, usable = batch.get("T_target_to_sources"), batch.get("motion_usable")
     if T is None or usable is None:
-        raise ValueError("loss motion 'flow' needs batches with T_target_to_sources and motion_usable: build the "
-                         "training dataset with two_view settings")
+        raise ValueError(f"loss motion {config.motion!r} needs batches with T_target_to_sources and motion_usable: "
+                         "build the training dataset with two_view settings")
     if T.shape[1:] != (len(T_predicted), 4, 4) or usable.shape[1:] != (len(T_predicted),):
         raise ValueError(f"batch two-view motion must be (B, {len(T_predicted)}, 4, 4) with motion_usable "
                          f"(B, {len(T_predicted)}), got {tuple(T.shape)} and {tuple(usable.shape)}")
@@ -291,9 +300,10 @@ def two_view_motion(T_predicted: list, batch: dict, depth: torch.Tensor, config:
 def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config: LossConfig) -> tuple[list, dict]:
     """The T_t→s (B,4,4) per source that the warps use, and the extra loss terms (tensors) this adds: the live
     PoseNet's motion and none; or, with `config.motion` "odometry", the batch's known motion and the PoseNet's
-    regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached; or, with "flow", the
-    two-view motion (`two_view_motion`), the PoseNet's regression onto it, detached (zero where flagged), and,
-    with a triangulated length, the depth's `scale_anchor_loss` ("scale_anchor")."""
+    regression onto it ("pose"), on the target's points at D_t (B,1,H,W), detached; or, with "flow" or "sfm",
+    the two-view motion (`two_view_motion`), the PoseNet's regression onto it, detached (zero where flagged), and,
+    with a triangulated length, the depth's `scale_anchor_loss` ("scale_anchor"); with `sparse_depth_weight`,
+    `sparse_depth_loss` on the usable pairs' points ("sparse_depth")."""
     T_target_to_sources = poses_target_to_sources(pose_net, views.target_aug, views.sources_aug, config.frame_offsets)
     if config.motion == "posenet":
         return T_target_to_sources, {}
@@ -306,6 +316,10 @@ def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config
     if config.anchors_scale:
         terms["scale_anchor"] = config.scale_anchor * scale_anchor_loss(
             depth, math.sqrt(config.min_depth * config.max_depth))
+    if config.sparse_depth_weight > 0:
+        points = batch["two_view_points"].masked_fill(~batch["motion_usable"][..., None, None], float("nan"))
+        terms["sparse_depth"] = config.sparse_depth_weight * sparse_depth_loss(
+            depth.repeat_interleave(points.shape[1], dim=0), points.flatten(0, 1))
     return T_warp, terms
 
 

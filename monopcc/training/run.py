@@ -7,7 +7,7 @@ from pathlib import Path
 
 import torch
 
-from monopcc.data.spec import DataSpec, build_dataset, dataset_K_normalised
+from monopcc.data.spec import DataSpec, build_dataset, dataset_K_normalised, motion_flags
 from monopcc.training.init_weights import init_depth_encoder, init_from, init_pose_encoder
 from monopcc.training.trainer import TrainResult, build_nets, refit_depth_range, train
 from monopcc.training.config import TrainConfig
@@ -25,6 +25,11 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
     train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation,
                               motion=config.loss.motion if config.loss.motion != "posenet" else None)
     val_set = build_dataset(data.val, config, augment=False, ground_truth=True) if data.val else None
+    flags = motion_flags(train_set)
+    if flags and config.progress:
+        print(f"motion of the training pairs ({config.loss.motion}): " + ", ".join(f"{count} {flag}" for flag, count
+                                                                                  in sorted(flags.items()))
+              + f"; {len(train_set)} triplets")
     nets = None
     if not resume:
         nets = build_nets(config)
@@ -43,7 +48,7 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
             init_pose_encoder(nets.pose, init_pose_encoder_path)
     return train(config, train_set, run_dir, K_normalised=dataset_K_normalised(train_set), val_set=val_set,
                  resume=resume, override=override, nets=nets, provenance=provenance,
-                 run_info={"data": data.to_json()})
+                 run_info={"data": data.to_json(), **({"motion_pairs": flags} if flags else {})})
 
 
 def match_depth_range(depth_net, source: tuple, config: TrainConfig, train_set, frames: int = 16) -> None:
