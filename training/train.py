@@ -58,6 +58,8 @@ HELP = {
     "warmup_steps": "warm-up length in steps (overrides --warmup-epochs)",
     "followup_steps": "follow-up length in steps (overrides --followup-epochs)",
     "max_steps": "stop after this many steps in total",
+    "fov_mask": "field of view the losses and two-view motion keep to: auto (each bag's fov_mask.png, else the dark "
+                "frame its images share), a mask image (non-zero inside), or none",
     "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
     "lr_pose": "warm-up learning rate of the PoseNet (None: --lr-rest)",
     "lr_cooldown_steps": "scale every rate down linearly over the run's last N steps (0: none)",

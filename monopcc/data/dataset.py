@@ -6,6 +6,7 @@ each DataLoader worker opens its own readers (sqlite handles do not survive fork
 from __future__ import annotations
 
 import glob
+import hashlib
 import os
 import struct
 import warnings
@@ -65,6 +66,7 @@ class BagFrames:
     topics_types: dict           # topic → message type
     two_view: tuple | None = None  # from optical flow: T (F, S, 4, 4) unit-translation T_t→s, usable (F, S),
     #                                triangulated points (F, S, N, 3) as `sequence_motions` gives them
+    fov: np.ndarray | None = None  # (H, W) bool at the bag's own size: its field of view (`fov_mask`)
 
 
 def _nearest(sorted_stamps: np.ndarray, stamps: np.ndarray) -> np.ndarray:
@@ -103,6 +105,9 @@ class BagTripletDataset(Dataset):
     `perturbation` ("global", "global+local") changes each frame's brightness independently with MonoPCC's
     perturbations (`monopcc.data.synthetic.perturb_brightness`), as if recorded that way: on `frames` and
     `frames_aug` alike, drawn from NumPy's global generator (which `SeededItems` seeds per item).
+    `fov_mask` ("auto": the bag folder's mask file, else the dark frame its images share, `monopcc.data.fov.
+    recording_mask`; or a mask image; None: none) gives each item `fov_mask (1, H, W)` float32, 1 inside the field
+    of view (all 1 for a bag without a border), which the losses and the two-view geometry respect.
     Messages that fail to decode are skipped (the next decodable item is returned) and counted in `skipped`,
     with a warning.
     """
@@ -113,7 +118,7 @@ class BagTripletDataset(Dataset):
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
                  flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none",
                  require_poses: bool = False, two_view: TwoViewSettings | SfmSettings | None = None, two_view_cache=None,
-                 require_motion: bool = False, progress: bool = True):
+                 require_motion: bool = False, fov_mask: str | None = None, progress: bool = True):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
             raise ValueError(f"frame_offsets must not contain 0 (the target is always included): {frame_offsets}")
@@ -137,6 +142,10 @@ class BagTripletDataset(Dataset):
         self._pid = os.getpid()
         self.bags = [self._index(path, image_topic, camera_info_topic, depth_topic, pose_topic)
                      for path in expand_bags(bags)]
+        self.fov_mask = fov_mask
+        if fov_mask is not None:
+            for bag, index in enumerate(self.bags):
+                index.fov = recording_mask(index.path, self._sample_frames(bag), fov_mask)
         if two_view is not None:
             self._add_two_view_motions(two_view, Path(two_view_cache or default_cache_dir()), progress)
         self.samples = np.concatenate([self._valid_targets(i, require_poses, require_motion)
@@ -236,8 +245,9 @@ class BagTripletDataset(Dataset):
         with tqdm(total=sum(pairs), unit="pair", desc="structure from motion" if sfm else "two-view motion",
                   disable=not progress, dynamic_ncols=True) as bar:
             for bag, index in enumerate(self.bags):
-                key = motion_cache_key(bag_digest(index.path), self.frame_offsets, self._native_size(bag),
-                                       self.perturbation, settings)
+                content = bag_digest(index.path) + ("" if index.fov is None else
+                                                    hashlib.sha256(np.packbits(index.fov).tobytes()).hexdigest())
+                key = motion_cache_key(content, self.frame_offsets, self._native_size(bag), self.perturbation, settings)
                 start = bar.n
                 T, usable, points, flags = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
                     bag, settings, lambda done: bar.update(start + done - bar.n)))
@@ -245,6 +255,13 @@ class BagTripletDataset(Dataset):
                 index.two_view = (T, usable, points)
                 for flag, count in flags.items():
                     self.two_view_flags[flag] = self.two_view_flags.get(flag, 0) + int(count)
+
+    def _sample_frames(self, bag: int, count: int = 32) -> list[np.ndarray]:
+        """Up to `count` of the bag's frames, evenly spaced, at their own size: what its field of view is found in."""
+        index = self.bags[bag]
+        chosen = np.unique(np.linspace(0, len(index.stamps) - 1, min(count, len(index.stamps))).round().astype(int))
+        keys = [(index.image_topic, int(index.times[i]), int(index.stamps[i])) for i in chosen]
+        return [self._decode(bag, key, raw, image_from_msg) for key, raw in zip(keys, self._messages(bag, keys))]
 
     def _native_size(self, bag: int) -> tuple[int, int]:
         """(width, height) of the bag's first image."""
@@ -272,13 +289,13 @@ class BagTripletDataset(Dataset):
         if isinstance(settings, SfmSettings):
             pairs = sum(len(images) - abs(gap) for gap in {abs(o) for o in self.frame_offsets})
             try:
-                model = run_sfm(images, K[0], recording_mask(index.path, images), settings,
+                model = run_sfm(images, K[0], index.fov, settings,
                                 lambda stage, done, total: progress(int(pairs * done / total)) if stage == "mapping"
                                 else None)
             except ValueError as error:  # SfmError, FieldOfViewError
                 raise BagError(f"bag {index.path}: structure from motion: {error}") from error
             return model.pair_motions(self.frame_offsets)
-        return sequence_motions(images, K, self.frame_offsets, settings, progress)
+        return sequence_motions(images, K, self.frame_offsets, settings, progress, index.fov)
 
     def _valid_targets(self, bag: int, require_poses: bool = False, require_motion: bool = False) -> np.ndarray:
         """(n, 2) [bag, frame] for every frame whose offsets all land in the same gap-free segment (and, with
@@ -408,11 +425,12 @@ class BagTripletDataset(Dataset):
             item["T_target_to_sources"] = torch.as_tensor(index.two_view[0][target], dtype=torch.float32)
             item["motion_usable"] = torch.as_tensor(index.two_view[1][target])
             item["two_view_points"] = torch.as_tensor(index.two_view[2][target], dtype=torch.float32)
-        jittered = images
+        jittered, flipped = images, False
         if self.augment:
             jitter = ColourJitter.draw(**self.jitter)
             jittered = np.stack([jitter(image.transpose(1, 2, 0)).transpose(2, 0, 1) for image in images])
             if torch.rand(1).item() < self.flip_probability:
+                flipped = True
                 images, jittered = images[..., ::-1], jittered[..., ::-1]
                 K = flip_intrinsics(K, self.width)
                 if "depth_gt" in item:
@@ -426,6 +444,10 @@ class BagTripletDataset(Dataset):
         item["frames"] = torch.from_numpy(np.ascontiguousarray(images))
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))
         item["K"], item["inv_K"] = K, torch.linalg.inv(K)
+        if self.fov_mask is not None:
+            mask = np.ones((self.height, self.width), np.float32) if index.fov is None else cv2.resize(
+                index.fov.astype(np.uint8), (self.width, self.height), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+            item["fov_mask"] = torch.from_numpy(np.ascontiguousarray(mask[:, ::-1] if flipped else mask))[None]
         return item
 
     def __getitem__(self, sample: int) -> dict:

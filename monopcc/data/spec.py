@@ -146,6 +146,7 @@ def build_dataset(sources: list, config, augment: bool, ground_truth: bool = Fal
                                   width=config.width, augment=augment, perturbation=perturbation,
                                   require_poses=motion == "odometry", two_view=two_view,
                                   require_motion=flow and config.loss.flow_fallback == "skip",
+                                  fov_mask=None if config.fov_mask == "none" else config.fov_mask,
                                   progress=config.progress, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

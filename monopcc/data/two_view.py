@@ -98,25 +98,30 @@ def dense_flow(from_grey: np.ndarray, to_grey: np.ndarray) -> np.ndarray:
     return dis.calc(from_grey, to_grey, None)
 
 
-def correspondences(target_grey: np.ndarray, source_grey: np.ndarray, settings: TwoViewSettings
-                    ) -> tuple[np.ndarray, np.ndarray, float]:
+def correspondences(target_grey: np.ndarray, source_grey: np.ndarray, settings: TwoViewSettings,
+                    fov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Grid points of the target (N, 2) and where the flow puts them in the source (N, 2), in px, after the
-    forward–backward, highlight, dark-border and margin masks; and the median flow over the grid (px)."""
+    forward–backward, highlight, dark-border, field-of-view (`fov` (H, W) bool, True inside) and margin masks;
+    and the median flow over the grid (px), inside the field of view."""
     forward = dense_flow(target_grey, source_grey)
     backward = dense_flow(source_grey, target_grey)
     height, width = target_grey.shape
     step, margin = settings.grid_step, settings.margin
     ys, xs = np.mgrid[margin:height - margin:step, margin:width - margin:step]
     xs, ys = xs.ravel().astype(np.float32), ys.ravel().astype(np.float32)
+    if fov is not None:
+        seen = fov[ys.astype(int), xs.astype(int)]
+        xs, ys = xs[seen], ys[seen]
     moved = forward[ys.astype(int), xs.astype(int)]
     xt, yt = xs + moved[:, 0], ys + moved[:, 1]
     median_flow = float(np.median(np.hypot(moved[:, 0], moved[:, 1]))) if len(moved) else 0.0
     inside = (xt >= margin) & (xt < width - margin) & (yt >= margin) & (yt < height - margin)
     back = cv2.remap(backward, xt.reshape(1, -1), yt.reshape(1, -1), cv2.INTER_LINEAR)[0]
     consistent = np.hypot(moved[:, 0] + back[:, 0], moved[:, 1] + back[:, 1]) <= settings.max_fb_error
-    unusable = ((target_grey >= settings.saturated) | (target_grey <= settings.dark)).astype(np.uint8)
+    outside = np.zeros_like(target_grey, bool) if fov is None else ~fov
+    unusable = ((target_grey >= settings.saturated) | (target_grey <= settings.dark) | outside).astype(np.uint8)
     unusable = cv2.dilate(unusable, np.ones((5, 5), np.uint8)).astype(bool)
-    source_unusable = cv2.dilate(((source_grey >= settings.saturated) | (source_grey <= settings.dark))
+    source_unusable = cv2.dilate(((source_grey >= settings.saturated) | (source_grey <= settings.dark) | outside)
                                  .astype(np.uint8), np.ones((5, 5), np.uint8))
     exposed = ~unusable[ys.astype(int), xs.astype(int)]
     exposed &= cv2.remap(source_unusable, xt.reshape(1, -1), yt.reshape(1, -1), cv2.INTER_NEAREST)[0] == 0
@@ -159,9 +164,10 @@ def triangulated_points(points_target: np.ndarray, points_source: np.ndarray, T:
 
 
 def estimate_motion(target: np.ndarray, source: np.ndarray, K: np.ndarray,
-                    settings: TwoViewSettings = TwoViewSettings()) -> TwoViewMotion:
+                    settings: TwoViewSettings = TwoViewSettings(), fov: np.ndarray | None = None) -> TwoViewMotion:
     """T_target_to_source of two frames ((H, W, 3) RGB or (H, W), uint8 or float in [0, 1]) of a camera with
-    pixel intrinsics K (3, 3) at that size. Raises TwoViewError for input it cannot use."""
+    pixel intrinsics K (3, 3) at that size, from correspondences inside the field of view `fov` ((H, W) bool, None:
+    the whole frame). Raises TwoViewError for input it cannot use."""
     target_grey, source_grey = grey_levels(target), grey_levels(source)
     if target_grey.shape != source_grey.shape:
         raise TwoViewError(f"the two frames differ in size: {target_grey.shape[::-1]} and {source_grey.shape[::-1]}"
@@ -173,7 +179,10 @@ def estimate_motion(target: np.ndarray, source: np.ndarray, K: np.ndarray,
         if grey.std() < 1.0:
             raise TwoViewError(f"the {name} frame is blank (grey levels {int(grey.min())}–{int(grey.max())}): "
                                "no texture to match")
-    points_target, points_source, median_flow = correspondences(target_grey, source_grey, settings)
+    if fov is not None and fov.shape != target_grey.shape:
+        raise TwoViewError(f"the field-of-view mask is {fov.shape[::-1]} (width, height), the frames "
+                           f"{target_grey.shape[::-1]}")
+    points_target, points_source, median_flow = correspondences(target_grey, source_grey, settings, fov)
     count = len(points_target)
     none = np.full((settings.triangulated, 3), np.nan)
 
@@ -204,10 +213,11 @@ def estimate_motion(target: np.ndarray, source: np.ndarray, K: np.ndarray,
 
 
 def sequence_motions(frames: list, K: np.ndarray, frame_offsets, settings: TwoViewSettings = TwoViewSettings(),
-                     progress=None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+                     progress=None, fov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """The two-view motion of every frame to each of its sources in a sequence.
 
-    frames: F images of one size; K: (F, 3, 3) pixel intrinsics per frame; frame_offsets: the sources.
+    frames: F images of one size; K: (F, 3, 3) pixel intrinsics per frame; frame_offsets: the sources; fov: the
+    field of view (H, W) bool (`estimate_motion`).
     Returns T (F, S, 4, 4) T_target_to_source with unit translation (NaN where the source is outside the
     sequence), usable (F, S) bool, points (F, S, N, 3) the triangulated inliers in the target camera
     (`TwoViewMotion.points_target`), and the count of each flag (a frame TwoViewError refused counts as
@@ -225,7 +235,7 @@ def sequence_motions(frames: list, K: np.ndarray, frame_offsets, settings: TwoVi
         for earlier in range(count - gap):
             later = earlier + gap
             try:
-                motion = estimate_motion(frames[earlier], frames[later], K[earlier], settings)
+                motion = estimate_motion(frames[earlier], frames[later], K[earlier], settings, fov)
                 forward, ok, flag = motion.T_target_to_source, motion.usable, motion.flag
                 seen = motion.points_target, motion.points_source
             except TwoViewError:

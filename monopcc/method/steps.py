@@ -170,16 +170,18 @@ class Views:
     sources_aug: list
     K: torch.Tensor            # (B,4,4)
     inv_K: torch.Tensor
+    fov: torch.Tensor | None = None  # (B,1,H,W) 1 inside the field of view, 0 in the black frame; None: everywhere
 
 
 def views_from_batch(batch: dict, config: LossConfig) -> Views:
-    """Split a collated batch ("frames"/"frames_aug" (B,1+S,3,H,W), "K"/"inv_K" (B,4,4)) into target and sources."""
+    """Split a collated batch ("frames"/"frames_aug" (B,1+S,3,H,W), "K"/"inv_K" (B,4,4), optionally "fov_mask"
+    (B,1,H,W)) into target and sources."""
     frames, frames_aug = batch["frames"], batch["frames_aug"]
     if frames.dim() != 5 or frames.shape[1] != 1 + len(config.frame_offsets):
         raise ValueError(f"batch['frames'] must be (B, {1 + len(config.frame_offsets)}, 3, H, W) for frame "
                          f"offsets {config.frame_offsets}, got {tuple(frames.shape)}")
     return Views(frames[:, 0], list(frames[:, 1:].unbind(1)), frames_aug[:, 0], list(frames_aug[:, 1:].unbind(1)),
-                  batch["K"], batch["inv_K"])
+                  batch["K"], batch["inv_K"], batch.get("fov_mask"))
 
 
 def warp_depth(disparity: torch.Tensor, config: LossConfig) -> torch.Tensor:
@@ -209,8 +211,10 @@ def warped_photometric(views: Views, images: list, depths: list, T_target_to_sou
     identity errors are given; then the mean over scales. All sources go through each operation as
     one batch. `match_brightness` applies ABT to each brought image before L_pht.
 
-    images: one (B,3,H,W) per source; depths: D_t (B,1,H,W) per scale. Returns (loss, fraction of
-    pixels the auto-mask keeps at the finest scale, the finest scale's sampling grids per source).
+    images: one (B,3,H,W) per source; depths: D_t (B,1,H,W) per scale. With a field of view (`views.fov`) a
+    source counts at a pixel only where the pixel lands inside the source's field of view, and the loss is the
+    mean over the target's field of view where some source counts (`field_of_view_mean`). Returns (loss, fraction
+    of pixels the auto-mask keeps at the finest scale, the finest scale's sampling grids per source).
     """
     count = len(images)
     height, width = views.target.shape[-2:]
@@ -222,12 +226,35 @@ def warped_photometric(views: Views, images: list, depths: list, T_target_to_sou
         warped = sample(stacked, grid)
         if match_brightness:
             warped = affine_brightness_transform(warped, targets)
-        errors = photometric_error(warped, targets).chunk(count)
-        loss_map, mask = min_reprojection(list(errors), identity_errors, reduction)
-        losses.append(loss_map.mean())
+        errors = photometric_error(warped, targets)
+        seen = None
+        if views.fov is not None:
+            seen = ssim_support(sample(views.fov.repeat(count, 1, 1, 1), grid) > 0.999)  # inside the source's view
+            # the minimum passes over an unseeing source; the mean leaves it out
+            errors = errors.masked_fill(~seen, OUTSIDE_ERROR if reduction == "min" else 0.0)
+        loss_map, mask = min_reprojection(list(errors.chunk(count)), identity_errors, reduction)
+        if seen is not None and reduction == "mean":
+            loss_map = torch.stack(errors.chunk(count)).sum(0) / torch.stack(seen.chunk(count)).sum(0).clamp_min(1)
+        losses.append(loss_map.mean() if seen is None else field_of_view_mean(loss_map, views.fov, seen.chunk(count)))
         if finest is None:
             kept, finest = mask.float().mean(), list(grid.chunk(count))
     return torch.stack(losses).mean(), kept, finest
+
+
+OUTSIDE_ERROR = 10.0  # the photometric error (at most ≈ 1) a source gets where its field of view does not see (min)
+
+
+def ssim_support(mask: torch.Tensor) -> torch.Tensor:
+    """(B,1,H,W) bool → the pixels whose whole 3×3 SSIM window lies in `mask`: the mask shrunk by one pixel."""
+    return ~F.max_pool2d((~mask).float(), 3, stride=1, padding=1).bool()
+
+
+def field_of_view_mean(loss_map: torch.Tensor, fov: torch.Tensor, seen: tuple) -> torch.Tensor:
+    """The mean of a per-pixel loss (B,1,H,W) over the target's field of view `fov` (B,1,H,W) (where the SSIM
+    window lies inside it, `ssim_support`), where at least one source sees the pixel (`seen`: (B,1,H,W) bool per
+    source); 0 where no pixel qualifies."""
+    counted = ssim_support(fov > 0.5) & torch.stack(seen).any(dim=0)
+    return (loss_map * counted).sum() / counted.sum().clamp_min(1)
 
 
 def forward_photometric(views: Views, depths: list, T_target_to_sources: list, config: LossConfig):

@@ -29,6 +29,9 @@ class TrainConfig:
 
     height: int = 256
     width: int = 320
+    # The field of view the losses and the two-view geometry keep to: "auto" (each bag's mask file, else the dark
+    # frame its images share; the whole frame where there is none), a mask image, or "none".
+    fov_mask: str = "auto"
     batch_size: int = 12
     num_workers: int = 0
     depth_net: str = "lite"
