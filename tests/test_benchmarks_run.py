@@ -2,6 +2,7 @@
 bundled model; what needs hardware this machine may lack (a GPU, several processes' worth of cores) runs its
 CPU path. inference, gpu_suite and pcc_ablation have tests of their own; the probes of benchmarks/probes/ are
 tested in tests/test_probes_run.py."""
+import json
 import math
 import re
 import subprocess
@@ -83,16 +84,6 @@ def test_dataset_throughput_reads_the_sample_bag_in_three_storages():
     ratios = re.findall(r"collate_triplets / default_collate: ([\d.]+)×; one process: (\d+) frames per CPU second",
                         run.stdout)
     assert len(ratios) == 6 and all(float(r) > 0 and int(f) > 0 for r, f in ratios)
-
-
-def test_synthetic_speed_renders_and_writes_a_bag():
-    run = benchmark("synthetic_speed", "--frames", "2", "--width", "32", "--height", "32", "--workers", "1")
-    rendered = re.search(r"^workers=1: (\d+) frames in ([\d.]+) s = ([\d.]+) frames/s .*; CPU ([\d.]+) s", run.stdout,
-                         re.M)
-    assert rendered and rendered[1] == "2" and float(rendered[4]) > 0
-    seconds = float(rendered[2])
-    assert float(rendered[3]) == pytest.approx(2 / seconds, abs=0.006 + 0.11 / seconds ** 2)  # printed rounded
-    assert re.search(r"^compressed mcap bag with workers=1: [\d.]+ s, CPU [\d.]+ s, [\d.]+ MB", run.stdout, re.M)
 
 
 def test_monovit_speed_times_the_reference_weights_in_every_cpu_mode():
@@ -189,3 +180,21 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
         # a toy run (rate 1 on a loaded machine drops frames, which the posenet method suffers from): sane numbers
         assert int(frames) > 0 and all(0 < float(v) < 100 for v in (metric, median_scaled, ratio, oracle))
     assert "scale at the end: estimated" in run.stdout and "scale at the end: stored" in run.stdout
+
+
+def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
+    truth = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--json",
+                      str(tmp_path / "truth.json"))
+    row, = json.loads((tmp_path / "truth.json").read_text())
+    assert row["frames"] == 12 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
+    assert row["depth_abs_rel"] < 0.08 and "| bags/synthetic_colon | 320x256 | 100% | 12 | 100% |" in truth.stdout
+    sfm_bag = tmp_path / "sfm"
+    made = subprocess.run([sys.executable, "-m", "training.sfm", "bags/synthetic_colon", str(sfm_bag), "--max-frames",
+                           "12"], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert made.returncode == 0, made.stderr[-2000:]
+    score = benchmark("real_video", "score", str(sfm_bag), "--models", str(MODEL), "--json", str(tmp_path / "score.json"))
+    constant, light, model = json.loads((tmp_path / "score.json").read_text())
+    assert constant["over_constant"] == 1.0 and all(r["frames"] == 12 and r["points"] > 50 for r in (light, model))
+    assert model["correlation"] > 0.7 and model["over_constant"] < 0.8  # the renders are the model's own domain
+    assert -1 <= light["correlation"] <= 1 and light["abs_rel"] > 0 and light["abs_rel"] != model["abs_rel"]
+    assert "| the light's falloff: depth ∝ 1/√(grey level), blurred | 12 |" in score.stdout

@@ -262,3 +262,13 @@ def test_demo_runs_tests_each_preroll_against_the_first():
     assert lines[2] == "| 3 s | 10 | 10 | 0 | 0 | 20.0 | 1 / 1 |"
     # 6 misses of 10 against none of 10: Fisher p 0.0108; all 10 stalled against none: p 1.08e-05
     assert lines[3] == "| 0 s | 10 | 4 | 10 | 1 | 30.0 | 0.0108 / 1.08e-05 |"
+
+
+def test_synthetic_speed_renders_and_writes_a_bag():
+    run = probe("synthetic_speed", "--frames", "2", "--width", "32", "--height", "32", "--workers", "1")
+    rendered = re.search(r"^workers=1: (\d+) frames in ([\d.]+) s = ([\d.]+) frames/s .*; CPU ([\d.]+) s", run.stdout,
+                         re.M)
+    assert rendered and rendered[1] == "2" and float(rendered[4]) > 0
+    seconds = float(rendered[2])
+    assert float(rendered[3]) == pytest.approx(2 / seconds, abs=0.006 + 0.11 / seconds ** 2)  # printed rounded
+    assert re.search(r"^compressed mcap bag with workers=1: [\d.]+ s, CPU [\d.]+ s, [\d.]+ MB", run.stdout, re.M)

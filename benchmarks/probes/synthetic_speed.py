@@ -1,4 +1,5 @@
-"""How fast the synthetic renderer makes a recording: frames per second with 1 and with N worker processes.
+"""How fast does the synthetic renderer make a recording, with 1 and with N worker processes?
+Answer: benchmarks/RESULTS.md, "Current figures" (the synthetic renderer's row).
 
 Renders the same frames (default 300 at 320×256) in one run with each worker count and prints the wall
 time, frames/s, the CPU seconds used (this process and its workers) and the speed-up; then writes them as a
@@ -6,8 +7,8 @@ compressed mcap bag to time the whole command. On a shared machine the wall time
 average (printed); CPU seconds per frame do not, and CPU s / min(workers, free cores) is the wall time to
 expect on an idle machine.
 
-    .venv/bin/python -m benchmarks.synthetic_speed                      # 300 frames, workers 1 and 2
-    .venv/bin/python -m benchmarks.synthetic_speed --frames 60 --workers 2
+    .venv/bin/python -m benchmarks.probes.synthetic_speed                      # 300 frames, workers 1 and 2
+    .venv/bin/python -m benchmarks.probes.synthetic_speed --frames 60 --workers 2
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import time
 from pathlib import Path
 
 if __package__ in (None, ""):
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from monopcc.data.synthetic import SyntheticConfig, make_scene, render_sequence, write_synthetic_bag
 

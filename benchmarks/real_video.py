@@ -1,0 +1,121 @@
+"""Depth on real endoscope video, scored against its structure from motion, and that truth itself checked.
+
+    python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60]
+    python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt
+
+`truth`: per bag with exact truth (synthetic held-out scenes), `monopcc.data.sfm.run_sfm` with the bag's
+intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
+frames registered, median relative rotation error against the true rotation per frame, translation direction
+error, and the sparse depth's Abs Rel against the dense truth after one scale per sequence, with the points per
+frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, depth Abs Rel ≤ 0.02.
+
+`score`: bags that `monopcc-sfm` made of real recordings (sparse depth at SfM's scale, scored median-scaled per
+frame inside the field of view). Rows: a constant depth (the median-scaled floor), the light's inverse-square
+falloff alone (`monopcc.method.light.irradiance_disparity`), then each model; per row the frames, the points per
+frame, Abs Rel, Abs Rel ÷ the constant's, and Pearson's r between predicted and SfM depth, means over frames.
+Real frames stay outside the repository: the bags are paths.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+
+from benchmarks.common import machine
+from monopcc.data.fov import detect_mask, recording_mask
+from monopcc.data.sfm import SfmSettings, run_sfm
+from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
+from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, sfm_agreement
+from monopcc.inference.model_file import resolve_model
+from monopcc.messages import K_pixels
+from monopcc.method.light import irradiance_disparity
+
+
+def truth(bag: str, max_frames: int | None) -> dict:
+    frames = read_sequence(bag, EvalSettings(max_frames=max_frames))
+    height, width = frames[0].image.shape[:2]
+    images = [f.image for f in frames]
+    mask = detect_mask(images)
+    start = time.perf_counter()
+    model = run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
+                    SfmSettings())
+    seconds = time.perf_counter() - start
+    return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames]),
+            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}"}
+
+
+def light_rows(bags: list[str], settings: EvalSettings) -> list[dict]:
+    """Per frame with truth, the errors of `irradiance_disparity` inside the field of view (as `evaluate_model`)."""
+    rows = []
+    for bag in bags:
+        frames = read_sequence(bag, settings)
+        mask = recording_mask(bag, [f.image for f in frames], settings.fov_mask)
+        for frame in frames:
+            if frame.depth is None:
+                continue
+            depth = frame.depth if mask is None else np.where(mask, frame.depth, np.nan)
+            disparity = irradiance_disparity(frame.image)
+            errors, _ = evaluate_depth_image(depth, disparity, settings.gt_min_depth, settings.gt_max_depth)
+            rows.append({**errors, **collapse_diagnostics(depth, disparity, settings.gt_min_depth,
+                                                          settings.gt_max_depth),
+                         "points": int(np.count_nonzero(np.nan_to_num(depth) > settings.gt_min_depth))})
+    return rows
+
+
+def summary(name: str, rows: list[dict]) -> dict:
+    mean = {key: float(np.mean([r[key] for r in rows])) for key in ("abs_rel", "floor_abs_rel", "correlation",
+                                                                   "points")}
+    return {"name": name, "frames": len(rows), **mean, "over_constant": mean["abs_rel"] / mean["floor_abs_rel"]}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="mode", required=True)
+    check = sub.add_parser("truth", help="SfM against the exact truth of synthetic bags")
+    check.add_argument("bags", nargs="+")
+    check.add_argument("--max-frames", type=int)
+    score = sub.add_parser("score", help="models against the SfM truth of real recordings")
+    score.add_argument("bags", nargs="+")
+    score.add_argument("--models", nargs="*", default=[])
+    score.add_argument("--fov-mask", default="auto")
+    for command in (check, score):
+        command.add_argument("--json", help="also write the rows here")
+    args = parser.parse_args(argv)
+    print(machine())
+    rows = []
+    if args.mode == "truth":
+        print("| bag | size | field of view | frames | registered | rotation error ° (true per frame) | direction "
+              "error ° | depth Abs Rel (one scale) | points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|")
+        for bag in args.bags:
+            row = truth(bag, args.max_frames)
+            rows.append(row)
+            print(f"| {bag} | {row['size']} | {row['fov']:.0%} | {row['frames']} | {row['registered']:.0%} | "
+                  f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
+                  f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
+                  f"{row['seconds']:.0f} |", flush=True)
+    else:
+        settings = EvalSettings(pictures=0, fov_mask=args.fov_mask)
+        light = light_rows(args.bags, settings)
+        rows.append({**summary("a constant depth", light), "abs_rel": float(np.mean([r["floor_abs_rel"]
+                                                                                    for r in light])),
+                     "over_constant": 1.0, "correlation": 0.0})
+        rows.append(summary("the light's falloff: depth ∝ 1/√(grey level), blurred", light))
+        for path in args.models:
+            rows.append(summary(path, evaluate_model(resolve_model(path, "cpu"), args.bags, settings).rows))
+        print(f"bags: {', '.join(args.bags)}")
+        print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation |")
+        print("|---|---|---|---|---|---|")
+        for row in rows:
+            print(f"| {row['name']} | {row['frames']} | {row['points']:.0f} | {row['abs_rel']:.3f} | "
+                  f"{row['over_constant']:.2f} | {row['correlation']:+.2f} |")
+    if args.json:
+        with open(args.json, "w") as out:
+            json.dump(rows, out, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
