@@ -30,6 +30,7 @@
     publish_points: true     # `points` (PointCloud2), only while subscribed
     points_rgb: true         # colour the points with the image
     publish_odom: true       # run PoseNet and publish `odom`
+    publish_tf: true         # with publish_odom, the same pose on /tf (odom_frame → the camera)
     max_rate: 0.0            # Hz; 0 = every frame the node can take
     summary_period: 10.0     # seconds between throughput/latency log lines; 0 = never
     diagnostics_period: 1.0  # seconds between /diagnostics messages; 0 = none

@@ -1,4 +1,5 @@
-"""depth_node beside an endoscope driver, as /endoscope/depth_node; with rviz:=true, RViz2 beside it.
+"""depth_node beside an endoscope driver, as /endoscope/depth_node (its outputs /endoscope/depth/image_rect, …);
+with rviz:=true, RViz2 beside it, which is checked for before anything starts.
 
     ros2 launch monopcc_ros depth.launch.py image:=/endoscope/image_raw camera_info:=/endoscope/camera_info
     ros2 launch monopcc_ros depth.launch.py image:=/endoscope/image_raw image_transport:=compressed \
@@ -12,9 +13,9 @@ included; its keys must match the node's name in its namespace, and the shipped 
 """
 from pathlib import Path
 
-from ament_index_python.packages import get_package_share_directory
+from ament_index_python.packages import PackageNotFoundError, get_package_prefix, get_package_share_directory
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
+from launch.actions import DeclareLaunchArgument, OpaqueFunction
 from launch.conditions import IfCondition
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
@@ -22,6 +23,21 @@ from launch_ros.parameter_descriptions import ParameterValue
 
 NODE_NAME = "depth_node"
 NAMESPACE = "endoscope"
+
+
+def require_rviz(context):
+    """With rviz:=true, RViz2 must be installed: one clear line and no process started, not a launch that fails
+    half-way with depth_node already running."""
+    if context.launch_configurations["rviz"].lower() not in ("true", "1"):
+        return []
+    try:
+        executable = Path(get_package_prefix("rviz2")) / "lib" / "rviz2" / "rviz2"
+    except PackageNotFoundError:
+        executable = None
+    if executable is None or not executable.is_file():
+        raise RuntimeError("rviz:=true, but rviz2 is not installed (sudo apt install ros-jazzy-rviz2), "
+                           "or leave out rviz:=true")
+    return []
 
 
 def generate_launch_description():
@@ -64,4 +80,4 @@ def generate_launch_description():
         condition=IfCondition(LaunchConfiguration("rviz")),
         output="screen",
     )
-    return LaunchDescription([*arguments, node, rviz])
+    return LaunchDescription([*arguments, OpaqueFunction(function=require_rviz), node, rviz])

@@ -9,7 +9,7 @@ same frame_id as the image they were computed from.
 from __future__ import annotations
 
 import numpy as np
-from geometry_msgs.msg import Point, Pose, Quaternion, Twist, Vector3
+from geometry_msgs.msg import Point, Pose, Quaternion, Transform, TransformStamped, Twist, Vector3
 from nav_msgs.msg import Odometry
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2, PointField
 from std_msgs.msg import Header
@@ -107,6 +107,15 @@ def odometry(odom_T_cam: np.ndarray, header: Header, odom_frame: str, child_fram
     msg.twist.twist = Twist(linear=Vector3(x=float(linear[0]), y=float(linear[1]), z=float(linear[2])),
                             angular=Vector3(x=float(angular[0]), y=float(angular[1]), z=float(angular[2])))
     return msg
+
+
+def transform(odom_T_cam: np.ndarray, header: Header, odom_frame: str, child_frame: str) -> TransformStamped:
+    """geometry_msgs/TransformStamped `odom_frame` → `child_frame` of the pose (4, 4), at the header's stamp:
+    the /tf twin of `odometry`'s pose."""
+    (x, y, z), (qx, qy, qz, qw) = pose_fields(odom_T_cam)
+    return TransformStamped(header=Header(stamp=header.stamp, frame_id=odom_frame), child_frame_id=child_frame,
+                            transform=Transform(translation=Vector3(x=x, y=y, z=z),
+                                                rotation=Quaternion(x=qx, y=qy, z=qz, w=qw)))
 
 
 def camera_info_topic(image_topic: str) -> str:

@@ -247,3 +247,42 @@ def diagnostic_array(status: DiagnosticStatus, stamp) -> DiagnosticArray:
 def status_values(status: DiagnosticStatus) -> dict[str, str]:
     """A DiagnosticStatus's values as a dict (for readers of /diagnostics: tests, the demo)."""
     return {kv.key: kv.value for kv in status.values}
+
+
+def range_saturation(saturation, low: float, high: float, limit: float, info: dict) -> list[str]:
+    """Adds the model's depth range (`low`–`high` m, at the current scale) and the newest frames' shares at its
+    two ends (`saturation`: (near, far) per frame) to `info`; the warnings for shares above `limit` (the scene
+    is out of the model's range)."""
+    shares = np.mean(saturation, axis=0) if len(saturation) else np.zeros(2)
+    info.update({"model depth range (m)": f"{low:.4g}–{high:.4g}",
+                 "range saturation near": f"{shares[0]:.3f}", "range saturation far": f"{shares[1]:.3f}"})
+    return [f"{share:.0%} of the depth at the model's {end} limit ({value * 1e3:.3g} mm) over the last "
+            f"{len(saturation)} frames: the scene is {beyond} than the model can express"
+            for share, end, value, beyond in ((shares[0], "near", low, "nearer"), (shares[1], "far", high, "farther"))
+            if share > limit]
+
+
+def engine_info(engine, model_path) -> dict[str, str]:
+    """/diagnostics' values about the engine: backend, device, model file, network input, race, audit."""
+    info = {"backend": str(engine.backend), "device": str(engine.device), "model": str(model_path),
+            "network input": f"{engine.width}×{engine.height}", "backend race": str(engine.race or "none (backend named)")}
+    if engine.audit is not None:
+        info["backend audit"] = str(engine.audit)
+    return info
+
+
+def scale_info(estimate, topic: str | None, refused: int) -> dict[str, str]:
+    """/diagnostics' values about the metric scale: a `ScaleEstimate`, the scale topic (None: none), poses refused."""
+    return {"scale (m per model unit)": f"{estimate.value:.6g}", "scale source": estimate.source,
+            "scale frames used": str(estimate.frames_used),
+            "scale age (s)": "" if estimate.age_s is None else f"{estimate.age_s:.2f}",
+            "scale topic": topic or "none (stored scale)", "refused scale poses": str(refused)}
+
+
+def engine_summary(engine, depth_net_name: str) -> str:
+    """The start-up log's line on the engine: DepthNet, network input, backend, device, start-up time, parity,
+    `auto`'s race and the audit."""
+    return (f"{depth_net_name} DepthNet, network input {engine.width}×{engine.height}, backend {engine.backend} on "
+            f"{engine.device}, start-up {engine.startup_seconds:.1f} s"
+            + (f" ({engine.parity})" if engine.parity else "") + (f"; {engine.race}" if engine.race else "")
+            + (f"; its depth audited on real frames against {engine.audit.against}'s" if engine.audit else ""))

@@ -11,6 +11,20 @@ import threading
 import time
 from collections import Counter
 
+from monopcc.data.images import ImageDecodeError
+from monopcc.inference.engine import NonFiniteOutput
+
+
+def frame_problem_kind(error: Exception) -> tuple[str, str]:
+    """(kind, log severity) of what made a frame fail: bad input is a warning, anything else is a bug."""
+    if isinstance(error, ImageDecodeError):
+        return "image", "warning"
+    if isinstance(error, NonFiniteOutput):
+        return "model_output", "warning"
+    if isinstance(error, ValueError):  # e.g. a camera_info the node cannot use
+        return "frame", "warning"
+    return "internal", "error"
+
 
 class ProblemLog:
     """`report(kind, text)` counts and (at most once per `interval` seconds per kind) logs a problem.

@@ -1,7 +1,15 @@
 """SIGINT and SIGTERM as a request to stop that the process's own spin loop honours."""
 from __future__ import annotations
 
+import os
 import signal
+
+
+def exit_quietly_on_signal() -> None:
+    """SIGINT or SIGTERM ends the process at once with status 0 and no traceback, until `StopRequest` takes
+    over: for the seconds in which an executable imports torch and the node, when nothing needs stopping."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: os._exit(0))
 
 
 class StopRequest:

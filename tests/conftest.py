@@ -65,3 +65,30 @@ def graph(ros_domain):
     from ros_graph import spinning_graph
     with spinning_graph(lambda context: MultiThreadedExecutor(num_threads=3, context=context)) as graph:
         yield graph
+
+
+@pytest.fixture(scope="session")
+def tf2_msgs(tmp_path_factory):
+    """tf2_msgs (TFMessage), which a ROS 2 install has and no wheel ships, built from its message definition
+    (tests/tf2_msgs) by the rosidl generators in a colcon workspace, and taken into this process as
+    `source install/setup.bash` gives it to a new one: its Python package on sys.path, its libraries loaded
+    (what LD_LIBRARY_PATH does at a process's start). The TFMessage class."""
+    import ctypes
+    from colcon import colcon_build
+    install = colcon_build(tmp_path_factory.mktemp("tf2_ws"), {"tf2_msgs": REPO / "tests" / "tf2_msgs"},
+                           "-DCMAKE_INSTALL_RPATH_USE_LINK_PATH=ON")  # the wheels' libraries, from its own
+    prefix = install / "tf2_msgs"
+    libraries = sorted((prefix / "lib").glob("lib*.so"))
+    while libraries:  # in an order in which each one's own libraries are loaded before it
+        loaded = []
+        for library in libraries:
+            try:
+                ctypes.CDLL(str(library), mode=ctypes.RTLD_GLOBAL)
+                loaded.append(library)
+            except OSError:
+                pass
+        assert loaded, f"none of {libraries} loads"
+        libraries = [library for library in libraries if library not in loaded]
+    sys.path.insert(0, str(next((prefix / "lib").glob("python3*/site-packages"))))
+    from tf2_msgs.msg import TFMessage
+    return TFMessage

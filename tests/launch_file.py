@@ -2,8 +2,8 @@
 
 launch and launch_ros have no wheels, so the file runs against stand-ins of the few classes it uses, which
 only record what it asks for; `launch(**arguments)` then resolves every LaunchConfiguration to the given
-argument or its declared default, as launch does, and returns the nodes it would start (a node whose
-condition is false is not started). ament_index_python is the real one: paths are the installed package's.
+argument or its declared default, as launch does, runs its OpaqueFunctions where they stand, and returns the
+nodes it would start (a node whose condition is false is not started). ament_index_python is the real one: paths are the installed package's.
 """
 from __future__ import annotations
 
@@ -37,6 +37,16 @@ class DeclareLaunchArgument:
         self.name, self.default_value, self.description = name, default_value, description
 
 
+class OpaqueFunction:
+    def __init__(self, function):
+        self.function = function
+
+
+class LaunchContext:
+    def __init__(self, launch_configurations: dict):
+        self.launch_configurations = launch_configurations
+
+
 class Node:
     def __init__(self, **kwargs):
         self.kwargs = kwargs
@@ -49,7 +59,7 @@ class LaunchDescription:
 
 _STAND_INS = {
     "launch": {"LaunchDescription": LaunchDescription},
-    "launch.actions": {"DeclareLaunchArgument": DeclareLaunchArgument},
+    "launch.actions": {"DeclareLaunchArgument": DeclareLaunchArgument, "OpaqueFunction": OpaqueFunction},
     "launch.conditions": {"IfCondition": IfCondition},
     "launch.substitutions": {"LaunchConfiguration": LaunchConfiguration},
     "launch_ros": {},
@@ -140,7 +150,9 @@ def launch(**arguments: str) -> list[LaunchedNode]:
         return item
 
     nodes = []
-    for entity in entities:
+    for entity in entities:  # in order, as launch visits them: an OpaqueFunction that raises ends the launch there
+        if isinstance(entity, OpaqueFunction):
+            entity.function(LaunchContext(values))
         if not isinstance(entity, Node):
             continue
         kwargs = {k: resolve(v) for k, v in entity.kwargs.items() if k != "condition"}

@@ -18,14 +18,14 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT
 from monopcc.data.images import decode_compressed_depth
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map
 from monopcc.inference.model_file import bundled_model_path
-from monopcc.messages import pose_from_odometry, stamp_to_ns
+from monopcc.messages import K_pixels, pose_from_odometry, stamp_to_ns
 from monopcc.networks import build_depth_net
 from monopcc_ros import conversions as cv
 from monopcc_ros import diagnostics
 from monopcc_ros.bag_play import BagPlayer
 from monopcc_ros.bag_record import BagRecorder
 from monopcc_ros.depth_node import DepthNode
-from random_model import K_NORM, random_model_file
+from random_model import random_model_file
 from ros_graph import rgb8_image, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -150,7 +150,6 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
     node = add(_depth_node(context, random_model))
     client = add(rclpy.create_node("camera", context=context))
     images = client.create_publisher(Image, "image", 10)
-    infos = client.create_publisher(CameraInfo, "camera_info", 10)
     depth = []
     client.create_subscription(Image, "depth/image_rect", depth.append, 10)
     assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
@@ -171,14 +170,41 @@ def test_bad_input_is_logged_and_dropped_and_the_next_frame_processed(graph, ran
     for bad in (unknown, zero, short, wrong):
         send(bad, expect_error=True)
     send(rgb8_image(stamp_sec=5), expect_error=False)
-    infos.publish(cv.camera_info(np.array(K_NORM), 480, 640, rgb8_image().header))  # not the image's size
-    assert wait_for(lambda: node._camera_info is not None, 10.0)
-    send(rgb8_image(stamp_sec=6), expect_error=True)
-    infos.publish(cv.camera_info(np.array(K_NORM), 48, 64, rgb8_image().header))
-    assert wait_for(lambda: node._camera_info[0].width == 64, 10.0)
-    send(rgb8_image(stamp_sec=7), expect_error=False)
-    assert wait_for(lambda: [m.header.stamp.sec for m in depth] == [5, 7], 10.0), [m.header.stamp.sec for m in depth]
+    assert wait_for(lambda: [m.header.stamp.sec for m in depth] == [5], 10.0), [m.header.stamp.sec for m in depth]
     assert node._worker.is_alive()
+
+
+@pytest.mark.parametrize("info_size, expected, said", [
+    ((96, 128), "camera_info", "same aspect, a resized image: its K scaled to the image"),  # the sensor's, 2×
+    ((96, 96), "model", "of another aspect (a crop?): its K does not fit the image; using the model's intrinsics")])
+def test_a_camera_info_of_another_size_never_blocks_the_stream(graph, random_model, capfd, info_size, expected, said):
+    """The images at 64×48, the camera_info at 2× that size (image_proc resized the images, not the info):
+    every frame published, depth/camera_info its K at the image's size, said once (INFO). Of another aspect
+    (a crop): every frame published with the model's intrinsics, one warning."""
+    context, add = graph
+    node = add(_depth_node(context, random_model))
+    client = add(rclpy.create_node("camera", context=context))
+    images = client.create_publisher(Image, "image", 10)
+    infos = client.create_publisher(CameraInfo, "camera_info", 10)
+    published = []
+    client.create_subscription(CameraInfo, "depth/camera_info", published.append, 10)
+    assert wait_for(lambda: images.get_subscription_count() and infos.get_subscription_count()
+                    and node.info_pub.get_subscription_count(), 10.0)
+    camera_K = np.array([[0.7, 0, 0.45], [0, 0.9, 0.52], [0, 0, 1]])  # normalised, not the model's
+    infos.publish(cv.camera_info(camera_K, *info_size, rgb8_image().header))
+    assert wait_for(lambda: node._camera_info is not None, 10.0)
+    for second in (1, 2, 3):
+        images.publish(rgb8_image(stamp_sec=second))
+        assert wait_for(lambda: len(published) == second, 10.0), node.summary()
+    assert node.stats.errors == 0
+    K = {"camera_info": camera_K, "model": node.model.K_normalised}[expected]
+    for info in published:
+        assert (info.height, info.width) == (48, 64)
+        np.testing.assert_allclose(np.asarray(info.k).reshape(3, 3), K_pixels(K, 48, 64), atol=1e-9)
+    log = capfd.readouterr().err
+    assert log.count(said) == 1 and f"camera_info is {info_size[1]}×{info_size[0]}, the image 64×48" in log, log
+    level = "INFO" if expected == "camera_info" else "WARN"
+    assert any(said in line and f"[{level}]" in line for line in log.splitlines()), log
 
 
 def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):
@@ -267,12 +293,24 @@ def test_a_lossy_backend_s_audit_is_logged_and_a_refusal_replaces_it_while_the_n
     assert re.search(r"WARN.*openvino-int8 audit against openvino.*fell back to openvino", capfd.readouterr().err)
 
 
-def test_outputs_points_colored_odom_and_reset(graph, random_model):
+def _transform_matrix(transform) -> np.ndarray:
+    """geometry_msgs/Transform → (4, 4)."""
+    from scipy.spatial.transform import Rotation
+    T = np.eye(4)
+    r, t = transform.rotation, transform.translation
+    T[:3, :3], T[:3, 3] = Rotation.from_quat([r.x, r.y, r.z, r.w]).as_matrix(), (t.x, t.y, t.z)
+    return T
+
+
+def test_outputs_points_colored_odom_tf_and_reset(graph, random_model, tf2_msgs):
+    """Points, the colour preview and camera_info at the output size; odometry, and on /tf the same pose
+    odom → the image's frame at the image's stamps; ~/reset_odom restarts both at the identity."""
     context, add = graph
     node = add(_depth_node(context, random_model, output_width=32, output_height=24, pose_scale=2.0))
     client = add(rclpy.create_node("viewer", context=context))
     images = client.create_publisher(Image, "image", 10)
-    got = {"points": [], "colored": [], "odom": [], "info": []}
+    got = {"points": [], "colored": [], "odom": [], "info": [], "tf": []}
+    client.create_subscription(tf2_msgs, "/tf", lambda m: got["tf"].extend(m.transforms), 10)
     client.create_subscription(PointCloud2, "points", got["points"].append, 10)
     client.create_subscription(Image, "depth/colored", got["colored"].append, 10)
     client.create_subscription(CameraInfo, "depth/camera_info", got["info"].append, 10)
@@ -298,8 +336,12 @@ def test_outputs_points_colored_odom_and_reset(graph, random_model):
     future = reset.call_async(Trigger.Request())
     assert wait_for(future.done, 10.0) and future.result().success
     images.publish(rgb8_image(stamp_sec=4))
-    assert wait_for(lambda: len(got["odom"]) == 4, 10.0)
+    assert wait_for(lambda: len(got["odom"]) == 4 and len(got["tf"]) == 4, 10.0)
     assert pose_from_odometry(got["odom"][-1]) == pytest.approx(np.eye(4))
+    for odom, tf in zip(got["odom"], got["tf"]):
+        assert (tf.header.stamp, tf.header.frame_id, tf.child_frame_id) == (odom.header.stamp, "odom", "cam")
+        np.testing.assert_allclose(_transform_matrix(tf.transform), pose_from_odometry(odom), atol=1e-12)
+    assert [tf.header.stamp.sec for tf in got["tf"]] == [1, 2, 3, 4]
 
 
 def test_odometry_is_in_the_model_s_metres_times_pose_scale(graph, tmp_path):

@@ -52,14 +52,22 @@ def test_odometry_chain_scales_translations_and_restarts_on_stamps_that_do_not_a
     np.testing.assert_array_equal(chain.advance(None, 5).odom_T_cam, np.eye(4))
 
 
-def test_frame_intrinsics_prefers_a_matching_camera_info_then_the_parameter_then_the_model():
+def test_frame_intrinsics_prefers_the_camera_info_scaled_to_the_image_then_the_parameter_then_the_model():
     info_K = np.array([[0.6, 0, 0.4], [0, 0.7, 0.6], [0, 0, 1]])
-    np.testing.assert_array_equal(frame_intrinsics(48, 64, MODEL_K, [0.0], (info_K, 64, 48)), info_K)
-    with pytest.raises(ValueError, match="camera_info is 64×48 but the image is 80×48"):
-        frame_intrinsics(48, 80, MODEL_K, [0.0], (info_K, 64, 48))
-    np.testing.assert_allclose(frame_intrinsics(48, 64, MODEL_K, [0.9, 1.1, 0.45, 0.55]),
-                               [[0.9, 0, 0.45], [0, 1.1, 0.55], [0, 0, 1]])
-    np.testing.assert_array_equal(frame_intrinsics(48, 64, MODEL_K, [0.0]), MODEL_K)
+    same = frame_intrinsics(48, 64, MODEL_K, [0.0], (info_K, 64, 48))
+    assert (same.source, same.note) == ("camera_info", None)
+    np.testing.assert_array_equal(same.K_normalised, info_K)
+    resized = frame_intrinsics(48, 64, MODEL_K, [0.0], (info_K, 1280, 960))  # the sensor's size, 20×
+    assert resized.source == "camera_info scaled" and "1280×960, the image 64×48: same aspect" in resized.note
+    np.testing.assert_array_equal(resized.K_normalised, info_K)  # normalised: K_pixels scales it to the image
+    cropped = frame_intrinsics(48, 80, MODEL_K, [0.0], (info_K, 64, 48))
+    assert cropped.source == "model" and "64×48, the image 80×48, of another aspect" in cropped.note
+    np.testing.assert_array_equal(cropped.K_normalised, MODEL_K)
+    parameter = frame_intrinsics(48, 80, MODEL_K, [0.9, 1.1, 0.45, 0.55], (info_K, 64, 48))
+    assert parameter.source == "parameter" and parameter.note.endswith("using the intrinsics parameter")
+    np.testing.assert_allclose(parameter.K_normalised, [[0.9, 0, 0.45], [0, 1.1, 0.55], [0, 0, 1]])
+    assert frame_intrinsics(48, 64, MODEL_K, [0.9, 1.1, 0.45, 0.55]).note is None
+    np.testing.assert_array_equal(frame_intrinsics(48, 64, MODEL_K, [0.0]).K_normalised, MODEL_K)
 
 
 def test_depth_range_masking_rate_limit_and_points():
@@ -179,3 +187,53 @@ def test_odometry_scale_refuses_stamps_that_go_back_and_poses_that_are_not_rigid
         scale.add_pose(1_000, np.eye(4))
     with pytest.raises(ValueError, match="finite 4×4"):
         scale.add_pose(3_000, np.full((4, 4), np.nan))
+
+
+def _sample_bag():
+    from pathlib import Path
+    from monopcc.evaluation.scoring import EvalSettings, read_sequence
+    return read_sequence(Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon", EvalSettings())
+
+
+def test_live_scale_measures_each_frame_s_own_triangulated_step():
+    """The sample bag's frames with their true depth in units of 0.23 m: the stored scale until 3 steps match,
+    then 0.23 m per unit; a restart starts from the stored scale again."""
+    from monopcc.inference.live import LiveScale
+    frames = _sample_bag()[:30]
+    scale = LiveScale(0.5, "triangulation", window=3, min_motion=2e-4, max_age_s=2.0)
+    for frame in frames:
+        assert scale.add_pose(frame.stamp_ns, "odom", "cam", lambda: frame.odom_T_cam, ["cam"]) is None
+    estimates = [scale.add_frame(f.stamp_ns, f.image, f.depth / 0.23, f.K_normalised, None) for f in frames]
+    assert [e.source for e in estimates[:3]] == ["stored"] * 3 and estimates[0].value == 0.5
+    assert estimates[-1].source == "estimated" and estimates[-1].frames_used == 3
+    assert estimates[-1].value == pytest.approx(0.23, rel=0.1)
+    scale.restart()
+    assert scale.add_frame(frames[0].stamp_ns, frames[0].image, frames[0].depth, frames[0].K_normalised,
+                           None).source == "stored" and scale.estimator.pose_stamps == []
+
+
+def test_live_scale_with_posenet_takes_the_posenet_s_translation():
+    from monopcc.inference.live import LiveScale
+    stamps, poses = _recorded_trajectory()
+    scale = LiveScale(0.5, "posenet", window=30, min_motion=2e-4, max_age_s=2.0)
+    for index, (stamp, pose) in enumerate(zip(stamps, poses)):
+        scale.add_pose(stamp, "odom", "cam", lambda: pose, ["cam"])
+        motion = np.linalg.inv(poses[index - 1]) @ pose if index else None
+        if motion is not None:
+            motion[:3, 3] /= 0.23
+        estimate = scale.add_frame(stamp, np.zeros((4, 4, 3), np.uint8), np.ones((4, 4)), MODEL_K, motion)
+    assert estimate.source == "estimated" and estimate.value == pytest.approx(0.23)
+
+
+def test_live_scale_refuses_poses_it_cannot_match_with_the_reason():
+    from monopcc.inference.live import LiveScale
+    scale = LiveScale(0.5, "posenet", window=30, min_motion=2e-4, max_age_s=2.0)
+    pose = np.eye(4)
+    assert scale.add_pose(0, "odom", "cam", lambda: pose, ["cam"]).startswith("zero stamp")
+    assert scale.add_pose(1, "", "cam", lambda: pose, ["cam"]).startswith("empty header.frame_id")
+    assert scale.add_pose(1, "odom", "tool0", lambda: pose, ["cam", "optical"]).startswith(
+        "child_frame_id 'tool0' is not the camera's frame 'cam' or 'optical'")
+    assert scale.add_pose(2, "odom", None, lambda: pose, ["cam"]) is None and scale.refusal is None
+    assert "changed from 'odom' to 'world'" in scale.add_pose(3, "world", "cam", lambda: pose, ["cam"])
+    assert "increasing stamps" in scale.add_pose(1, "odom", "cam", lambda: pose, ["cam"]) == scale.refusal
+    assert scale.estimator.pose_stamps == [2]

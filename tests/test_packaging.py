@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
+from colcon import colcon_build
 from monopcc.inference.backends import race_candidates
 from readme import readme_command
 
@@ -54,13 +55,7 @@ def test_pip_install_ships_launch_and_config():
 def colcon_workspace(tmp_path_factory) -> Path:
     """A workspace with this repository in src/, built by a plain `colcon build` (no --symlink-install)."""
     workspace = tmp_path_factory.mktemp("ws")
-    colcon = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
-    source = workspace / "src" / "monopcc_ros"
-    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".venv", ".git", "out", "build", "install", "log", "runs",
-                                                                "*.egg-info", "__pycache__"))
-    done = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=workspace, capture_output=True, text=True,
-                          timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
+    colcon_build(workspace, {"monopcc_ros": REPO})
     return workspace
 
 

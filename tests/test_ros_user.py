@@ -3,6 +3,7 @@ it, with its params file, in its namespace, beside RViz2's configuration; `ros2 
 load` through the parameter services, the resolved backend, /diagnostics, sim time from a bag's /clock
 under the README's launch line, the image_pipeline topic layout, the managed node through its lifecycle
 services, and tests that need nothing outside the repository."""
+import os
 import shlex
 import time
 from pathlib import Path
@@ -98,7 +99,30 @@ def test_shipped_params_file_applies_in_the_launch_files_namespace(graph, model,
     assert services.get(f"/{namespace}/depth_node/reset_odom") == ["std_srvs/srv/Trigger"], sorted(services)
 
 
-def test_launch_file_takes_the_start_up_parameters_use_sim_time_and_params_file():
+@pytest.fixture
+def rviz2_installed(tmp_path, monkeypatch):
+    """An install prefix that holds rviz2 as the ament index and `ros2 run` find it (its package marker and
+    lib/rviz2/rviz2), first on AMENT_PREFIX_PATH."""
+    marker = tmp_path / "share" / "ament_index" / "resource_index" / "packages" / "rviz2"
+    marker.parent.mkdir(parents=True)
+    marker.touch()
+    executable = tmp_path / "lib" / "rviz2" / "rviz2"
+    executable.parent.mkdir(parents=True)
+    executable.write_text("#!/bin/sh\n")
+    executable.chmod(0o755)
+    monkeypatch.setenv("AMENT_PREFIX_PATH", f"{tmp_path}:{os.environ['AMENT_PREFIX_PATH']}")
+
+
+def test_rviz_true_without_rviz2_fails_before_any_node_starts():
+    """Here rviz2 is not installed: the launch ends at its first action with one line that says what to do,
+    and depth_node is never started (launch raises from the OpaqueFunction before it visits the nodes)."""
+    started = []
+    with pytest.raises(RuntimeError, match=r"^rviz:=true, but rviz2 is not installed \(sudo apt install ros-jazzy-rviz2\)"):
+        started = launch(rviz="true")
+    assert started == [] and [n.executable for n in launch()] == ["depth_node"]
+
+
+def test_launch_file_takes_the_start_up_parameters_use_sim_time_and_params_file(rviz2_installed):
     declared = declared_arguments()
     assert {"params_file", "use_sim_time", "model", "image_transport", "device", "backend", "rviz"} <= set(declared)
     node, rviz = launch(use_sim_time="true", image_transport="compressed", device="cpu", backend="onnx", rviz="true")
@@ -116,7 +140,7 @@ RVIZ_MESSAGE_TYPES = {"rviz_default_plugins/Image": "sensor_msgs/msg/Image",
                       "rviz_default_plugins/Odometry": "nav_msgs/msg/Odometry"}
 
 
-def test_rviz_config_shows_the_nodes_depth_points_and_odometry(graph, model):
+def test_rviz_config_shows_the_nodes_depth_points_and_odometry(graph, model, rviz2_installed):
     """rviz:=true starts RViz2 with the installed config/depth.rviz; every display's topic is one that the
     node, started by the same launch, advertises with the display's type, in the node's odom frame."""
     context, add = graph

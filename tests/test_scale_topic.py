@@ -131,9 +131,9 @@ def test_a_still_or_silent_scale_topic_falls_back_to_the_last_good_then_the_stor
 
     def frame(second, z=None):
         if z is not None:
-            accepted = len(node.scale.pose_stamps)
+            accepted = len(node.scale.estimator.pose_stamps)
             poses.publish(_odometry(second, z))
-            assert wait_for(lambda: len(node.scale.pose_stamps) > accepted, 10.0)
+            assert wait_for(lambda: len(node.scale.estimator.pose_stamps) > accepted, 10.0)
         processed = node.stats.processed
         images.publish(rgb8_image(stamp_sec=second))
         assert wait_for(lambda: node.stats.processed > processed, 10.0)
@@ -172,10 +172,10 @@ def test_poses_in_another_frame_or_with_bad_stamps_are_refused_and_the_node_runs
 
     def send(msg):
         """Why the node refused `msg`, or None when it took it."""
-        before = node.problems.counts["scale_pose"], len(node.scale.pose_stamps)
+        before = node.problems.counts["scale_pose"], len(node.scale.estimator.pose_stamps)
         poses.publish(msg)
-        assert wait_for(lambda: (node.problems.counts["scale_pose"], len(node.scale.pose_stamps)) != before, 10.0)
-        return node._scale_refusal
+        assert wait_for(lambda: (node.problems.counts["scale_pose"], len(node.scale.estimator.pose_stamps)) != before, 10.0)
+        return node.scale.refusal
 
     def warned(text):
         return wait_for(lambda: statuses and text in statuses[-1]["message"], 10.0) and statuses[-1]["level"] != "OK"
@@ -220,7 +220,7 @@ def test_poses_in_another_frame_or_with_bad_stamps_are_refused_and_the_node_runs
     pose = PoseStamped()
     pose.header.stamp.sec, pose.header.frame_id, pose.pose.orientation.w = 8, "world", 1.0
     stamped.publish(pose)
-    assert wait_for(lambda: node.scale.pose_stamps == [8 * 10**9], 10.0)
+    assert wait_for(lambda: node.scale.estimator.pose_stamps == [8 * 10**9], 10.0)
     for name, value, reason in (("scale_topic_type", "twist", "scale_topic_type must be one of odometry, pose_stamped"),
                                 ("scale_topic", "bad topic", "scale_topic: Invalid topic name"),
                                 ("scale_method", "imu", "scale_method must be one of triangulation, posenet"),

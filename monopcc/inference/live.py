@@ -4,6 +4,7 @@ node only decodes, calls these and publishes.
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
 
 import cv2
@@ -27,20 +28,42 @@ def stamp_age(now_ns: int, stamp_ns: int) -> float:
     return (now_ns - stamp_ns) / NS_PER_S
 
 
+ASPECT_TOLERANCE = 0.01  # relative: a camera_info whose width ÷ height is this close describes a resized image
+
+
+@dataclass(frozen=True)
+class FrameIntrinsics:
+    """A frame's (3, 3) normalised K and where it comes from: "camera_info", "camera_info scaled" (a camera_info
+    of another size, same aspect: a resized image), "parameter" or "model"; `note` says once why a camera_info
+    of another size was scaled or passed over (None otherwise)."""
+
+    K_normalised: np.ndarray
+    source: str
+    note: str | None = None
+
+
 def frame_intrinsics(height: int, width: int, model_K: np.ndarray, parameter: list[float] | None = None,
-                     camera_info: tuple[np.ndarray, int, int] | None = None) -> np.ndarray:
-    """The (3, 3) normalised K of a (height, width) frame: the camera's `camera_info` (normalised K, width,
-    height), which must describe an image of that size (ValueError otherwise); else `parameter`
-    [fx/W, fy/H, cx/W, cy/H]; else the model's `model_K`."""
+                     camera_info: tuple[np.ndarray, int, int] | None = None) -> FrameIntrinsics:
+    """The intrinsics of a (height, width) frame: the camera's `camera_info` (normalised K, width, height) of
+    that size, or of another size with the same aspect (a resized image: the normalised K holds at any size);
+    else `parameter` [fx/W, fy/H, cx/W, cy/H]; else the model's `model_K`. A camera_info of another aspect (a
+    crop) describes other pixels and is passed over, with a note."""
+    note = None
     if camera_info is not None:
         K_normalised, info_width, info_height = camera_info
-        if (info_height, info_width) != (height, width):
-            raise ValueError(f"camera_info is {info_width}×{info_height} but the image is {width}×{height}")
-        return K_normalised
+        if (info_height, info_width) == (height, width):
+            return FrameIntrinsics(K_normalised, "camera_info")
+        sizes = f"camera_info is {info_width}×{info_height}, the image {width}×{height}"
+        if abs(info_width * height / (info_height * width) - 1.0) <= ASPECT_TOLERANCE:
+            return FrameIntrinsics(K_normalised, "camera_info scaled",
+                                   f"{sizes}: same aspect, a resized image: its K scaled to the image")
+        note = f"{sizes}, of another aspect (a crop?): its K does not fit the image"
     if parameter is not None and len(parameter) == 4:
         fx, fy, cx, cy = parameter
-        return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return np.asarray(model_K, dtype=np.float64)
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        return FrameIntrinsics(K, "parameter", note and f"{note}; using the intrinsics parameter")
+    return FrameIntrinsics(np.asarray(model_K, dtype=np.float64), "model",
+                           note and f"{note}; using the model's intrinsics (set `intrinsics` for this image)")
 
 
 def output_size(image_height: int, image_width: int, width: int, height: int) -> tuple[int, int]:
@@ -77,6 +100,19 @@ def camera_rays(K_normalised: np.ndarray, height: int, width: int) -> np.ndarray
     rays[..., 0] = u[None, :]
     rays[..., 1] = v[:, None]
     return rays
+
+
+class CameraRays:
+    """`camera_rays` of the newest (K, size), computed again only when either changes: (H, W, 2) float32."""
+
+    def __init__(self):
+        self._key, self._rays = None, None
+
+    def __call__(self, K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
+        key = (np.asarray(K_normalised).tobytes(), height, width)
+        if key != self._key:
+            self._key, self._rays = key, camera_rays(K_normalised, height, width)
+        return self._rays
 
 
 def points_from_depth(depth: np.ndarray, rays: np.ndarray, channels: int = 3) -> np.ndarray:
@@ -172,6 +208,14 @@ class ScaleEstimate:
     frames_used: int = 0
     age_s: float | None = None
 
+    def describe(self) -> str:
+        if self.source == "estimated":
+            return f"estimated, {self.value:.4g} m per model unit over {self.frames_used} moving frames"
+        if self.source == "last good":
+            return (f"no moving frame matched for {self.age_s:.1f} s (topic silent or camera still): holding the "
+                    f"last good {self.value:.4g} m per model unit")
+        return f"none measured yet (a new sequence): the stored {self.value:.4g} m per model unit"
+
 
 class OdometryScale:
     """The metric scale of a model's depth and odometry, measured live from a recorded camera trajectory (robot
@@ -265,3 +309,74 @@ class OdometryScale:
             return ScaleEstimate(self.last_good.value, "last good", self.last_good.frames_used,
                                  (now_ns - self.ratios[-1][0]) / NS_PER_S)
         return self.stored
+
+
+class LiveScale:
+    """`OdometryScale` fed by a live stream: `add_frame` with each frame once the network has run on it gives
+    the scale to apply to that frame. With `method` "posenet" the measure is the PoseNet's translation; with
+    "triangulation", `two_view_length` of the frame and the one before at the frame's own depth: the frame's
+    own step goes into its scale (on the sample bag, a scale one frame late, or measured on every second
+    frame, is 1.2× further from the truth). Poses (`add_pose`) come from another thread. `restart()` starts a
+    new sequence."""
+
+    def __init__(self, stored_scale: float, method: str, window: int, min_motion: float, max_age_s: float):
+        if method not in SCALE_WINDOWS:
+            raise ValueError(f"scale method must be one of {', '.join(SCALE_WINDOWS)}, got {method!r}")
+        self.method = method
+        self.estimator = OdometryScale(stored_scale, window=window, min_frames=min(5, window), min_motion=min_motion,
+                                       max_age_s=max_age_s)
+        self.estimate = self.estimator.stored
+        self.fixed_frame: str | None = None  # frame_id of the first pose taken: the only one from then on
+        self.refusal: str | None = None  # why the newest pose was refused, until one is taken
+        self._lock = threading.Lock()
+        self._previous: tuple[int, np.ndarray | None] | None = None  # (stamp, RGB) of the frame before
+
+    def add_pose(self, stamp_ns: int, frame_id: str, child_frame_id: str | None, pose, cameras: list[str]) -> str | None:
+        """A recorded pose of the camera: `pose()` gives it (4, 4) in `frame_id`, of `child_frame_id` (None for a
+        pose without one, e.g. PoseStamped), which must be one of `cameras`. Taken, or refused: the reason
+        (also `refusal`, until a pose is taken) for a zero stamp, another frame than the first pose's, another
+        child, a stamp that goes back or a pose that is no rigid transform."""
+        if stamp_ns == 0:
+            problem = "zero stamp: the poses' stamps must match the images'"
+        elif not frame_id:
+            problem = "empty header.frame_id: the pose must be in a fixed frame"
+        elif self.fixed_frame is not None and frame_id != self.fixed_frame:
+            problem = f"header.frame_id changed from {self.fixed_frame!r} to {frame_id!r}: one fixed frame only"
+        elif child_frame_id is not None and child_frame_id not in cameras:
+            problem = (f"child_frame_id {child_frame_id!r} is not the camera's frame "
+                       f"{' or '.join(map(repr, cameras))} (the image's header.frame_id or camera_frame)")
+        else:
+            try:
+                with self._lock:
+                    self.estimator.add_pose(stamp_ns, pose())
+                self.fixed_frame, problem = frame_id, None
+            except ValueError as error:  # stamps that go back, a pose that is no rigid transform
+                problem = str(error)
+        self.refusal = problem
+        return problem
+
+    def add_frame(self, stamp_ns: int, rgb: np.ndarray, depth: np.ndarray, K_normalised: np.ndarray,
+                  T_prev_to_curr: np.ndarray | None) -> ScaleEstimate:
+        """A frame: (H, W, 3) uint8 RGB, its depth (H', W') in model units, normalised K (3, 3) and the PoseNet's
+        motion from the frame before (4, 4, or None). The scale to apply to it."""
+        previous, self._previous = self._previous, (stamp_ns, rgb if self.method == "triangulation" else None)
+        if previous is None:
+            return self.estimate
+        if self.method == "posenet":
+            length = None if T_prev_to_curr is None else float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
+        elif previous[1].shape == rgb.shape:
+            length = two_view_length(rgb, previous[1], K_pixels(K_normalised, *rgb.shape[:2]), depth)
+        else:
+            length = None
+        with self._lock:
+            if length is not None:
+                self.estimator.add_length(previous[0], stamp_ns, length)
+            self.estimate = self.estimator.estimate(stamp_ns)
+        return self.estimate
+
+    def restart(self) -> None:
+        """A new sequence: no poses, no measures, the stored scale."""
+        with self._lock:
+            self.estimator.reset()
+            self.estimate = self.estimator.stored
+        self._previous = None

@@ -10,6 +10,7 @@ import importlib.metadata
 import importlib.util
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -44,9 +45,11 @@ def _export_head(head: nn.Module, example: torch.Tensor, path: Path, opset: int 
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent, prefix=".export-") as scratch:
         partial = Path(scratch) / path.name
-        torch.onnx.export(head, (example,), str(partial), input_names=["image"],
-                          output_names=_ONNX_HEADS[type(head)][1], opset_version=opset, dynamo=False,
-                          dynamic_axes={"image": {2: "height", 3: "width"}})
+        with warnings.catch_warnings():  # the exporter's notes on its own constant folding: nothing to act on
+            warnings.filterwarnings("ignore", category=UserWarning, module=r"torch\.onnx")
+            torch.onnx.export(head, (example,), str(partial), input_names=["image"],
+                              output_names=_ONNX_HEADS[type(head)][1], opset_version=opset, dynamo=False,
+                              dynamic_axes={"image": {2: "height", 3: "width"}})
         os.replace(partial, path)
 
 
