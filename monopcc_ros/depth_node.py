@@ -11,11 +11,10 @@ expect), `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, o
 scaled where its aspect is theirs (a resized stream), and is passed over with a warning where it is not.
 
 Metric scale: depth, points and odom are at the model's stored scale, or, with `scale_topic`, at the scale
-measured live from the camera's recorded trajectory on that topic (`monopcc.inference.live.LiveScale`):
-the recorded path length ÷ the path in model units over the last `scale_window` moving frames, by
-`scale_method` (the two-view translation aligned with each frame's depth, or the PoseNet's). While the
-topic is silent or the camera still, the last good scale holds, else the stored one; /diagnostics says
-which, and the log says when that changes. Poses it cannot match are refused (logged, rate-limited).
+measured live from the camera's recorded trajectory on that topic (`monopcc.inference.live.LiveScale`, by
+`scale_method`). While the topic is silent or the camera still, the last good scale holds, else the stored
+one; /diagnostics says which, and the log says when that changes. Poses it cannot match are refused
+(logged, rate-limited).
 
 The image callback only keeps the newest message; one worker thread decodes it, runs the inference
 engine and publishes. A frame that arrives while the worker is busy replaces the pending one and is
@@ -52,7 +51,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import LifecycleNode, TransitionCallbackReturn
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos import QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import CameraInfo, CompressedImage, Image, PointCloud2
 from std_srvs.srv import Trigger
@@ -78,7 +77,7 @@ INPUT_QOS = QoSProfile(depth=1, reliability=qos_profile_sensor_data.reliability,
 DIAGNOSTICS_QOS = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 SCALE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.BEST_EFFORT)  # takes reliable publishers too
 SCALE_TYPES = {"odometry": Odometry, "pose_stamped": PoseStamped}
-TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)  # tf2_ros's
+TF_QOS = QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE)  # tf2_ros's for /tf
 LOG_THROTTLE_S = 2.0
 SIGNAL_CHECK_S = 0.1  # the spin loop looks for a stop request this often
 STOP_TIMEOUT_S = 30.0  # longest wait for the frame in hand when stopping
@@ -235,7 +234,7 @@ class DepthNodeCore:
         if (timer := self._periodic.pop(name, None)) is not None:
             self.destroy_timer(timer)
         if period > 0:
-            callback = (lambda: self._log.info(self.summary())) if name == "summary_period" else self._publish_diagnostics
+            callback = self._publish_diagnostics if name == "diagnostics_period" else lambda: self._log.info(self.summary())
             self._periodic[name] = self.create_timer(period, callback, clock=self._steady)
 
     def _build_engine(self, values: dict) -> None:
@@ -350,15 +349,13 @@ class DepthNodeCore:
         """What keeps scale_topic from giving poses: a publisher of another type, poses refused."""
         if self._scale_input is None or self.scale is None:
             return []
-        topic, kind = self._scale_input.topic_name, self.param("scale_topic_type")
-        expected = SCALE_TYPE_NAMES[kind]
-        problems = [f"scale_topic {topic} is published as {other}, not {expected} (scale_topic_type {kind})"
-                    for other in sorted({i.topic_type for i in self.get_publishers_info_by_topic(topic)} - {expected})]
-        for problem in problems:
+        topic = self._scale_input.topic_name
+        wrong = diagnostics.scale_topic_types(topic, self.param("scale_topic_type"), SCALE_TYPE_NAMES,
+                                              {i.topic_type for i in self.get_publishers_info_by_topic(topic)})
+        for problem in wrong:
             self.problems.report("scale_topic", problem)
-        if self.scale.refusal is not None:
-            problems.append(f"scale_topic {topic}: poses refused ({self.scale.refusal})")
-        return problems
+        refused = [] if self.scale.refusal is None else [f"scale_topic {topic}: poses refused ({self.scale.refusal})"]
+        return wrong + refused
 
     # -------------------------------------------------------------------------------------------- worker
     def _work(self) -> None:
@@ -384,16 +381,18 @@ class DepthNodeCore:
                 self.problems.report(kind, f"dropped frame {stamp_to_ns(msg.header.stamp)}: {detail}", severity)
 
     def _intrinsics(self, height: int, width: int):
-        """This frame's `FrameIntrinsics` and the camera_info it follows (None: it follows none); says once what
+        """This frame's normalised K (3, 3) and the camera_info it follows (None: it follows none); says once what
         a camera_info of another size became."""
         camera_info = self._camera_info if self.param("use_camera_info") else None
         info = None if camera_info is None else (camera_info[1], camera_info[0].width, camera_info[0].height)
         intrinsics = frame_intrinsics(height, width, self.model.K_normalised, list(self.param("intrinsics")), info)
         if intrinsics.note is not None and intrinsics.note not in self._intrinsics_notes:
             self._intrinsics_notes.add(intrinsics.note)
-            log = self._log.info if intrinsics.source == "camera_info scaled" else self._log.warning
-            log(intrinsics.note)
-        return intrinsics, camera_info[0] if intrinsics.source.startswith("camera_info") else None
+            if intrinsics.source == "camera_info scaled":  # rclpy: one severity per call site
+                self._log.info(intrinsics.note)
+            else:
+                self._log.warning(intrinsics.note)
+        return intrinsics.K_normalised, camera_info[0] if intrinsics.source.startswith("camera_info") else None
 
     def _depth_limits(self) -> tuple[tuple[float, float], str | None]:
         """(min_depth, max_depth) to apply, and why they are not (they contradict each other), or None."""
@@ -405,8 +404,7 @@ class DepthNodeCore:
         started = time.monotonic()
         rgb = cv.rgb_from_compressed(msg) if isinstance(msg, CompressedImage) else cv.rgb_from_image(msg)
         height, width = rgb.shape[:2]
-        intrinsics, camera_info = self._intrinsics(height, width)
-        K_normalised = intrinsics.K_normalised
+        K_normalised, camera_info = self._intrinsics(height, width)
         out_h, out_w = output_size(height, width, self.param("output_width"), self.param("output_height"))
         stamp = stamp_to_ns(msg.header.stamp)
         restarts = self.odometry.restarts_at(stamp)  # e.g. a bag played again
@@ -414,9 +412,8 @@ class DepthNodeCore:
             self._reset_requested = False
             self.engine.reset()
             self.odometry.reset()
-        if restarts and (live_scale := self.scale) is not None:
+        if (live_scale := self.scale) is not None and restarts:  # one for the frame: scale_topic may change under it
             live_scale.restart()
-        live_scale = self.scale  # one for the whole frame: scale_topic may change under it
         posenet_scale = live_scale is not None and live_scale.method == "posenet"
         prediction = self.engine.infer(rgb, output_size=(out_h, out_w), pose=self.param("publish_odom") or posenet_scale)
         self._report_audit()
@@ -463,8 +460,11 @@ class DepthNodeCore:
         depth = prediction.depth / np.float32(self.engine.metres_per_depth)  # model units, before the scale
         estimate = live_scale.add_frame(stamp, rgb, depth, K_normalised, prediction.T_prev_to_curr)
         if estimate.source != self.scale_estimate.source:
-            log = self._log.info if estimate.source == "estimated" else self._log.warning
-            log(f"scale from {scale_input.topic_name}: {estimate.describe()}")
+            change = f"scale from {scale_input.topic_name}: {estimate.describe()}"
+            if estimate.source == "estimated":  # rclpy: one severity per call site
+                self._log.info(change)
+            else:
+                self._log.warning(change)
         self.scale_estimate = estimate
         return estimate
 

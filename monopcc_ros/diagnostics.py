@@ -286,3 +286,10 @@ def engine_summary(engine, depth_net_name: str) -> str:
             f"{engine.device}, start-up {engine.startup_seconds:.1f} s"
             + (f" ({engine.parity})" if engine.parity else "") + (f"; {engine.race}" if engine.race else "")
             + (f"; its depth audited on real frames against {engine.audit.against}'s" if engine.audit else ""))
+
+
+def scale_topic_types(topic: str, kind: str, type_names: dict[str, str], published: set[str]) -> list[str]:
+    """One problem for each type other than `type_names[kind]` that `topic` is `published` as."""
+    expected = type_names[kind]
+    return [f"scale_topic {topic} is published as {other}, not {expected} (scale_topic_type {kind})"
+            for other in sorted(published - {expected})]

@@ -70,12 +70,12 @@ def graph(ros_domain):
 @pytest.fixture(scope="session")
 def tf2_msgs(tmp_path_factory):
     """tf2_msgs (TFMessage), which a ROS 2 install has and no wheel ships, built from its message definition
-    (tests/tf2_msgs) by the rosidl generators in a colcon workspace, and taken into this process as
+    (tests/tf2_msgs_package) by the rosidl generators in a colcon workspace, and taken into this process as
     `source install/setup.bash` gives it to a new one: its Python package on sys.path, its libraries loaded
     (what LD_LIBRARY_PATH does at a process's start). The TFMessage class."""
     import ctypes
     from colcon import colcon_build
-    install = colcon_build(tmp_path_factory.mktemp("tf2_ws"), {"tf2_msgs": REPO / "tests" / "tf2_msgs"},
+    install = colcon_build(tmp_path_factory.mktemp("tf2_ws"), {"tf2_msgs": REPO / "tests" / "tf2_msgs_package"},
                            "-DCMAKE_INSTALL_RPATH_USE_LINK_PATH=ON")  # the wheels' libraries, from its own
     prefix = install / "tf2_msgs"
     libraries = sorted((prefix / "lib").glob("lib*.so"))

@@ -441,6 +441,21 @@ def test_node_process_stops_cleanly_on_sigterm(random_model, ros_domain):
     print(f"depth_node stopped {stopped_in:.2f} s after SIGTERM")
 
 
+@pytest.mark.parametrize("after_s", [0.3, 1.5, 4.0])
+def test_ctrl_c_while_the_executable_starts_exits_0_without_a_traceback(random_model, ros_domain, after_s):
+    """SIGINT at 0.3 s (Python and rclpy loading), 1.5 s (torch) and 4 s (the engine, or already spinning), to
+    the executable that `ros2 run` starts: status 0, no traceback."""
+    import subprocess
+    from ament_index_python.packages import get_package_prefix
+    executable = Path(get_package_prefix("monopcc_ros")) / "lib" / "monopcc_ros" / "depth_node"
+    process = subprocess.Popen([str(executable), "--ros-args", "-p", f"model:={random_model}", "-p", "backend:=fp32"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    time.sleep(after_s)
+    process.send_signal(signal.SIGINT)
+    output, _ = process.communicate(timeout=60)
+    assert process.returncode == 0 and "Traceback" not in output and "KeyboardInterrupt" not in output, output
+
+
 def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain, tmp_path):
     """Ctrl-C under `ros2 launch`: the node gets the terminal's SIGINT, then the one launch forwards, while it
     finishes the frame in hand (a large network input: about a second a frame). The installed node, fed by
