@@ -117,7 +117,7 @@ class DepthNodeCore:
         self.scale: LiveScale | None = None  # while scale_topic is set
         self.scale_estimate: ScaleEstimate | None = None  # the newest frame's (the stored scale without scale_topic)
         self._rays = CameraRays()
-        self._intrinsics_notes = set()  # what was said about camera_info of another size
+        self._intrinsics_note = None  # the last thing said about a camera_info of another size
         self._image_frame = None  # the camera: the newest image's header.frame_id
         self._scale_input = self._pending = self._worker = self._reset_service = None
         self._last_processed = -math.inf
@@ -386,8 +386,8 @@ class DepthNodeCore:
         camera_info = self._camera_info if self.param("use_camera_info") else None
         info = None if camera_info is None else (camera_info[1], camera_info[0].width, camera_info[0].height)
         intrinsics = frame_intrinsics(height, width, self.model.K_normalised, list(self.param("intrinsics")), info)
-        if intrinsics.note is not None and intrinsics.note not in self._intrinsics_notes:
-            self._intrinsics_notes.add(intrinsics.note)
+        if intrinsics.note is not None and intrinsics.note != self._intrinsics_note:
+            self._intrinsics_note = intrinsics.note
             if intrinsics.source == "camera_info scaled":  # rclpy: one severity per call site
                 self._log.info(intrinsics.note)
             else:

@@ -179,9 +179,7 @@ def test_fuzzed_messages_are_counted_logged_per_kind_and_never_crash(graph, mode
         if isinstance(msg, Image):
             decodable = _raw_is_decodable(msg)
             kind = "ok" if processed else next(k for k in problems.counts if problems.counts[k] > before[2][k])
-            info = node._camera_info if node.get_parameter("use_camera_info").value else None
-            mismatched = info is not None and (info[0].height, info[0].width) != (msg.height, msg.width)
-            expected = "image" if not decodable else ("frame" if mismatched else "ok")
+            expected = "image" if not decodable else "ok"  # a camera_info of another size never drops a frame
             assert kind == expected, (msg.encoding, msg.height, msg.width, msg.step, len(msg.data), kind)
         else:
             assert processed or problems.counts["image"] + problems.counts["frame"] > before[2]["image"] + before[2]["frame"]
