@@ -153,6 +153,7 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     assert all(1_700_000_000 <= s < 1_700_000_100 for s in stamps)  # the bag's header stamps
     share = colcon_workspace / "install" / "monopcc_ros" / "share" / "monopcc_ros" / "models"
     assert f"using the bundled model {share}/" in node_log, node_log[-3000:]
+    assert "Warning" not in node_log and "warn(" not in node_log, node_log[-3000:]  # nothing a ROS user cannot act on
     assert status == {"node": 0, "player": 0}, f"{status}\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
     assert "[ERROR]" not in player_log and "Failed to publish" not in player_log, player_log
     assert parameters.get("backend") == "auto" and parameters.get("resolved_device") == "cpu", parameters
