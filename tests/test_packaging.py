@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
+from colcon import colcon_build
 from monopcc.inference.backends import race_candidates
 from readme import guides_text, readme_command
 
@@ -54,13 +55,7 @@ def test_pip_install_ships_launch_and_config():
 def colcon_workspace(tmp_path_factory) -> Path:
     """A workspace with this repository in src/, built by a plain `colcon build` (no --symlink-install)."""
     workspace = tmp_path_factory.mktemp("ws")
-    colcon = shutil.which("colcon") or str(Path(sys.executable).with_name("colcon"))
-    source = workspace / "src" / "monopcc_ros"
-    shutil.copytree(REPO, source, ignore=shutil.ignore_patterns(".venv", ".git", "out", "build", "install", "log", "runs",
-                                                                "*.egg-info", "__pycache__"))
-    done = subprocess.run([colcon, "build", "--base-paths", "src"], cwd=workspace, capture_output=True, text=True,
-                          timeout=300)
-    assert done.returncode == 0, done.stdout + done.stderr
+    colcon_build(workspace, {"monopcc_ros": REPO})
     return workspace
 
 
@@ -158,6 +153,7 @@ def test_readme_ros2_run_pair_gives_depth_in_a_colcon_workspace(colcon_workspace
     assert all(1_700_000_000 <= s < 1_700_000_100 for s in stamps)  # the bag's header stamps
     share = colcon_workspace / "install" / "monopcc_ros" / "share" / "monopcc_ros" / "models"
     assert f"using the bundled model {share}/" in node_log, node_log[-3000:]
+    assert "Warning" not in node_log and "warn(" not in node_log, node_log[-3000:]  # nothing a ROS user cannot act on
     assert status == {"node": 0, "player": 0}, f"{status}\n--- node:\n{node_log[-3000:]}\n--- player:\n{player_log}"
     assert "[ERROR]" not in player_log and "Failed to publish" not in player_log, player_log
     assert parameters.get("backend") == "auto" and parameters.get("resolved_device") == "cpu", parameters
