@@ -13,6 +13,7 @@
     max_depth: 0.0           # a min_depth not below max_depth applies neither (a WARN on /diagnostics)
     intrinsics: [0.0]        # [fx/W, fy/H, cx/W, cy/H] when no camera_info arrives; [0.0] = the model's
     use_camera_info: true    # take intrinsics from `camera_info` (must match the image size)
+    fov_mask: ""             # depth is NaN outside: "" = the whole frame, auto = found from the stream, or a mask image
     odom_frame: odom         # frame_id of `odom`
     camera_frame: ""         # child_frame_id of `odom`; "" = the image's frame_id
     pose_scale: 1.0          # factor on the odometry's translation (the PoseNet's, at the depth's scale)

@@ -9,24 +9,22 @@ expect), `depth/colored` (bgr8, only while subscribed), `points` (PointCloud2, o
 `/diagnostics` (diagnostic_msgs/DiagnosticArray, about 1 Hz). Its own service `~/reset_odom`
 (std_srvs/Trigger), e.g. `/depth_node/reset_odom`. A camera_info of another size than the images applies
 scaled where its aspect is theirs (a resized stream), and is passed over with a warning where it is not.
+Outside the field of view (`fov_mask`: a mask image, or "auto") the depth is NaN.
 
 Metric scale: depth, points and odom are at the model's stored scale, or, with `scale_topic`, at the scale
 measured live from the camera's recorded trajectory on that topic (`monopcc.inference.live.LiveScale`, by
-`scale_method`). While the topic is silent or the camera still, the last good scale holds, else the stored
-one; /diagnostics says which, and the log says when that changes. Poses it cannot match are refused
-(logged, rate-limited).
+`scale_method`). While the topic is silent or the camera still, the last good scale holds, else the stored one;
+/diagnostics says which, the log when that changes. Poses it cannot match are refused (logged, rate-limited).
 
-The image callback only keeps the newest message; one worker thread decodes it, runs the inference
-engine and publishes. A frame that arrives while the worker is busy replaces the pending one and is
-counted as dropped, so the node never queues stale frames.
+The image callback keeps the newest message; one worker thread decodes it, runs the engine and publishes. A
+frame that arrives meanwhile replaces the pending one (counted as dropped): the node never queues stale frames.
 
-SIGINT or SIGTERM stops it in order: the frame in hand is finished and published, the summary logged, the
-node destroyed, then the context shut down; exit status 0. Further signals while it stops change nothing
-(under `ros2 launch`, Ctrl-C reaches the node twice: the terminal's SIGINT and the one launch forwards).
+SIGINT or SIGTERM stops it in order: the frame in hand published, the summary logged, the node destroyed, the
+context shut down; exit 0. Further signals change nothing (under `ros2 launch` Ctrl-C reaches the node twice).
 
-`depth_node --managed` (or the `managed_depth_node` executable) is the same node as a managed (lifecycle)
-node: configure loads the model (a failure is logged and the node stays unconfigured), activate subscribes
-and publishes, deactivate stops, cleanup frees the model.
+`depth_node --managed` (or `managed_depth_node`) is the same node as a managed (lifecycle) node: configure loads
+the model (a failure is logged, the node stays unconfigured), activate subscribes and publishes, deactivate
+stops, cleanup frees the model.
 """
 from __future__ import annotations
 
@@ -58,9 +56,9 @@ from std_srvs.srv import Trigger
 
 from monopcc.evaluation.visualize import colorize_depth
 from monopcc.inference.engine import Engine
-from monopcc.inference.live import (SCALE_WINDOWS, CameraRays, LiveScale, OdometryChain, ScaleEstimate,
-                                    frame_intrinsics, mask_depth_range, output_size, resize_colours, stamp_age,
-                                    too_soon)
+from monopcc.inference.live import (SCALE_WINDOWS, CameraRays, LiveFieldOfView, LiveScale, OdometryChain,
+                                    ScaleEstimate, frame_intrinsics, mask_depth_range, output_size, resize_colours,
+                                    stamp_age, too_soon)
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_normalised_from_camera_info, pose_matrix, stamp_to_ns
 from monopcc_ros import conversions as cv
@@ -158,6 +156,7 @@ class DepthNodeCore:
         self._reset_service = self.create_service(Trigger, "~/reset_odom", self._on_reset)
 
     def _activate(self) -> None:
+        self.fov = LiveFieldOfView(self.param("fov_mask"))
         self.stats.restart_window()
         self._start_scale()
         self._stopping = False
@@ -288,6 +287,8 @@ class DepthNodeCore:
                 self._start_timer(p.name, p.value)
         if self._inputs and any(p.name in SCALE for p in parameters):
             self._start_scale()
+        if any(p.name == "fov_mask" for p in parameters):
+            self.fov = LiveFieldOfView(self.param("fov_mask"))
 
     # ----------------------------------------------------------------------------------------- callbacks
     def _on_image(self, msg) -> None:
@@ -424,7 +425,7 @@ class DepthNodeCore:
         limits, problem = self._depth_limits()
         if problem is not None:
             self._log.warning(problem, throttle_duration_sec=LOG_THROTTLE_S)
-        depth = mask_depth_range(depth, *limits)
+        depth = self.fov.apply(rgb, mask_depth_range(depth, *limits))
         header = msg.header
         if self.param("publish_depth"):
             self.depth_pub.publish(cv.depth_image(depth, header))

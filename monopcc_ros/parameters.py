@@ -9,6 +9,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange
 from rclpy.exceptions import NameValidationException
 from rclpy.validate_topic_name import validate_topic_name
 
+from monopcc.data.fov import FieldOfViewError, read_mask
 from monopcc.inference.backends import BACKENDS
 from monopcc.inference.live import SCALE_WINDOWS
 
@@ -42,6 +43,8 @@ PARAMETERS = {
     "max_depth": (0.0, "depth above this (m) is published as NaN; 0 = no limit", _float_range(0.0, 1000.0)),
     "intrinsics": ([0.0], "normalised fx/W, fy/H, cx/W, cy/H used when no camera_info arrives; [0] = the model's", {}),
     "use_camera_info": (True, "take intrinsics from `camera_info` when it is published", {}),
+    "fov_mask": ("", "the field of view depth is published inside (NaN outside): '' = the whole frame, auto = found "
+                     "from the first 30 frames' dark border, or a mask image (non-zero inside)", {}),
     "odom_frame": ("odom", "frame_id of `odom`", {}),
     "camera_frame": ("", "child_frame_id of `odom`; empty = the image's frame_id", {}),
     "pose_scale": (1.0, "factor on the odometry's translation, which is the PoseNet's at the depth's scale "
@@ -121,6 +124,11 @@ def check_parameters(values: dict, changed: set | None = None) -> str | None:
         k = list(values["intrinsics"])
         if k != [0.0] and (len(k) != 4 or not all(math.isfinite(v) and v > 0 for v in k)):
             return f"intrinsics must be [fx/W, fy/H, cx/W, cy/H], four positive numbers (or [0]), got {k}"
+    if values.get("fov_mask") not in (None, "", "auto") and "fov_mask" in changed:
+        try:
+            read_mask(values["fov_mask"])
+        except FieldOfViewError as error:
+            return f"fov_mask: {error}"
     if values.get("scale_topic") and "scale_topic" in changed:
         try:
             validate_topic_name(values["scale_topic"])

@@ -15,6 +15,7 @@ from sensor_msgs.msg import CameraInfo, Image, PointCloud2
 from std_srvs.srv import Trigger
 
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader)
+from monopcc.data.fov import shape_mask, write_mask
 from monopcc.data.images import decode_compressed_depth
 from monopcc.evaluation.metrics import compute_ate, evaluate_depth_map
 from monopcc.inference.model_file import bundled_model_path
@@ -205,6 +206,29 @@ def test_a_camera_info_of_another_size_never_blocks_the_stream(graph, random_mod
     assert log.count(said) == 1 and f"camera_info is {info_size[1]}×{info_size[0]}, the image 64×48" in log, log
     level = "INFO" if expected == "camera_info" else "WARN"
     assert any(said in line and f"[{level}]" in line for line in log.splitlines()), log
+
+
+def test_depth_outside_the_field_of_view_is_nan_and_the_mask_changes_live(graph, random_model, tmp_path):
+    """fov_mask: a mask image, read when set (a bad one is refused with the file's name); the depth is NaN outside
+    it, at the output's size; set to "" the whole frame counts again."""
+    inside = shape_mask("circle", 48, 64, 0.8)
+    write_mask(tmp_path / "circle.png", inside)
+    context, add = graph
+    node = add(_depth_node(context, random_model, fov_mask=str(tmp_path / "circle.png")))
+    client = add(rclpy.create_node("camera", context=context))
+    images = client.create_publisher(Image, "image", 10)
+    depth = []
+    client.create_subscription(Image, "depth/image_rect", depth.append, 10)
+    assert wait_for(lambda: images.get_subscription_count() and node.depth_pub.get_subscription_count(), 10.0)
+    for second, mask in ((1, inside), (2, np.ones_like(inside))):
+        images.publish(rgb8_image(stamp_sec=second))
+        assert wait_for(lambda: len(depth) == second, 10.0), node.summary()
+        published = np.frombuffer(bytes(depth[-1].data), np.float32).reshape(48, 64)
+        assert np.array_equal(np.isfinite(published), mask)
+        result = node.set_parameters([Parameter("fov_mask", value="")])[0]
+        assert result.successful
+    refused = node.set_parameters([Parameter("fov_mask", value=str(tmp_path / "missing.png"))])[0]
+    assert not refused.successful and "missing.png" in refused.reason
 
 
 def test_nan_producing_model_is_dropped_frame_by_frame(graph, tmp_path):

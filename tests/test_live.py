@@ -1,5 +1,6 @@
 """The stream arithmetic the node delegates to (`monopcc.inference.live`) and the message helpers
 (`monopcc.messages`) on both message families: rosbags' classes and rclpy's."""
+import cv2
 import numpy as np
 import pytest
 from geometry_msgs.msg import Point, Pose, Quaternion
@@ -237,3 +238,21 @@ def test_live_scale_refuses_poses_it_cannot_match_with_the_reason():
     assert "changed from 'odom' to 'world'" in scale.add_pose(3, "world", "cam", lambda: pose, ["cam"])
     assert "increasing stamps" in scale.add_pose(1, "odom", "cam", lambda: pose, ["cam"]) == scale.refusal
     assert scale.estimator.pose_stamps == [2]
+
+
+def test_the_live_field_of_view_is_found_from_the_stream_and_applied_at_the_output_size():
+    from monopcc.data.fov import shape_mask
+    from monopcc.inference.live import LiveFieldOfView
+
+    inside = shape_mask("circle", 48, 64, 0.9)
+    rng = np.random.default_rng(0)
+    frames = [np.where(inside[..., None], rng.integers(40, 250, (48, 64, 3)), 0).astype(np.uint8) for _ in range(4)]
+    fov = LiveFieldOfView("auto", frames=3)
+    for index, frame in enumerate(frames):
+        depth = fov.apply(frame, np.ones((24, 32), np.float32))
+        assert np.isfinite(depth).all() == (index < 2)  # found after the third frame, applied from it on
+    small = cv2.resize(inside.astype(np.uint8), (32, 24), interpolation=cv2.INTER_NEAREST).astype(bool)
+    assert np.mean(np.isfinite(depth) == small) > 0.85 and not (np.isfinite(depth) & ~small).any()  # shrunk 2 px
+    assert np.isfinite(LiveFieldOfView("").apply(frames[0], np.ones((24, 32), np.float32))).all()
+    dark = LiveFieldOfView("auto", frames=1)  # nothing but black: no view to keep to, the depth stays
+    assert np.isfinite(dark.apply(np.zeros((48, 64, 3), np.uint8), np.ones((24, 32), np.float32))).all()

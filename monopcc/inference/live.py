@@ -12,6 +12,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
+from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask
 from monopcc.data.two_view import TwoViewError, estimate_motion
 from monopcc.messages import NS_PER_S, K_pixels
 from monopcc.geometry import triangulation_scale
@@ -89,6 +90,36 @@ def mask_depth_range(depth: np.ndarray, min_depth: float, max_depth: float) -> n
     if max_depth > 0:
         depth[depth > max_depth] = np.nan
     return depth
+
+
+class LiveFieldOfView:
+    """Where depth_node publishes depth: everywhere (`given` ""), inside a mask image (its path; non-zero inside),
+    or inside the view found from the stream ("auto": `monopcc.data.fov.detect_mask` of the first `frames`
+    frames' brightest, applied from then on; the whole frame where no dark border shows)."""
+
+    def __init__(self, given: str = "", frames: int = 30):
+        self.given, self.frames = given, frames
+        self._brightest, self._seen, self._sized = None, 0, {}
+        self._mask = read_mask(given) if given not in ("", "auto") else None
+
+    def apply(self, rgb: np.ndarray, depth: np.ndarray) -> np.ndarray:
+        """`depth` (h, w) with NaN outside the field of view, in place, after seeing the frame `rgb` (H, W, 3)."""
+        if self.given == "auto" and self._seen < self.frames:
+            grey = cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY)
+            fits = self._brightest is not None and self._brightest.shape == grey.shape
+            self._brightest, self._seen = (np.maximum(self._brightest, grey), self._seen + 1) if fits else (grey, 1)
+            if self._seen == self.frames:
+                try:
+                    self._mask = detect_mask([self._brightest])
+                except FieldOfViewError:  # every pixel dark so far: no view to keep to
+                    self._mask = None
+        if self._mask is None:
+            return depth
+        if depth.shape not in self._sized:
+            self._sized[depth.shape] = cv2.resize(self._mask.astype(np.uint8), depth.shape[::-1],
+                                                  interpolation=cv2.INTER_NEAREST).astype(bool)
+        depth[~self._sized[depth.shape]] = np.nan
+        return depth
 
 
 def camera_rays(K_normalised: np.ndarray, height: int, width: int) -> np.ndarray:
