@@ -2,6 +2,7 @@
 
     python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60]
     python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt
+    python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
 
 `truth`: per bag with exact truth (synthetic held-out scenes), `monopcc.data.sfm.run_sfm` with the bag's
 intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
@@ -14,6 +15,11 @@ frame inside the field of view). Rows: a constant depth (the median-scaled floor
 falloff alone (`monopcc.method.light.irradiance_disparity`), then each model; per row the frames, the points per
 frame, Abs Rel, Abs Rel ÷ the constant's, and Pearson's r between predicted and SfM depth, means over frames.
 Real frames stay outside the repository: the bags are paths.
+
+`pairs`: the two-view motion of optical flow that `--motion flow` trains with, per bag and per `--max-gap`
+(1: the sources at the offsets −1/+1 themselves; more: the nearest frame with parallax, up to that many frames
+out): the share of the (target, source) pairs usable, and, where the bag has poses, the median rotation and
+direction errors of the usable ones against the true motion of the same pair. Target on slow video: ≥ 80 %.
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ import numpy as np
 from benchmarks.common import machine
 from monopcc.data.fov import detect_mask, recording_mask
 from monopcc.data.sfm import SfmSettings, run_sfm
+from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, sfm_agreement
 from monopcc.inference.model_file import resolve_model
@@ -44,6 +51,31 @@ def truth(bag: str, max_frames: int | None) -> dict:
     seconds = time.perf_counter() - start
     return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames]),
             "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}"}
+
+
+def pair_rows(bag: str, max_gap: int) -> dict:
+    frames = read_sequence(bag, EvalSettings())
+    height, width = frames[0].image.shape[:2]
+    images = [f.image for f in frames]
+    mask = recording_mask(bag, images)
+    K = np.broadcast_to(K_pixels(frames[0].K_normalised, height, width), (len(frames), 3, 3))
+    start = time.perf_counter()
+    T, usable, _, _, sources = sequence_motions(images, K, (-1, 1), TwoViewSettings(max_gap=max_gap), fov=mask)
+    seconds = time.perf_counter() - start
+    rotation, direction = [], []
+    if all(f.odom_T_cam is not None for f in frames):
+        for target, column in zip(*np.nonzero(usable)):
+            true = np.linalg.inv(frames[sources[target, column]].odom_T_cam) @ frames[target].odom_T_cam
+            estimated = T[target, column]
+            rotation.append(np.degrees(np.arccos(np.clip((np.trace(estimated[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1))))
+            cosine = estimated[:3, 3] @ true[:3, 3] / np.linalg.norm(true[:3, 3])
+            direction.append(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
+    inside = sources >= 0
+    gaps = np.abs(sources - np.arange(len(frames))[:, None])[inside & usable]
+    return {"bag": bag, "max_gap": max_gap, "pairs": int(inside.sum()), "usable": float(usable[inside].mean()),
+            "median_gap": float(np.median(gaps)) if gaps.size else None,
+            "rotation_error_deg": float(np.median(rotation)) if rotation else None,
+            "direction_error_deg": float(np.median(direction)) if direction else None, "seconds": seconds}
 
 
 def light_rows(bags: list[str], settings: EvalSettings) -> list[dict]:
@@ -80,7 +112,10 @@ def main(argv=None) -> int:
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
     score.add_argument("--fov-mask", default="auto")
-    for command in (check, score):
+    motion = sub.add_parser("pairs", help="usable two-view pairs at the offsets and chosen by parallax")
+    motion.add_argument("bags", nargs="+")
+    motion.add_argument("--max-gap", type=int, nargs="+", default=[1, TwoViewSettings.max_gap])
+    for command in (check, score, motion):
         command.add_argument("--json", help="also write the rows here")
     args = parser.parse_args(argv)
     print(machine())
@@ -96,6 +131,18 @@ def main(argv=None) -> int:
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
                   f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)
+    elif args.mode == "pairs":
+        print("| bag | max gap | pairs | usable | median gap of the usable | rotation error ° | direction error ° | s |")
+        print("|---|---|---|---|---|---|---|---|")
+        for bag in args.bags:
+            for max_gap in args.max_gap:
+                row = pair_rows(bag, max_gap)
+                rows.append(row)
+                gap, rotation, direction = (("–" if row[k] is None else f"{row[k]:{f}}") for k, f in
+                                            (("median_gap", ".0f"), ("rotation_error_deg", ".3f"),
+                                             ("direction_error_deg", ".3f")))
+                print(f"| {bag} | {max_gap} | {row['pairs']} | {row['usable']:.0%} | {gap} | {rotation} | {direction} | "
+                      f"{row['seconds']:.0f} |", flush=True)
     else:
         settings = EvalSettings(pictures=0, fov_mask=args.fov_mask)
         light = light_rows(args.bags, settings)

@@ -179,7 +179,7 @@ def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tm
     bag = _bag_without_poses(tmp_path / "plain", truth)
     data = BagTripletDataset(bag, (-1, 1), 256, 320, two_view=SfmSettings(), depth_topic="/ground_truth/depth",
                              progress=False)
-    assert len(data) == FRAMES - 2 and data.two_view_flags == {None: 2 * (FRAMES - 1)}
+    assert len(data) == FRAMES - 2 and data.two_view_flags == {None: FRAMES - 1}  # each pair once
     rotation, direction, length = [], [], []
     for index in range(0, len(data), 3):
         item = data[index]
@@ -209,7 +209,7 @@ def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp
     steps = [entry for entry in log if "sparse_depth" in entry]
     assert steps and all(entry["sparse_depth"] > 0 and entry["pose"] > 0 for entry in steps)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
-    assert config["motion_pairs"] == {"usable": 2 * (FRAMES - 1)}
+    assert config["motion_pairs"] == {"usable": FRAMES - 1}
     cached = sorted((tmp_path / "cache" / "two_view").glob("*.npz"))
     assert len(cached) == 1
     written = cached[0].stat().st_mtime_ns

@@ -11,7 +11,8 @@ from conftest import REPO
 from monopcc.data.augment import flip_pose
 from monopcc.data.bag import ODOM_GT_TOPIC, BagReader, BagWriter
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.data.two_view import TwoViewError, TwoViewSettings, estimate_motion
+from monopcc.data.synthetic import SyntheticConfig, render_sequence
+from monopcc.data.two_view import TwoViewError, TwoViewSettings, estimate_motion, sequence_motions
 from monopcc.evaluation.metrics import compute_re
 
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -97,11 +98,12 @@ def _bag_without_poses(folder):
 def test_dataset_motion_is_cached_by_content_offsets_and_size_and_flips_with_the_images(tmp_path):
     bag = _bag_without_poses(tmp_path / "plain")
     cache = tmp_path / "cache"
-    first = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
+    at_offsets = TwoViewSettings(max_gap=1)  # every source at its offset: one estimate per neighbouring pair
+    first = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache, progress=False)
     files = sorted(cache.glob("*.npz"))
     assert len(files) == 1 and sum(first.two_view_flags.values()) == 99  # one estimate per neighbouring pair
     written = files[0].stat().st_mtime_ns
-    again = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
+    again = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache, progress=False)
     assert files[0].stat().st_mtime_ns == written and again.two_view_flags == first.two_view_flags
     np.testing.assert_array_equal(again.bags[0].two_view[0], first.bags[0].two_view[0])
     T, usable, points = first.bags[0].two_view
@@ -109,29 +111,29 @@ def test_dataset_motion_is_cached_by_content_offsets_and_size_and_flips_with_the
     assert not usable[0, 0] and np.isnan(T[0, 0]).all()  # the first frame has no earlier source
     assert np.isfinite(points[usable]).all(axis=-1).sum(axis=-1).min() >= 16  # every usable pair has points
 
-    BagTripletDataset(bag, (1,), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
-    BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(min_parallax=0.2), two_view_cache=cache,
+    BagTripletDataset(bag, (1,), 64, 80, two_view=at_offsets, two_view_cache=cache, progress=False)
+    BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(max_gap=1, min_parallax=0.2), two_view_cache=cache,
                       progress=False)
     assert len(list(cache.glob("*.npz"))) == 3  # other offsets, other settings: other entries
     moved = tmp_path / "moved"
     shutil.copytree(bag, moved)  # the same content elsewhere is the same entry
-    BagTripletDataset(moved, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
+    BagTripletDataset(moved, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache, progress=False)
     assert len(list(cache.glob("*.npz"))) == 3
 
-    flipped = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache,
+    flipped = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache,
                                 progress=False, augment=True, flip_probability=1.0)
-    plain = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache, progress=False)
+    plain = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache, progress=False)
     torch.testing.assert_close(flipped[7]["T_target_to_sources"], flip_pose(plain[7]["T_target_to_sources"]))
     assert torch.equal(flipped[7]["motion_usable"], plain[7]["motion_usable"])
     torch.testing.assert_close(flipped[7]["two_view_points"][..., 0], 1 - plain[7]["two_view_points"][..., 0],
                                equal_nan=True)
 
-    skipping = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=TwoViewSettings(), two_view_cache=cache,
+    skipping = BagTripletDataset(bag, (-1, 1), 64, 80, two_view=at_offsets, two_view_cache=cache,
                                  progress=False, require_motion=True)
     assert len(skipping) == int(usable[1:-1].all(axis=1).sum()) < len(plain)
     assert all(bool(skipping[i]["motion_usable"].all()) for i in range(0, len(skipping), 10))
     with pytest.raises(ValueError, match="not both"):
-        BagTripletDataset(SAMPLE_BAG, (-1, 1), 64, 80, pose_topic=ODOM_GT_TOPIC, two_view=TwoViewSettings())
+        BagTripletDataset(SAMPLE_BAG, (-1, 1), 64, 80, pose_topic=ODOM_GT_TOPIC, two_view=at_offsets)
 
 
 def test_monopcc_train_with_flow_motion_trains_on_a_bag_without_poses(tmp_path, monkeypatch):
@@ -191,3 +193,24 @@ def test_two_view_probe_runs_as_a_user_would(tmp_path):
     row, = json.loads((tmp_path / "rows.json").read_text())
     assert row["pairs"] == 99 and 0 <= row["rotation_error_deg_median"] < row["true_rotation_deg_median"]
     assert 0 < row["re"] < np.radians(row["true_rotation_deg_median"])  # snippet RE below one frame's rotation
+
+
+def test_slow_motion_takes_the_nearest_source_with_parallax(tmp_path):
+    """A camera at a quarter of the sample scene's speed: at the offsets themselves most pairs lack parallax; the
+    search out to `max_gap` finds a usable source for most, always the nearest one on the offset's side."""
+    config = SyntheticConfig(width=160, height=128, frames=24, speed=0.005, seed=7)
+    frames = [frame.image for frame in render_sequence(config)]
+    K = np.broadcast_to(config.K, (len(frames), 3, 3))
+    _, near, _, _, at = sequence_motions(frames, K, (-1, 1), TwoViewSettings(max_gap=1))
+    T, usable, _, flags, chosen = sequence_motions(frames, K, (-1, 1), TwoViewSettings(max_gap=6))
+    inner = slice(6, -6)  # targets with room for the whole search on both sides
+    assert usable[inner].mean() > max(0.8, 2 * near[inner].mean()), (near[inner].mean(), usable[inner].mean())
+    assert np.array_equal(at[1:-1], np.arange(1, 23)[:, None] + [[-1, 1]])
+    for target in range(6, 18):
+        for column, side in enumerate((-1, 1)):
+            gap = abs(chosen[target, column] - target)
+            assert 1 <= gap <= 6 and np.sign(chosen[target, column] - target) == side
+            if usable[target, column]:  # every nearer source on that side was flagged
+                assert all(not sequence_motions([frames[min(target, target + side * g)], frames[max(target, target + side * g)]],
+                                                K[:2], (1,), TwoViewSettings(max_gap=1))[1][0, 0] for g in range(1, gap))
+    assert sum(flags.values()) == len({tuple(sorted((t, int(s)))) for t, row in enumerate(chosen) for s in row if s >= 0})

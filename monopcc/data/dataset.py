@@ -66,6 +66,7 @@ class BagFrames:
     topics_types: dict           # topic → message type
     two_view: tuple | None = None  # from optical flow: T (F, S, 4, 4) unit-translation T_t→s, usable (F, S),
     #                                triangulated points (F, S, N, 3) as `sequence_motions` gives them
+    sources: np.ndarray | None = None  # (F, S) each target's source frames (two-view: chosen by parallax)
     fov: np.ndarray | None = None  # (H, W) bool at the bag's own size: its field of view (`fov_mask`)
 
 
@@ -91,7 +92,9 @@ class BagTripletDataset(Dataset):
     (x, y in [0, 1] of the image, depth for the unit translation; NaN rows pad); it is computed once per bag at the bag's own image size, on
     the frames as `perturbation` changes them, and cached in `two_view_cache` (default
     `monopcc.data.two_view.default_cache_dir()`) under the bag's content, the offsets, the size and the
-    settings. With `require_motion` only targets whose every pair is usable are items. `two_view` may instead be
+    settings. Each source of a two-view item is the nearest frame on its offset's side, from the offset out to
+    `max_gap` − 1 frames further, whose pair is usable (`sequence_motions`; slow motion has too little parallax at
+    the offset itself). With `require_motion` only targets whose every pair is usable are items. `two_view` may instead be
     an `SfmSettings`: the same items from structure from motion of the bag (`monopcc.data.sfm.SfmModel.
     pair_motions`: the reconstruction's rotation and direction, and the target's sparse points, whose z holds the
     pair's length), with the bag's field-of-view mask; pairs with a frame SfM did not register are not usable.
@@ -249,10 +252,10 @@ class BagTripletDataset(Dataset):
                                                     hashlib.sha256(np.packbits(index.fov).tobytes()).hexdigest())
                 key = motion_cache_key(content, self.frame_offsets, self._native_size(bag), self.perturbation, settings)
                 start = bar.n
-                T, usable, points, flags = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
+                T, usable, points, flags, sources = cached_sequence_motions(cache_dir, key, lambda: self._compute_two_view(
                     bag, settings, lambda done: bar.update(start + done - bar.n)))
                 bar.update(start + pairs[bag] - bar.n)
-                index.two_view = (T, usable, points)
+                index.two_view, index.sources = (T, usable, points), sources
                 for flag, count in flags.items():
                     self.two_view_flags[flag] = self.two_view_flags.get(flag, 0) + int(count)
 
@@ -297,10 +300,18 @@ class BagTripletDataset(Dataset):
             return model.pair_motions(self.frame_offsets)
         return sequence_motions(images, K, self.frame_offsets, settings, progress, index.fov)
 
+    def source_frames(self, bag: int) -> np.ndarray:
+        """(F, S) the frame of each target's sources: the two-view motion's choice (by parallax) where there is one,
+        else target + offset (possibly outside the bag)."""
+        index = self.bags[bag]
+        if index.sources is not None:
+            return index.sources
+        return np.arange(len(index.stamps))[:, None] + np.array(self.frame_offsets)[None]
+
     def _valid_targets(self, bag: int, require_poses: bool = False, require_motion: bool = False) -> np.ndarray:
-        """(n, 2) [bag, frame] for every frame whose offsets all land in the same gap-free segment (and, with
-        `require_poses`, whose frames all have a pose; with `require_motion`, whose two-view motions are all
-        usable)."""
+        """(n, 2) [bag, frame] for every frame whose sources (`source_frames`) all lie in the same gap-free segment
+        (and, with `require_poses`, whose frames all have a pose; with `require_motion`, whose two-view motions are
+        all usable)."""
         stamps = self.bags[bag].stamps
         if len(stamps) < 2:
             return np.zeros((0, 2), np.int64)
@@ -309,8 +320,7 @@ class BagTripletDataset(Dataset):
         segment = np.concatenate([[0], np.cumsum(intervals > max_gap)])
         frames = np.arange(len(stamps))
         valid = np.ones(len(stamps), bool)
-        for offset in self.frame_offsets:
-            source = frames + offset
+        for source in self.source_frames(bag).T:
             inside = (source >= 0) & (source < len(stamps))
             valid &= inside & (segment[np.clip(source, 0, len(stamps) - 1)] == segment)
         if require_poses:
@@ -394,7 +404,7 @@ class BagTripletDataset(Dataset):
     def _item(self, sample: int) -> dict:
         bag, target = (int(v) for v in self.samples[sample])
         index = self.bags[bag]
-        frames = [target + offset for offset in (0,) + self.frame_offsets]
+        frames = [target] + [int(source) for source in self.source_frames(bag)[target]]
         wanted = [(index.image_topic, int(index.times[f]), int(index.stamps[f])) for f in frames]
         with_depth = index.depth_topic is not None and index.depth_times[target] >= 0
         if with_depth:

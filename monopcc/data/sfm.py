@@ -99,12 +99,13 @@ class SfmModel:
                 out[index, :len(chosen)] = view.points[chosen] / scale
         return out
 
-    def pair_motions(self, frame_offsets, count: int = 256) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    def pair_motions(self, frame_offsets, count: int = 256) -> tuple:
         """The camera motion of every frame to each of its sources in the layout of
         `monopcc.data.two_view.sequence_motions`: T (F, S, 4, 4) T_target_to_source with unit translation (NaN
         where the source is outside the sequence), usable (F, S), points (F, S, count, 3) the target's points
-        (`sparse_points`) with z for the unit translation (z ÷ ‖t‖), and the count of each flag: "unregistered"
-        (either frame), "still" (no translation). The translations' lengths stay in the points: D_t at them gives
+        (`sparse_points`) with z for the unit translation (z ÷ ‖t‖), the count of each flag: "unregistered"
+        (either frame), "still" (no translation), and sources (F, S) the source frames (the offsets': every
+        registered pair has the reconstruction's parallax; −1 outside the sequence). The translations' lengths stay in the points: D_t at them gives
         each pair's length in D_t's units, in the ratios the reconstruction fixed."""
         offsets = [int(o) for o in frame_offsets]
         frames = len(self.views)
@@ -112,27 +113,33 @@ class SfmModel:
         usable = np.zeros((frames, len(offsets)), bool)
         points = np.full((frames, len(offsets), count, 3), np.nan)
         sparse = self.sparse_points(count)
-        flags: dict = {}
+        sources = np.full((frames, len(offsets)), -1, np.int64)
+        flags: dict = {}  # over distinct pairs, as `sequence_motions` counts them
+
+        def count_flag(flag, target: int, source: int) -> None:
+            if target < source or -(source - target) not in offsets:  # each pair once, from its earlier frame
+                flags[flag] = flags.get(flag, 0) + 1
         for target, view in enumerate(self.views):
             for column, offset in enumerate(offsets):
                 source = target + offset
                 if not 0 <= source < frames:
                     continue
+                sources[target, column] = source
                 if not (view.registered and self.views[source].registered):
-                    flags["unregistered"] = flags.get("unregistered", 0) + 1
+                    count_flag("unregistered", target, source)
                     T[target, column] = np.eye(4)
                     continue
                 motion = self.views[source].cam_T_world @ np.linalg.inv(view.cam_T_world)
                 length = float(np.linalg.norm(motion[:3, 3]))
                 if length < 1e-9:
-                    flags["still"] = flags.get("still", 0) + 1
+                    count_flag("still", target, source)
                     T[target, column] = np.eye(4)
                     continue
                 motion[:3, 3] /= length
                 T[target, column], usable[target, column] = motion, True
                 points[target, column] = sparse[target] / np.array([1.0, 1.0, length])
-                flags[None] = flags.get(None, 0) + 1
-        return T, usable, points, flags
+                count_flag(None, target, source)
+        return T, usable, points, flags, sources
 
     def sparse_depth(self, index: int) -> np.ndarray | None:
         """`(H, W)` float32 depth of frame `index` at the pixels its points fall on (the nearest where several

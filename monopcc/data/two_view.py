@@ -52,6 +52,8 @@ class TwoViewSettings:
     min_inlier_share: float = 0.1   # measured: a higher share did not mean a better motion (RESULTS.md)
     min_parallax: float = 0.12       # px of `homography_parallax` under which the pair is "pure_rotation"
     triangulated: int = 64           # inliers kept with their two-view depth, for the translation's length
+    max_gap: int = 4                 # a source offset o may move up to this many frames further out (same side),
+    #                                  to the nearest frame whose pair is usable: slow motion still gives parallax
 
 
 @dataclass(frozen=True)
@@ -213,65 +215,84 @@ def estimate_motion(target: np.ndarray, source: np.ndarray, K: np.ndarray,
 
 
 def sequence_motions(frames: list, K: np.ndarray, frame_offsets, settings: TwoViewSettings = TwoViewSettings(),
-                     progress=None, fov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """The two-view motion of every frame to each of its sources in a sequence.
+                     progress=None, fov: np.ndarray | None = None) -> tuple:
+    """The two-view motion of every frame to each of its sources in a sequence, the sources chosen by parallax.
 
-    frames: F images of one size; K: (F, 3, 3) pixel intrinsics per frame; frame_offsets: the sources; fov: the
-    field of view (H, W) bool (`estimate_motion`).
-    Returns T (F, S, 4, 4) T_target_to_source with unit translation (NaN where the source is outside the
-    sequence), usable (F, S) bool, points (F, S, N, 3) the triangulated inliers in the target camera
-    (`TwoViewMotion.points_target`), and the count of each flag (a frame TwoViewError refused counts as
-    "unusable_input"). Each pair is estimated once, from its earlier frame: the later-to-earlier motion is its
-    inverse, with the points seen from the later frame. `progress(pairs_done)` is called after each pair.
+    frames: F images of one size; K: (F, 3, 3) pixel intrinsics per frame; frame_offsets: the sources, each of
+    which moves out on its own side, up to `settings.max_gap` − 1 frames further, to the nearest frame whose
+    pair is usable (slow motion: too little parallax at the offset itself); fov: the field of view (H, W) bool
+    (`estimate_motion`). Returns T (F, S, 4, 4) T_target_to_source with unit translation (NaN where no source is
+    inside the sequence), usable (F, S) bool, points (F, S, N, 3) the triangulated inliers in the target camera
+    (`TwoViewMotion.points_target`), the count of each flag over the distinct pairs finally chosen (a frame
+    TwoViewError refused counts as "unusable_input"), and sources (F, S) int64, each source's frame (the offset's own where
+    none is usable; −1 outside the sequence). Each pair is estimated once, from its earlier frame: the
+    later-to-earlier motion is its inverse, with the points seen from the later frame. `progress(done)` is called
+    after each target, `done` counting pairs at the offsets' own gaps (their total: F − gap per distinct gap).
     """
     count, offsets = len(frames), [int(o) for o in frame_offsets]
     T = np.full((count, len(offsets), 4, 4), np.nan)
     usable = np.zeros((count, len(offsets)), bool)
     points = np.full((count, len(offsets), settings.triangulated, 3), np.nan)
+    sources = np.full((count, len(offsets)), -1, np.int64)
     none = points[0, 0]
-    flags: dict = {}
-    done = 0
-    for gap in sorted({abs(o) for o in offsets}):
-        for earlier in range(count - gap):
-            later = earlier + gap
+    estimated: dict = {}
+
+    def pair(earlier: int, later: int):
+        """(T earlier→later, usable, flag, (points in earlier, in later)), estimated once."""
+        if (earlier, later) not in estimated:
             try:
                 motion = estimate_motion(frames[earlier], frames[later], K[earlier], settings, fov)
-                forward, ok, flag = motion.T_target_to_source, motion.usable, motion.flag
-                seen = motion.points_target, motion.points_source
+                estimated[earlier, later] = (motion.T_target_to_source, motion.usable, motion.flag,
+                                             (motion.points_target, motion.points_source))
             except TwoViewError:
-                forward, ok, flag, seen = np.eye(4), False, "unusable_input", (none, none)
-            flags[flag] = flags.get(flag, 0) + 1
-            for column, offset in enumerate(offsets):
-                if offset == gap:
-                    T[earlier, column], usable[earlier, column], points[earlier, column] = forward, ok, seen[0]
-                elif offset == -gap:
-                    T[later, column], usable[later, column], points[later, column] = np.linalg.inv(forward), ok, seen[1]
-            done += 1
-            if progress is not None:
-                progress(done)
-    return T, usable, points, flags
+                estimated[earlier, later] = (np.eye(4), False, "unusable_input", (none, none))
+        return estimated[earlier, later]
+
+    pairs = sum(count - gap for gap in {abs(o) for o in offsets} if gap < count)
+    chosen_pairs: dict = {}  # (earlier, later) → flag, of the pairs the items use
+    for target in range(count):
+        for column, offset in enumerate(offsets):
+            side = 1 if offset > 0 else -1
+            reach = [target + side * gap for gap in range(abs(offset), abs(offset) + max(settings.max_gap, 1))]
+            reach = [source for source in reach if 0 <= source < count]
+            if not reach:
+                continue
+            chosen = next((source for source in reach if pair(*sorted((target, source)))[1]), reach[0])
+            forward, ok, flag, seen = pair(*sorted((target, chosen)))
+            sources[target, column], usable[target, column] = chosen, ok
+            if chosen > target:
+                T[target, column], points[target, column] = forward, seen[0]
+            else:
+                T[target, column], points[target, column] = np.linalg.inv(forward), seen[1]
+            chosen_pairs[tuple(sorted((target, chosen)))] = flag
+        if progress is not None:
+            progress(round(pairs * (target + 1) / count))
+    flags: dict = {}
+    for flag in chosen_pairs.values():
+        flags[flag] = flags.get(flag, 0) + 1
+    return T, usable, points, flags, sources
 
 
 def cached_sequence_motions(cache_dir, key: str, compute) -> tuple:
-    """`compute()` → (T, usable, points, flags) of `sequence_motions`, stored in `cache_dir/KEY.npz` and read from there
-    when present (written atomically; a file that does not read is recomputed). `key` names the content."""
+    """`compute()` → (T, usable, points, flags, sources) of `sequence_motions`, stored in `cache_dir/KEY.npz` and read
+    from there when present (written atomically; a file that does not read is recomputed). `key` names the content."""
     path = Path(cache_dir) / f"{key}.npz"
     if path.is_file():
         try:
             with np.load(path, allow_pickle=False) as stored:
                 flags = dict(zip(stored["flag_names"].tolist(), stored["flag_counts"].tolist()))
                 return stored["T"], stored["usable"], stored["points"], \
-                    {None if k == "" else k: v for k, v in flags.items()}
+                    {None if k == "" else k: v for k, v in flags.items()}, stored["sources"]
         except (OSError, ValueError, KeyError):
             pass
-    T, usable, points, flags = compute()
+    T, usable, points, flags, sources = compute()
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + f".{os.getpid()}.partial")
     with open(partial, "wb") as out:
-        np.savez(out, T=T, usable=usable, points=points, flag_names=np.array(["" if k is None else k for k in flags], dtype=str),
+        np.savez(out, T=T, usable=usable, points=points, sources=sources, flag_names=np.array(["" if k is None else k for k in flags], dtype=str),
                  flag_counts=np.array(list(flags.values()), np.int64))
     os.replace(partial, path)
-    return T, usable, points, flags
+    return T, usable, points, flags, sources
 
 
 def motion_cache_key(content_digest: str, frame_offsets, size: tuple, perturbation: str, settings) -> str:
