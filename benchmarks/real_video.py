@@ -34,7 +34,7 @@ from monopcc.data.fov import detect_mask, recording_mask
 from monopcc.data.sfm import SfmSettings, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
-from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, sfm_agreement
+from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, rotation_angle_deg, sfm_agreement
 from monopcc.inference.model_file import resolve_model
 from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
@@ -67,7 +67,7 @@ def pair_rows(bag: str, max_gap: int) -> dict:
         for target, column in zip(*np.nonzero(usable)):
             true = np.linalg.inv(frames[sources[target, column]].odom_T_cam) @ frames[target].odom_T_cam
             estimated = T[target, column]
-            rotation.append(np.degrees(np.arccos(np.clip((np.trace(estimated[:3, :3].T @ true[:3, :3]) - 1) / 2, -1, 1))))
+            rotation.append(rotation_angle_deg(estimated[:3, :3].T @ true[:3, :3]))
             cosine = estimated[:3, 3] @ true[:3, 3] / np.linalg.norm(true[:3, 3])
             direction.append(np.degrees(np.arccos(np.clip(cosine, -1, 1))))
     inside = sources >= 0
