@@ -295,6 +295,9 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                 if start + offset in picture_at:
                     pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
                     pred = pred * (ratio if settings.median_scaling else scale)
+                    if mask is not None:  # depth where the scope sees, as depth_node publishes it
+                        outside = cv2.resize(mask.astype(np.uint8), pred.shape[::-1], interpolation=cv2.INTER_NEAREST) == 0
+                        pred[outside] = np.nan
                     result.pictures.append((f"{Path(bag).name}_{start + offset:05d}", frame.image, pred, frame.depth))
         if len(frames) >= 2 and all(f.odom_T_cam is not None for f in frames):
             images = torch.cat(inputs)
