@@ -162,6 +162,12 @@ def read_colmap_empty(tmp_path):
     return read_colmap(folder)
 
 
+@pytest.fixture(scope="module")
+def sfm_cache(tmp_path_factory):
+    """One motion cache for the tests below: the same frames' reconstruction is made once."""
+    return tmp_path_factory.mktemp("cache")
+
+
 def _bag_without_poses(path, truth):
     """The sample frames with their camera info and depth, no pose topic: what SfM motion trains on."""
     with RecordingWriter(path, compressed_images=True, compress=True) as writer:
@@ -171,13 +177,14 @@ def _bag_without_poses(path, truth):
     return path
 
 
-def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tmp_path, monkeypatch):
+def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tmp_path, monkeypatch, sfm_cache):
     """The dataset's SfM motion: the reconstruction's rotation and direction, and points whose z makes the true
     depth give the pair's true translation length (`triangulation_scale`, as training's warps use it)."""
-    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(sfm_cache))
     truth, _ = sample
     bag = _bag_without_poses(tmp_path / "plain", truth)
     data = BagTripletDataset(bag, (-1, 1), 256, 320, two_view=SfmSettings(), depth_topic="/ground_truth/depth",
+                             fov_mask="auto",
                              progress=False)
     assert len(data) == FRAMES - 2 and data.two_view_flags == {None: FRAMES - 1}  # each pair once
     rotation, direction, length = [], [], []
@@ -195,11 +202,11 @@ def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tm
     assert abs(np.median(length) - 1.0) < 0.1, np.percentile(length, (10, 50, 90))
 
 
-def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp_path, monkeypatch):
+def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp_path, monkeypatch, sfm_cache):
     """`monopcc-train --motion sfm --sparse-depth-weight …`: trains on a recording with no pose topic, logs the
     regression and the sparse term, and a second run reuses the cached reconstruction."""
     from training.train import main
-    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(sfm_cache))
     bag = _bag_without_poses(tmp_path / "plain", sample[0])
     common = [str(bag), "--motion", "sfm", "--sparse-depth-weight", "0.1", "--warmup-steps", "2", "--followup-steps",
               "1", "--height", "64", "--width", "96", "--batch-size", "2", "--pose-net-kwargs", '{"width": 16}',
@@ -210,8 +217,8 @@ def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp
     assert steps and all(entry["sparse_depth"] > 0 and entry["pose"] > 0 for entry in steps)
     config = json.loads((tmp_path / "run" / "config.json").read_text())
     assert config["motion_pairs"] == {"usable": FRAMES - 1}
-    cached = sorted((tmp_path / "cache" / "two_view").glob("*.npz"))
-    assert len(cached) == 1
+    cached = sorted((sfm_cache / "two_view").glob("*.npz"))
+    assert len(cached) == 1  # the same frames as the test before: its reconstruction
     written = cached[0].stat().st_mtime_ns
     assert main(common + ["--run-dir", str(tmp_path / "again")]) == 0
     assert cached[0].stat().st_mtime_ns == written
