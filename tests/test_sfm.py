@@ -184,8 +184,7 @@ def test_sfm_pair_motions_give_the_true_rotation_direction_and_length(sample, tm
     truth, _ = sample
     bag = _bag_without_poses(tmp_path / "plain", truth)
     data = BagTripletDataset(bag, (-1, 1), 256, 320, two_view=SfmSettings(), depth_topic="/ground_truth/depth",
-                             fov_mask="auto",
-                             progress=False)
+                             fov_mask="auto", progress=False)
     assert len(data) == FRAMES - 2 and data.two_view_flags == {None: FRAMES - 1}  # each pair once
     rotation, direction, length = [], [], []
     for index in range(0, len(data), 3):
