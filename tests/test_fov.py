@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 import torch
 
-from monopcc.data.fov import (MASK_FILE, FieldOfViewError, detect_mask, read_mask, recording_mask, shape_mask,
+from monopcc.data.fov import (DARK_LEVEL, MASK_FILE, FieldOfViewError, detect_mask, read_mask, recording_mask, shape_mask,
                               write_mask)
 from monopcc.data.synthetic import SyntheticConfig, make_scene, render_frame, write_synthetic_bag
 from monopcc.data.two_view import TwoViewSettings, correspondences, grey_levels
-from monopcc.evaluation.scoring import EvalSettings, evaluate_model
+from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.method.steps import LossConfig, Views, warped_photometric
 
@@ -116,3 +116,27 @@ def test_the_evaluation_counts_only_the_field_of_view(tmp_path):
     for a, b in zip(whole.rows, kept.rows):
         assert b["points"] < a["points"] and b["points"] <= narrow.sum()
     assert cv2.imread(str(tmp_path / "narrow.png")) is not None
+
+
+def test_the_guide_s_slow_circular_renders(tmp_path):
+    """docs/data.md's make_synthetic_set line, as written but for its frame count: sequences inside a circle, in
+    a black frame with no depth there, at a quarter of the drawn speed."""
+    import json
+    import shlex
+
+    from readme import readme_commands
+    from training import make_synthetic_set
+
+    line, = [c for c in readme_commands(".venv/bin/python -m training.make_synthetic_set ") if "--fov-shape" in c]
+    argv = shlex.split(line, comments=True)[3:]
+    argv[argv.index("--eval-frames") + 1] = "2"
+    argv[0] = str(tmp_path / "slow_circle")
+    assert make_synthetic_set.main(argv) == 0
+    scenes = json.loads((tmp_path / "slow_circle" / "scenes.json").read_text())
+    assert len(scenes) == 2 and all(s["fov_shape"] == "circle" for s in scenes.values())
+    drawn = {name: make_synthetic_set.random_config(int(name[-4:]), frames=2).speed for name in scenes}
+    assert all(abs(s["speed"] - 0.25 * drawn[name]) < 1e-12 for name, s in scenes.items())
+    frames = read_sequence(tmp_path / "slow_circle" / "test" / "seq_3000", EvalSettings())
+    inside = shape_mask("circle", *frames[0].image.shape[:2], 0.95)
+    assert (frames[0].image[~inside].max(axis=1) <= DARK_LEVEL).mean() > 0.98  # black but for jpeg's ringing
+    assert np.isnan(frames[0].depth[~inside]).all()
