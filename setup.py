@@ -42,6 +42,7 @@ setup(
             "monopcc-make-synthetic-set = training.make_synthetic_set:main",
             "monopcc-convert = training.convert:main",
             "monopcc-sfm = training.sfm:main",
+            "monopcc-adapt = training.adapt:main",
         ],
     },
 )

@@ -2,6 +2,7 @@
 import dataclasses
 
 import numpy as np
+import pytest
 
 from monopcc.data.synthetic import SyntheticConfig, make_scene, render_frame
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
@@ -59,3 +60,75 @@ def test_the_predicted_shading_is_the_render_s_light():
     falloff_alone = log_spread(falloff(surface_points(depth, inv_K)))
     assert full < 0.1, full  # within about 10 % of one gain at the median pixel
     assert without_falloff > 3 * full and falloff_alone > 1.5 * full, (full, without_falloff, falloff_alone)
+
+
+def _render_batch(frames=3):
+    """The sample bag's first frames as the losses see them: image (B,3,H,W), true depth, inv_K, field of view."""
+    import torch
+
+    from monopcc.geometry import scale_intrinsics
+
+    images, depths, fovs, inv_Ks = [], [], [], []
+    for frame in read_sequence("bags/synthetic_colon", EvalSettings(max_frames=frames)):
+        height, width = frame.depth.shape
+        valid = np.isfinite(frame.depth)
+        images.append(torch.from_numpy(frame.image).permute(2, 0, 1).float() / 255)
+        depths.append(torch.from_numpy(np.where(valid, frame.depth, np.nanmax(frame.depth)))[None].float())
+        fovs.append(torch.from_numpy(valid)[None].float())
+        inv_Ks.append(torch.linalg.inv(scale_intrinsics(torch.tensor(frame.K_normalised).float(), height, width))[0])
+    return torch.stack(images), torch.stack(depths), torch.stack(inv_Ks), torch.stack(fovs)
+
+
+def test_the_shading_loss_prefers_the_true_depth_and_ignores_gain_and_response():
+    """On renders: the true depth's shading explains the image (loss near 0), a flat or inverted depth does not
+    (near 1 or above); a gain leaves the loss unchanged, another response curve nearly; a field of view or an image
+    with no cell that counts gives 0, and the loss has a gradient for the depth."""
+    import torch
+
+    from monopcc.method.light import shading_loss
+
+    image, depth, inv_K, fov = _render_batch()
+    true = float(shading_loss(depth, image, inv_K, fov))
+    flat = depth.median() * (1 + 0.01 * torch.rand(depth.shape, generator=torch.Generator().manual_seed(0)))
+    inverted = depth.median() ** 2 / depth
+    assert true < 0.2, true
+    assert float(shading_loss(flat, image, inv_K, fov)) > 0.8
+    assert float(shading_loss(inverted, image, inv_K, fov)) > 1.0
+    assert float(shading_loss(depth, 0.7 * image, inv_K, fov)) == pytest.approx(true, abs=1e-4)
+    assert float(shading_loss(depth, image ** 1.5, inv_K, fov)) == pytest.approx(true, abs=0.05)
+    assert float(shading_loss(depth, image, inv_K, torch.zeros_like(fov))) == 0.0
+    assert float(shading_loss(depth, torch.ones_like(image), inv_K, fov)) == 0.0  # saturated everywhere
+    bent = inverted.clone().requires_grad_()
+    shading_loss(bent, image, inv_K, fov).backward()
+    assert torch.isfinite(bent.grad).all() and bent.grad.abs().sum() > 0
+
+
+def test_highlights_do_not_move_the_shading_loss():
+    """A specular highlight (saturated pixels) pasted on the image is left out of the cells that count."""
+    import torch
+
+    from monopcc.method.light import shading_loss
+
+    image, depth, inv_K, fov = _render_batch(1)
+    spotted = image.clone()
+    spotted[..., 100:116, 60:90] = 1.0
+    assert float(shading_loss(depth, spotted, inv_K, fov)) == pytest.approx(float(shading_loss(depth, image, inv_K,
+                                                                                                fov)), abs=0.01)
+
+
+def test_training_with_the_shading_loss_logs_it_in_both_phases(tmp_path):
+    """`--shading-weight` through the real CLI on the sample bag: the term is logged in warm-up and follow-up."""
+    import json
+    import subprocess
+    import sys
+
+    run = tmp_path / "run"
+    subprocess.run([sys.executable, "-m", "training.train", "bags/synthetic_colon", "--threads", "1", "--height", "64",
+                    "--width", "64", "--depth-net", "lite", "--depth-net-kwargs", '{"width": 8}', "--pose-net-kwargs",
+                    '{"width": 8}', "--batch-size", "2", "--warmup-steps", "1", "--followup-steps", "1",
+                    "--log-every", "1", "--no-progress", "--shading-weight", "0.1", "--run-dir", str(run)],
+                   check=True, capture_output=True, timeout=300)
+    steps = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    steps = [row for row in steps if row["phase"] in ("warmup", "followup")]
+    assert [row["phase"] for row in steps] == ["warmup", "followup"]
+    assert all(0 < row["shading"] <= 0.2 for row in steps)  # the weight times a loss in [0, 2]

@@ -4,7 +4,8 @@
 
 Every sequence is a scene of its own (`monopcc.data.synthetic.random_config`: tube shape, folds, texture,
 lighting, noise, exposure, camera speed, field of view and image size drawn per seed, from the ranges of
-`--family`: colon by default, or narrow, another endoscope's scenes). The three splits
+`--family`: colon by default; narrow, another endoscope's scenes; sinus and stomach, cavities seen through a
+camera, a field of view and wet tissue drawn per scene as well: `monopcc.data.synthetic.SCENE_FAMILIES`). The three splits
 use disjoint seeds: train 1000+i, val 2000+i, test 3000+i (`--seed-offset` shifts all three). Written:
 OUT/{train,val,test}/seq_NNNN (compressed mcap bags), OUT/data.yaml (train + val, for `monopcc-train
 --data`), OUT/scenes.json (every sequence's resolved settings). Existing sequences are kept, so an
@@ -45,14 +46,17 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--family", choices=sorted(SCENE_FAMILIES), default="colon",
                         help="the scene family the sequences are drawn from (monopcc.data.synthetic.SCENE_FAMILIES)")
     parser.add_argument("--workers", type=int, default=1, help="processes rendering frames")
-    parser.add_argument("--fov-shape", choices=FIELD_OF_VIEW_SHAPES, default="full",
+    parser.add_argument("--fov-shape", choices=FIELD_OF_VIEW_SHAPES,
                         help="render every sequence inside this field of view, in a black frame (a real endoscope's "
-                             "circle, octagon or rounded rectangle)")
-    parser.add_argument("--fov-extent", type=float, default=0.95, help="the field of view's height ÷ the image's "
-                                                                       "(above 1 the shape is cropped by the sensor)")
+                             "circle, octagon or rounded rectangle; default: the family's, full for colon and narrow)")
+    parser.add_argument("--fov-extent", type=float, help="with --fov-shape: the field of view's height ÷ the image's "
+                                                         "(above 1 the shape is cropped by the sensor; default 0.95)")
     parser.add_argument("--speed-scale", type=float, default=1.0,
                         help="× every sequence's drawn camera speed (e.g. 0.25: the slow motion of a hand-held scope)")
-    return parser.parse_args(argv)
+    args = parser.parse_args(argv)
+    if args.fov_extent is not None and not args.fov_shape:
+        parser.error("--fov-extent needs --fov-shape")
+    return args
 
 
 def main(argv=None) -> int:
@@ -66,8 +70,10 @@ def main(argv=None) -> int:
                                    family=args.family)
             if args.image_size:
                 config = dataclasses.replace(config, width=args.image_size[0], height=args.image_size[1])
-            config = dataclasses.replace(config, fov_shape=args.fov_shape, fov_extent=args.fov_extent,
-                                         speed=config.speed * args.speed_scale)
+            if args.fov_shape:
+                config = dataclasses.replace(config, fov_shape=args.fov_shape,
+                                             fov_extent=0.95 if args.fov_extent is None else args.fov_extent)
+            config = dataclasses.replace(config, speed=config.speed * args.speed_scale)
             plan.append((split, args.output / split / f"seq_{seed:04d}", config))
     args.output.mkdir(parents=True, exist_ok=True)
     scenes = {str(path.relative_to(args.output)): dataclasses.asdict(config) for _, path, config in plan}

@@ -89,6 +89,8 @@ HELP = {
                      "move with the PoseNet's motion (posenet) or are left out (skip)",
     "sparse_depth_weight": "with --motion sfm: weight of the scale-invariant loss that pulls the depth's shape "
                            "toward the reconstruction's points (0: none)",
+    "shading_weight": "weight of the loss that asks the depth's shading under the endoscope's light (cos θ/d²) "
+                      "to explain the image up to albedo, gain, response and spot profile; any motion (0: none)",
     "odometry_scale": "with --motion odometry: metres of odometry translation per model depth unit (the exported "
                       "metric_scale); pick it so the scene's depths lie well inside --min-depth … --max-depth",
     "depth_net": "lite (ResNet18), efficientnet_lite0 or monovit (MPViT-small)",
@@ -96,6 +98,13 @@ HELP = {
     "pose_net_kwargs": "JSON dict passed to PoseNet, e.g. '{\"encoder\": \"efficientnet_lite0\"}'",
     "checkpoint_every": "steps between checkpoints",
     "validate_every": "steps between validations (0: only at the end)",
+    "validation": "what validation measures: depth (Abs Rel on the validation bags' ground truth) or photometric "
+                  "(the warm-up objective's photometric error with the run's motion: no truth needed)",
+    "early_stop_patience": "stop after this many validations without a better score and export the best "
+                           "validation's networks (0: never)",
+    "jitter": "JSON overrides of the colour jitter on the networks' inputs (brightness, contrast, saturation, hue, "
+              "gamma), e.g. '{\"brightness\": 0.8, \"contrast\": 0.8, \"gamma\": 1.0}'; the losses see the "
+              "unchanged images",
     "gt_max_depth": "ground-truth cap for validation, metres",
     "autocast_bf16": "bfloat16 autocast for the networks",
     "device": "cpu, cuda or cuda:N (under torchrun: cuda uses the local rank)",

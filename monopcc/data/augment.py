@@ -13,24 +13,29 @@ import torch
 
 @dataclass(frozen=True)
 class ColourJitter:
-    """Factors for brightness, contrast and saturation (× around 1) and a hue shift (fraction of a turn)."""
+    """Factors for brightness (a gain), contrast and saturation (× around 1), a hue shift (fraction of a turn) and
+    a gamma (the image to that power: another camera response)."""
 
     brightness: float = 1.0
     contrast: float = 1.0
     saturation: float = 1.0
     hue: float = 0.0
+    gamma: float = 1.0
 
     @classmethod
-    def draw(cls, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2, hue: float = 0.1
-             ) -> "ColourJitter":
-        """Uniform draws in [1 − b, 1 + b], [1 − c, 1 + c], [1 − s, 1 + s] and [−hue, hue]."""
-        u = torch.rand(4).tolist()
+    def draw(cls, brightness: float = 0.2, contrast: float = 0.2, saturation: float = 0.2, hue: float = 0.1,
+             gamma: float = 0.0) -> "ColourJitter":
+        """Uniform draws in [1 − b, 1 + b], [1 − c, 1 + c], [1 − s, 1 + s] and [−hue, hue]; the gamma log-uniform
+        in [1 / (1 + gamma), 1 + gamma]. Brightness and contrast 0.8 and gamma 1 cover a 5× gain, a 5× loss of
+        contrast and responses from √ to square: the training's photometric robustness (docs/training.md)."""
+        u = torch.rand(5).tolist()
         return cls(1 + brightness * (2 * u[0] - 1), 1 + contrast * (2 * u[1] - 1),
-                   1 + saturation * (2 * u[2] - 1), hue * (2 * u[3] - 1))
+                   1 + saturation * (2 * u[2] - 1), hue * (2 * u[3] - 1), float((1 + gamma) ** (2 * u[4] - 1)))
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         """Jitter one `(H, W, 3)` float32 image in [0, 1]."""
-        out = np.clip(image * self.brightness, 0, 1)
+        out = image ** np.float32(self.gamma) if self.gamma != 1.0 else image
+        out = np.clip(out * self.brightness, 0, 1)
         gray = out @ np.array([0.299, 0.587, 0.114], np.float32)
         out = np.clip((out - gray.mean()) * self.contrast + gray.mean(), 0, 1)
         gray = (out @ np.array([0.299, 0.587, 0.114], np.float32))[..., None]

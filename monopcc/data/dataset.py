@@ -331,6 +331,20 @@ class BagTripletDataset(Dataset):
             valid &= self.bags[bag].two_view[1].all(axis=1)
         return np.stack([np.full(valid.sum(), bag), frames[valid]], axis=1)
 
+    def keep_span(self, start: float, stop: float) -> "BagTripletDataset":
+        """Keep only the items whose target and sources all lie in the fraction [start, stop) of their bag's frames
+        (in time order): two spans that do not overlap share no frame. Returns self; ValueError if none is left."""
+        kept = []
+        for bag, frame in self.samples:
+            count = len(self.bags[bag].stamps)
+            frames = np.concatenate([[frame], self.source_frames(bag)[frame]])
+            kept.append(bool(((frames >= start * count) & (frames < stop * count)).all()))
+        if not any(kept):
+            raise ValueError(f"no item lies within the fraction [{start:g}, {stop:g}) of its bag: "
+                             + ", ".join(f"{b.path} ({len(b.stamps)} frames)" for b in self.bags))
+        self.samples = self.samples[np.array(kept)]
+        return self
+
     # ------------------------------------------------------------------------------------------ reading
     def __len__(self) -> int:
         return len(self.samples)

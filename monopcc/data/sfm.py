@@ -156,9 +156,10 @@ def sparse_depth_map(points: np.ndarray, height: int, width: int) -> np.ndarray:
     depth = np.zeros((height, width), np.float32)
     if len(points) == 0:
         return depth
+    points = points[np.isfinite(points).all(axis=1)]
     u, v = np.rint(points[:, 0]).astype(int), np.rint(points[:, 1]).astype(int)
     z = points[:, 2].astype(np.float32)
-    keep = (u >= 0) & (u < width) & (v >= 0) & (v < height) & np.isfinite(z) & (z > 0)
+    keep = (u >= 0) & (u < width) & (v >= 0) & (v < height) & (z > 0)
     order = np.argsort(-z[keep])  # far first, so the nearest is written last
     depth[v[keep][order], u[keep][order]] = z[keep][order]
     return depth
@@ -369,11 +370,14 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.max_num_features = settings.max_features
         extraction.sift.peak_threshold = settings.peak_threshold
-        chunk = 16
+        chunk = 16  # images per call, for the progress; every call after the first adds to the first's camera
         for start in range(0, len(names), chunk):
             pycolmap.extract_features(database, images, image_names=names[start:start + chunk],
                                       camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                       extraction_options=extraction, device=pycolmap.Device.cpu)
+            if start == 0:
+                with pycolmap.Database.open(database) as opened:
+                    reader.existing_camera_id = opened.read_all_cameras()[0].camera_id
             report("features", min(start + chunk, len(names)), len(names))
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = settings.overlap

@@ -145,7 +145,7 @@ def build_dataset(sources: list, config, augment: bool, ground_truth: bool = Fal
     datasets = [BagTripletDataset(paths, frame_offsets=tuple(config.loss.frame_offsets), height=config.height,
                                   width=config.width, augment=augment, perturbation=perturbation,
                                   require_poses=motion == "odometry", two_view=two_view,
-                                  require_motion=flow and config.loss.flow_fallback == "skip",
+                                  require_motion=flow and config.loss.flow_fallback == "skip", jitter=config.jitter,
                                   fov_mask=None if config.fov_mask == "none" else config.fov_mask,
                                   progress=config.progress, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]

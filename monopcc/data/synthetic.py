@@ -58,6 +58,13 @@ class SyntheticConfig:
     vignetting: float = 0.45
     fov_shape: str = "full"       # the optics' field of view in a black frame (`monopcc.data.fov.SHAPES`)
     fov_extent: float = 0.95      # its height ÷ the image's (`monopcc.data.fov.shape_mask`)
+    # The camera and the wet tissue (`APPEARANCE_RANGES`; the defaults leave them out):
+    wetness: float = 0.0          # patches of wet mucosa fixed to the wall, up to (1 + 3·wetness) × the specular
+    mucus: float = 0.0            # opacity of pale glossy mucus strands on the wall
+    response_gamma: float = 2.2   # the camera's response: image = radiance^(1/response_gamma)
+    white_balance: tuple = (1.0, 1.0, 1.0)  # per-channel gains of the light's colour and the sensor
+    motion_blur: float = 0.0      # px: the longest blur along a per-frame direction (hand-held motion)
+    jpeg_quality: int = 0         # the recording's JPEG compression (0: none)
     start_stamp_ns: int = 1_700_000_000_000_000_000
 
     def __post_init__(self):
@@ -68,6 +75,11 @@ class SyntheticConfig:
         if self.fov_shape not in FIELD_OF_VIEW_SHAPES or not 0.2 <= self.fov_extent <= 1.5:
             raise ValueError(f"fov_shape must be one of {FIELD_OF_VIEW_SHAPES} and fov_extent in [0.2, 1.5], got "
                              f"{self.fov_shape!r}, {self.fov_extent}")
+        if not (self.wetness >= 0 and 0 <= self.mucus <= 1 and self.response_gamma > 0 and self.motion_blur >= 0
+                and len(self.white_balance) == 3 and min(self.white_balance) > 0
+                and (self.jpeg_quality == 0 or 1 <= self.jpeg_quality <= 100)):
+            raise ValueError("wetness ≥ 0, mucus in [0, 1], response_gamma > 0, motion_blur ≥ 0, three positive "
+                             f"white_balance gains and jpeg_quality 0 or 1..100 needed: {self}")
 
     @property
     def K(self) -> np.ndarray:
@@ -123,7 +135,8 @@ class Tube:
         folds = self.fold_depth * semilunar * np.exp(-0.5 * (offset / self.fold_width) ** 2)
         bumps = _remap_points(self.bump_map, (z - self.bump_z0) / self.bump_dz,
                               np.mod(theta, 2 * np.pi) * (self.bump_map.shape[0] / (2 * np.pi)), cv2.INTER_CUBIC)
-        return self.radius * (swell - folds) + bumps.reshape(np.shape(z))
+        # at least a tenth of the radius, where a high fold would otherwise close the lumen across the camera's path
+        return self.radius * np.maximum(swell - folds, 0.1) + bumps.reshape(np.shape(z))
 
 
 @dataclass
@@ -283,6 +296,15 @@ class Mucosa:
     levels: list
     z0: float
     texel: float
+    sheen: np.ndarray | None = None  # (n_θ/8, n_z/8) float32 ≥ 1: the specular's factor (wet patches, mucus)
+
+    def specular_factor(self, z: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """(N,) the specular's factor at wall points: 1 on dry mucosa."""
+        if self.sheen is None:
+            return np.ones(len(z), np.float32)
+        u = ((z - self.z0) / (8 * self.texel)).astype(np.float32)
+        v = (np.mod(theta, 2 * np.pi) / (2 * np.pi) * self.sheen.shape[0]).astype(np.float32)
+        return _remap_points(self.sheen, u, v)
 
     def sample(self, z: np.ndarray, theta: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         """Albedo (N, 3) at wall points, blended across mip levels by the pixel footprint (metres)."""
@@ -350,9 +372,10 @@ def vessel_network(noise: np.ndarray, width: float) -> np.ndarray:
 
 def make_mucosa(rng: np.random.Generator, z0: float, length: float, radius: float, texel: float = 1.2e-4,
                 levels: int = 6, colour: tuple = (0.80, 0.42, 0.34), vessel_strength: float = 1.0,
-                contrast: float = 1.0) -> Mucosa:
+                contrast: float = 1.0, wetness: float = 0.0, mucus: float = 0.0) -> Mucosa:
     """A mucosa albedo in tube coordinates: a base `colour` with several scales of noise (× `contrast`),
-    vessels (opacity × `vessel_strength`) and blotches."""
+    vessels (opacity × `vessel_strength`) and blotches; with `wetness` or `mucus`, a sheen map of wet patches
+    and pale glossy strands (drawn after the albedo, so a dry scene's albedo is the same for its seed)."""
     n_z = int(np.ceil(length / texel / 64) * 64)
     n_theta = int(np.ceil(2 * np.pi * radius / texel / 64) * 64)
     shape = (n_theta, n_z)
@@ -372,12 +395,22 @@ def make_mucosa(rng: np.random.Generator, z0: float, length: float, radius: floa
         patchy = np.clip(band_noise(rng, shape, 3 * mm, 12 * mm) - 0.2, 0, 1)
         alpha = np.clip(vessel_strength * strength * lines * patchy, 0, 1)[..., None].astype(np.float32)
         texture = texture * (1 - alpha) + vessel_colour * alpha
+    sheen = None
+    if wetness > 0 or mucus > 0:
+        coarse = (shape[0] // 8, shape[1] // 8)
+        wet = np.clip(band_noise(rng, coarse, 0.5 * mm, 4 * mm), 0, None)
+        strands = vessel_network(band_noise(rng, shape, 2 * mm, 8 * mm), 3.0) \
+            * np.clip(band_noise(rng, shape, 4 * mm, 16 * mm) - 0.8, 0, 1)
+        alpha = np.clip(mucus * strands, 0, 1)[..., None].astype(np.float32)
+        texture = texture * (1 - alpha) + np.array([0.90, 0.86, 0.72], np.float32) * alpha
+        strands_coarse = cv2.resize(strands.astype(np.float32), coarse[::-1], interpolation=cv2.INTER_AREA)
+        sheen = (1 + 3 * wetness * np.clip(wet - 0.3, 0, 1) + 4 * mucus * strands_coarse).astype(np.float32)
     texture = np.clip(texture, 0.02, 1.0).astype(np.float32)
     mips = [texture]
     for _ in range(levels - 1):
         mips.append(cv2.resize(mips[-1], (mips[-1].shape[1] // 2, mips[-1].shape[0] // 2),
                                interpolation=cv2.INTER_AREA))
-    return Mucosa(levels=mips, z0=z0, texel=texel)
+    return Mucosa(levels=mips, z0=z0, texel=texel, sheen=sheen)
 
 
 # ----------------------------------------------------------------------------------------- trajectory
@@ -435,8 +468,8 @@ def _euler(yaw: float, pitch: float, roll: float) -> np.ndarray:
 
 # -------------------------------------------------------------------------------------------- shading
 def shade(albedo: np.ndarray, normals: np.ndarray, to_camera: np.ndarray, distance: np.ndarray,
-          light_power: float, specular: float = 0.25, shininess: float = 40.0, falloff: float = 2.0) -> np.ndarray:
-    """Linear radiance (N, 3) under a point light at the camera.
+          light_power: float, specular=0.25, shininess: float = 40.0, falloff: float = 2.0) -> np.ndarray:
+    """Linear radiance (N, 3) under a point light at the camera; `specular` a number or (N,) per point.
 
     Lambert (albedo·cos) plus Blinn–Phong (with the light at the eye the half vector is the view vector),
     both × light_power / distance^falloff (2: inverse square, at the sample scene's 1.8 cm radius).
@@ -444,7 +477,7 @@ def shade(albedo: np.ndarray, normals: np.ndarray, to_camera: np.ndarray, distan
     cos = np.clip(np.sum(normals * to_camera, axis=1), 0.0, 1.0)
     # other exponents than 2 keep the radiance at 1.8 cm where the inverse square puts it
     irradiance = (light_power / distance ** 2 * (0.018 / distance) ** (falloff - 2.0))[:, None]
-    return irradiance * (albedo * cos[:, None] + specular * cos[:, None] ** shininess)
+    return irradiance * (albedo * cos[:, None] + np.reshape(specular, (-1, 1)) * cos[:, None] ** shininess)
 
 
 def vignetting(height: int, width: int, strength: float = 0.45) -> np.ndarray:
@@ -454,11 +487,30 @@ def vignetting(height: int, width: int, strength: float = 0.45) -> np.ndarray:
     return (1.0 - strength * r2 / 2.0).astype(np.float32)
 
 
-def sensor_response(radiance: np.ndarray, rng: np.random.Generator, noise_std: float) -> np.ndarray:
-    """Linear radiance (H, W, 3) → uint8 sRGB-like image: shot and read noise, clipping, gamma 1/2.2."""
+def sensor_response(radiance: np.ndarray, rng: np.random.Generator, noise_std: float, gamma: float = 2.2
+                    ) -> np.ndarray:
+    """Linear radiance (H, W, 3) → uint8 sRGB-like image: shot and read noise, clipping, response 1/`gamma`."""
     signal = np.clip(radiance, 0.0, None)
     noisy = signal + rng.standard_normal(signal.shape) * noise_std * (0.5 + np.sqrt(signal))
-    return np.round(255.0 * np.clip(noisy, 0.0, 1.0) ** (1 / 2.2)).astype(np.uint8)
+    return np.round(255.0 * np.clip(noisy, 0.0, 1.0) ** (1 / gamma)).astype(np.uint8)
+
+
+def motion_blur(radiance: np.ndarray, length: float, angle: float) -> np.ndarray:
+    """Linear radiance (H, W, 3) averaged along a line of `length` px at `angle` radians (no blur below 1 px)."""
+    if length < 1.0:
+        return radiance
+    size = int(np.ceil(length)) | 1
+    kernel = np.zeros((size, size), np.float32)
+    centre, half = size // 2, length / 2
+    for t in np.linspace(-half, half, 4 * size):
+        kernel[int(round(centre + t * np.sin(angle))), int(round(centre + t * np.cos(angle)))] = 1.0
+    return cv2.filter2D(radiance, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
+
+
+def jpeg_roundtrip(image: np.ndarray, quality: int) -> np.ndarray:
+    """(H, W, 3) uint8 RGB through JPEG at `quality` and back: a recording's compression."""
+    ok, data = cv2.imencode(".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    return cv2.cvtColor(cv2.imdecode(data, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
 
 # ------------------------------------------------------------------------------- brightness (MonoPCC)
@@ -529,7 +581,8 @@ def make_scene(config: SyntheticConfig) -> Scene:
     world_T_cam = camera_trajectory(stream(1), tube, config.frames, config.fps, config.speed)
     gains = exposure_gains(stream(2), config.frames, config.fps, config.exposure_variation)
     mucosa = make_mucosa(stream(3), z_start, z_end - z_start, config.radius, colour=config.texture_colour,
-                         vessel_strength=config.vessel_strength, contrast=config.texture_contrast)
+                         vessel_strength=config.vessel_strength, contrast=config.texture_contrast,
+                         wetness=config.wetness, mucus=config.mucus)
     field = TubeField.tabulate(tube)
     v, u = np.mgrid[0:config.height, 0:config.width]
     pixels = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
@@ -561,10 +614,18 @@ def render_frame(scene: Scene, index: int) -> Frame:
     # the lumen fades to black before t_far, so the end of the ray cast leaves no edge in the image
     fade = np.clip((t_far - t[hit]) / (0.3 * config.max_depth), 0.0, 1.0)[:, None]
     light_power = config.light_power * config.radius ** 2 * scene.gains[index]
-    radiance[hit] = fade * shade(albedo, normals, to_camera, distance, light_power, config.specular,
-                                 config.shininess, config.falloff)
+    specular = config.specular * scene.mucosa.specular_factor(z, theta)
+    radiance[hit] = fade * shade(albedo, normals, to_camera, distance, light_power, specular, config.shininess,
+                                 config.falloff)
     radiance = radiance.reshape(config.height, config.width, 3) * scene.vignette[..., None]
-    image = perturb_brightness(sensor_response(radiance, rng, config.noise_std), config.perturbation, rng)
+    radiance *= np.asarray(config.white_balance, np.float32)
+    if config.motion_blur > 0:
+        blur = np.random.default_rng([config.seed, 2, index]).uniform(size=2)
+        radiance = motion_blur(radiance, config.motion_blur * blur[0], np.pi * blur[1])
+    image = sensor_response(radiance, rng, config.noise_std, config.response_gamma)
+    if config.jpeg_quality:
+        image = jpeg_roundtrip(image, config.jpeg_quality)
+    image = perturb_brightness(image, config.perturbation, rng)
     depth = t.reshape(config.height, config.width).astype(np.float32)
     depth[~(depth <= config.max_depth)] = np.nan
     image[~scene.field_of_view] = 0  # the black frame around the optics' field of view: no scene, no depth
@@ -636,15 +697,26 @@ IMAGE_SIZES = ((320, 256), (256, 208), (288, 224), (240, 192))  # (width, height
 FOCAL_RANGE = (0.6, 1.05)  # fx / W; fy follows from square pixels and the image's aspect
 
 
+# What each stands for in real video: wet mucosa and mucus give clustered specular highlights that move with the
+# tissue; the response curve, the white balance, JPEG and motion blur are the camera and the recording's; the
+# field of view is the scope's optics in a black frame (`monopcc.data.fov.SHAPES`, its extent the second range).
+APPEARANCE_RANGES = {
+    "wetness": (0.0, 1.5), "mucus": (0.0, 0.6), "response_gamma": (1.6, 2.8), "white_balance": (0.8, 1.2),
+    "motion_blur": (0.0, 4.0), "jpeg_quality": (35, 95), "fov": (("full", "circle", "octagon", "rounded"), (0.8, 1.1)),
+}
+
+
 @dataclass(frozen=True)
 class SceneFamily:
     """What `random_config` draws a scene from: per-setting ranges (`SCENE_RANGES` layout), texture base
-    colours, image sizes (width, height) and the range of fx / W."""
+    colours, image sizes (width, height), the range of fx / W and the camera's and wet tissue's ranges
+    (`APPEARANCE_RANGES` layout; empty: the renderer's defaults, dry tissue through an ideal camera)."""
 
     ranges: dict
     textures: dict
     image_sizes: tuple
     focal_range: tuple
+    appearance: dict = field(default_factory=dict)
 
 
 # A second family stands in for another endoscope and organ: narrower lumens, light that falls off faster,
@@ -656,6 +728,19 @@ SCENE_FAMILIES = {
          "light_power": (0.8, 2.4), "speed": (0.006, 0.02), "vignetting": (0.4, 0.8), "fold_height": (0.3, 0.8)},
         {"ivory": (0.88, 0.74, 0.62), "purple": (0.62, 0.36, 0.45), "orange": (0.86, 0.48, 0.26)},
         ((256, 256), (224, 224)), (0.42, 0.58)),
+    # Cavities whose walls fill the view (sinus, bladder-like): a narrow, sharply bending lumen with bulging folds
+    # close to the scope, slow hand-held motion, wet tissue, a camera and a field of view drawn per scene.
+    "sinus": SceneFamily(
+        {**SCENE_RANGES, "radius": (0.005, 0.011), "bend": (1.5, 3.5), "fold_spacing": (0.4, 1.0),
+         "fold_height": (0.8, 1.5), "speed": (0.004, 0.014), "specular": (0.2, 0.8), "shininess": (20.0, 120.0),
+         "light_power": (1.5, 4.0), "texture_contrast": (0.3, 1.0), "vessel_strength": (0.2, 1.0)},
+        {**TEXTURE_FAMILIES, "ivory": (0.88, 0.74, 0.62)}, ((320, 256), (320, 240), (256, 256)), (0.45, 0.8),
+        APPEARANCE_RANGES),
+    # A wide cavity with dense high folds (stomach-like rugae), the same camera and tissue draws.
+    "stomach": SceneFamily(
+        {**SCENE_RANGES, "radius": (0.026, 0.04), "fold_spacing": (0.35, 0.7), "fold_height": (1.0, 1.6),
+         "speed": (0.008, 0.025), "specular": (0.2, 0.8), "light_power": (1.6, 4.0)},
+        TEXTURE_FAMILIES, IMAGE_SIZES, (0.5, 0.9), APPEARANCE_RANGES),
 }
 
 
@@ -682,4 +767,20 @@ def random_config(seed: int, frames: int = 150, perturbation: str = "none", fps:
     fy = fx * width / height
     K = ((fx, 0.0, rng.uniform(0.47, 0.53)), (0.0, fy, rng.uniform(0.47, 0.53)), (0.0, 0.0, 1.0))
     return SyntheticConfig(width=width, height=height, frames=frames, fps=fps, seed=seed, K_normalised=K,
-                           perturbation=perturbation, max_depth=max_depth, texture_colour=colour, **values)
+                           perturbation=perturbation, max_depth=max_depth, texture_colour=colour, **values,
+                           **random_appearance(rng, scenes.appearance))
+
+
+def random_appearance(rng: np.random.Generator, ranges: dict) -> dict:
+    """The `SyntheticConfig` settings of the camera and the wet tissue drawn uniformly from `ranges`
+    (`APPEARANCE_RANGES` layout: the white balance's two ranges are the red and blue gains against green; JPEG in
+    one scene of four is off; the field of view's shape uniform, its extent uniform); {} for no ranges."""
+    if not ranges:
+        return {}
+    draw = {name: float(rng.uniform(*ranges[name])) for name in ("wetness", "mucus", "response_gamma", "motion_blur")}
+    red, blue = rng.uniform(*ranges["white_balance"], size=2)
+    quality = int(rng.integers(ranges["jpeg_quality"][0], ranges["jpeg_quality"][1] + 1))
+    shapes, extent = ranges["fov"]
+    return {**draw, "white_balance": (float(red), 1.0, float(blue)),
+            "jpeg_quality": quality if rng.random() < 0.75 else 0,
+            "fov_shape": str(shapes[rng.integers(len(shapes))]), "fov_extent": float(rng.uniform(*extent))}

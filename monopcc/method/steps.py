@@ -45,6 +45,7 @@ import torch.nn.functional as F
 
 from monopcc.geometry import backproject, disp_to_depth, invert_pose, project, sample, triangulation_scale
 from monopcc.method.cycle import warp_features, warp_target_to_source
+from monopcc.method.light import shading_loss
 from monopcc.method.losses import (affine_brightness_transform, min_reprojection, perceptual_loss, photometric_error,
                                    pose_regression_loss, scale_anchor_loss, smoothness_loss, sparse_depth_loss)
 from monopcc.networks.pose import poses_target_to_sources
@@ -86,7 +87,8 @@ class LossConfig:
     ("posenet"). scale_anchor: with flow and a triangulated length, where the warps leave the depth's global
     scale free, the weight of `scale_anchor_loss` towards the middle of the range, √(min_depth · max_depth) (0:
     the scale drifts; measured in benchmarks/RESULTS.md). sparse_depth_weight: with "sfm", the weight of
-    `sparse_depth_loss` on the reconstruction's points in the target (0: off).
+    `sparse_depth_loss` on the reconstruction's points in the target (0: off). shading_weight: both phases add
+    `monopcc.method.light.shading_loss` of D_t against I_t, with any motion (0: off).
     """
 
     frame_offsets: tuple = (-1, 1)
@@ -113,6 +115,7 @@ class LossConfig:
     flow_length: str = "triangulation"  # measured: far better than the PoseNet's length (benchmarks/RESULTS.md)
     scale_anchor: float = 0.1
     sparse_depth_weight: float = 0.0
+    shading_weight: float = 0.0
 
     def __post_init__(self):
         checks = {
@@ -125,6 +128,7 @@ class LossConfig:
             "source_reduction": (self.source_reduction in SOURCE_REDUCTIONS, f"one of {SOURCE_REDUCTIONS}"),
             "pcp_weight": (_number(self.pcp_weight) and self.pcp_weight >= 0, "zero or more"),
             "scale_anchor": (_number(self.scale_anchor) and self.scale_anchor >= 0, "zero or more"),
+            "shading_weight": (_number(self.shading_weight) and self.shading_weight >= 0, "zero or more"),
             "sparse_depth_weight": (_number(self.sparse_depth_weight) and self.sparse_depth_weight >= 0
                                     and (self.sparse_depth_weight == 0 or self.motion == "sfm"),
                                     "zero or more, and zero unless motion is sfm (the points are the reconstruction's)"),
@@ -350,6 +354,14 @@ def warp_motion(pose_net, views: Views, batch: dict, depth: torch.Tensor, config
     return T_warp, terms
 
 
+def depth_terms(views: Views, depth: torch.Tensor, config: LossConfig) -> dict:
+    """The loss terms (tensors) on D_t (B,1,H,W) alone, whatever the motion: with `shading_weight`, the
+    weighted `shading_loss` against the unaugmented I_t ("shading")."""
+    if config.shading_weight == 0:
+        return {}
+    return {"shading": config.shading_weight * shading_loss(depth, views.target, views.inv_K, views.fov)}
+
+
 def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     """One warm-up step's losses: {"loss": scalar tensor to back-propagate, plus float logs}."""
     views = views_from_batch(batch, config)
@@ -357,6 +369,7 @@ def warmup_losses(depth_net, pose_net, batch: dict, config: LossConfig) -> dict:
     disparities = depth_net(views.target_aug)
     depths = full_resolution_depths(disparities, height, width, config)
     T_target_to_sources, terms = warp_motion(pose_net, views, batch, depths[0], config)
+    terms |= depth_terms(views, depths[0], config)
     photometric, kept = forward_photometric(views, depths, T_target_to_sources, config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     return _step_result(photometric + smoothness + sum(terms.values()), photometric=photometric,
@@ -407,6 +420,7 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     disparities = depth_net.decoder(target_features)
     depths = full_resolution_depths(disparities, height, width, config)
     T_target_to_sources, motion_terms = warp_motion(pose_net, views, batch, depths[0], config)
+    motion_terms |= depth_terms(views, depths[0], config)
     smoothness = config.smoothness_weight * multiscale_smoothness(disparities, views.target)
     if not config.cycle:
         photometric, _ = forward_photometric(views, depths, T_target_to_sources, config)

@@ -62,12 +62,15 @@ def list_checkpoints(run_dir: str | Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if _NAME.match(p.name))
 
 
-def save_checkpoint(run_dir: str | Path, step: int, state: dict, keep: int = 2) -> Path:
-    """Write `state` atomically as the checkpoint of `step`, then delete all but the newest `keep`."""
+def save_checkpoint(run_dir: str | Path, step: int, state: dict, keep: int = 2, keep_step: int | None = None) -> Path:
+    """Write `state` atomically as the checkpoint of `step`, then delete all but the newest `keep` (and that of
+    `keep_step`: the best validation's)."""
     path = checkpoint_path(run_dir, step)
     atomic_torch_save(state, path)
+    kept = None if keep_step is None else checkpoint_path(run_dir, keep_step)
     for old in list_checkpoints(run_dir)[:-keep] if keep > 0 else []:
-        old.unlink(missing_ok=True)
+        if old != kept:
+            old.unlink(missing_ok=True)
     for stale in path.parent.glob(".step_*.tmp"):  # left by a writer killed mid-write (one writer per run)
         stale.unlink(missing_ok=True)
     return path

@@ -14,6 +14,7 @@ from monopcc.method.steps import LossConfig
 
 
 EMA_REFRESHES = ("every", "validation")
+VALIDATIONS = ("depth", "photometric")
 
 
 @dataclass
@@ -33,6 +34,9 @@ class TrainConfig:
     # frame its images share; the whole frame where there is none), a mask image, or "none".
     fov_mask: str = "auto"
     batch_size: int = 12
+    # Overrides of the colour jitter's ranges on the networks' inputs (`monopcc.data.augment.ColourJitter.draw`:
+    # brightness, contrast, saturation, hue, gamma), e.g. {"brightness": 0.8, "contrast": 0.8, "gamma": 1.0}.
+    jitter: dict = field(default_factory=dict)
     num_workers: int = 0
     depth_net: str = "lite"
     depth_net_kwargs: dict = field(default_factory=dict)
@@ -68,6 +72,12 @@ class TrainConfig:
     keep_checkpoints: int = 2
     validate_every: int = 1000
     validate_frames: int = 64
+    # What validation measures: "depth" (Abs Rel against the validation bags' ground truth) or "photometric" (the
+    # warm-up objective's photometric error on validation triplets, with the run's motion: no truth needed).
+    validation: str = "depth"
+    # Stop after this many validations without a better score (Abs Rel, or the photometric error) and export the
+    # networks of the best one (0: never stop early).
+    early_stop_patience: int = 0
     gt_min_depth: float = 1e-3
     gt_max_depth: float = math.inf
     log_every: int = 10
@@ -89,6 +99,10 @@ class TrainConfig:
                 valid = False
             if not valid:
                 raise ValueError(f"training setting {name} must be {must_be}, got {value!r}")
+        if self.validation not in VALIDATIONS:
+            raise ValueError(f"training setting validation must be one of {VALIDATIONS}, got {self.validation!r}")
+        if self.early_stop_patience and not self.validate_every:
+            raise ValueError("early_stop_patience counts validations: validate_every must be positive")
         if self.ema_refresh not in EMA_REFRESHES:
             raise ValueError(f"training setting ema_refresh must be one of {EMA_REFRESHES}, got {self.ema_refresh!r}")
         if self.initial_depth is not None and not self.loss.min_depth < self.initial_depth < self.loss.max_depth:
@@ -158,6 +172,7 @@ def _non_negative(value) -> bool:
 
 
 # setting → (test, what the error says it must be); booleans and strings are checked where they are used
+JITTER_RANGES = {"brightness": 1.0, "contrast": 1.0, "saturation": 1.0, "hue": 0.5, "gamma": 3.0}  # largest each
 _SETTING_LIMITS = {
     **{name: (lambda v: isinstance(v, int) and v > 0 and v % 32 == 0, "a positive multiple of 32")
        for name in ("height", "width")},
@@ -166,12 +181,15 @@ _SETTING_LIMITS = {
                     "log_every", "epoch_steps", "max_steps")},
     **{name: (lambda v: isinstance(v, int) and v >= 0, "a non-negative integer")
        for name in ("num_workers", "warmup_steps", "followup_steps", "validate_every", "keep_checkpoints",
-                    "lr_cooldown_steps")},
+                    "lr_cooldown_steps", "early_stop_patience")},
     **{name: (_positive, "positive") for name in ("lr_depth_encoder", "lr_rest", "lr_pose", "lr_followup",
                                                     "gt_max_depth", "initial_depth")},
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",
                                                           "gt_min_depth")},
     "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
     "ema_alpha": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "jitter": (lambda v: isinstance(v, dict) and set(v) <= set(JITTER_RANGES)
+               and all(_non_negative(x) and x <= JITTER_RANGES[k] for k, x in v.items()),
+               "a mapping of " + ", ".join(f"{k} in [0, {x:g}]" for k, x in JITTER_RANGES.items())),
 }
 _OPTIONAL_SETTINGS = ("epoch_steps", "warmup_steps", "followup_steps", "max_steps", "initial_depth", "lr_pose")

@@ -22,9 +22,11 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
     ImageNet encoders ('imagenet' or a file) on top. A DepthNet from a model file of other depth limits, in
     metres where the run's are known (`--motion odometry`), else in model units, is refitted to them
     (`match_depth_range`)."""
-    train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation,
-                              motion=config.loss.motion if config.loss.motion != "posenet" else None)
-    val_set = build_dataset(data.val, config, augment=False, ground_truth=True) if data.val else None
+    motion = config.loss.motion if config.loss.motion != "posenet" else None
+    train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation, motion=motion)
+    photometric = config.validation == "photometric"  # the warps need the run's motion, no truth
+    val_set = build_dataset(data.val, config, augment=False, ground_truth=not photometric,
+                            motion=motion if photometric else None) if data.val else None
     flags = motion_flags(train_set)
     if flags and config.progress:
         print(f"motion of the training pairs ({config.loss.motion}): " + ", ".join(f"{count} {flag}" for flag, count

@@ -25,8 +25,8 @@ from torch.nn.parallel import DistributedDataParallel
 from torch.utils.data import DataLoader, Dataset, DistributedSampler
 from tqdm import tqdm
 
-from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, latest_checkpoint,
-                                         load_checkpoint, restore_rng_state, save_checkpoint)
+from monopcc.training.checkpoint import (CheckpointError, capture_rng_state, check_run_dir, checkpoint_path,
+                                         latest_checkpoint, load_checkpoint, restore_rng_state, save_checkpoint)
 from monopcc.data.dataset import collate_triplets
 from monopcc.evaluation.scoring import evaluate_depth
 from monopcc.geometry import disp_to_depth
@@ -337,6 +337,9 @@ class TrainResult:
     model_path: Path | None
     nets: TrainNets
     ema: EMA | None
+    stopped: str | None = None     # why training ended before its last step (early stop, time limit)
+    best_step: int | None = None   # the validation whose networks were exported, with early stopping
+    best_score: float | None = None  # its score
 
 
 def _to_device(batch: dict, device: torch.device) -> dict:
@@ -365,10 +368,10 @@ def new_ema(nets: TrainNets, config: TrainConfig) -> EMA:
 
 
 def _training_state(nets: TrainNets, ema: EMA | None, optimizer, step: int, config: TrainConfig,
-                    best_validation: dict | None) -> dict:
+                    best_validation: dict | None, early: "EarlyStop") -> dict:
     return {"step": step, "config": config.to_json(), "nets": nets.state_dict(),
             "ema": ema.state_dict() if ema is not None else None, "optimizer": optimizer.state_dict(),
-            "rng": capture_rng_state(), "best_validation": best_validation}
+            "rng": capture_rng_state(), "best_validation": best_validation, "early_stop": early.state()}
 
 
 def checkpoint_config(path: Path) -> TrainConfig:
@@ -382,7 +385,7 @@ def checkpoint_config(path: Path) -> TrainConfig:
 
 def _resume(path: Path, nets: TrainNets, optimizer, config: TrainConfig, override: bool):
     """Load the training state of checkpoint `path` into `nets` and `optimizer`; (EMA or None, step,
-    best validation). Settings that differ from the checkpoint's are refused, naming them, unless
+    best validation, early-stop state or None). Settings that differ from the checkpoint's are refused, naming them, unless
     `override`. A checkpoint of another run (keys, shapes) is a CheckpointError naming the file."""
     checkpoint = load_checkpoint(path)
     try:
@@ -402,7 +405,7 @@ def _resume(path: Path, nets: TrainNets, optimizer, config: TrainConfig, overrid
             state = checkpoint["ema"] if not override else {**checkpoint["ema"], "alpha": ema.alpha, "every": ema.every}
             ema.load_state_dict(state)
         restore_rng_state(checkpoint["rng"])
-        return ema, int(checkpoint["step"]), checkpoint.get("best_validation")
+        return ema, int(checkpoint["step"]), checkpoint.get("best_validation"), checkpoint.get("early_stop")
     except KeyError as e:
         raise CheckpointError(f"{path}: not a training checkpoint (missing {e})") from e
     except (RuntimeError, ValueError, TypeError) as e:
@@ -417,15 +420,16 @@ def _bytes_needed(nets: TrainNets, config: TrainConfig) -> int:
 
 
 def _calibrate_and_export(run_dir: Path, nets: TrainNets, config: TrainConfig, K_normalised, val_set,
-                          provenance: dict) -> tuple[Path, dict | None]:
+                          provenance: dict, fallback_scale: float | None = None) -> tuple[Path, dict | None]:
     """Validate the final live DepthNet (if there is ground truth) and export the model file.
 
     metric_scale, metres per model depth unit, is the odometry's (`loss.odometry_scale`) when the warps moved
-    with known motion, else the median of the per-frame median-scaling ratios on validation (else 1).
+    with known motion, else the median of the per-frame median-scaling ratios on validation, else
+    `fallback_scale`, else 1.
     """
     summary = None
-    metric_scale = 1.0
-    if val_set is not None:
+    metric_scale = 1.0 if fallback_scale is None else fallback_scale
+    if val_set is not None and config.validation == "depth":
         summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth, config.gt_min_depth,
                                  config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
         if summary is not None:
@@ -464,13 +468,16 @@ def improves(summary: dict, best: dict | None) -> bool:
 
 def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_normalised, val_set=None,
           resume: bool = False, override: bool = False, nets: TrainNets | None = None,
-          provenance: dict | None = None, run_info: dict | None = None) -> TrainResult:
+          provenance: dict | None = None, run_info: dict | None = None, time_limit_s: float | None = None,
+          metric_scale: float | None = None) -> TrainResult:
     """Train (or continue training) in `run_dir`. `nets` carries initial weights; ignored on resume.
     On resume, settings that differ from the checkpoint's are refused unless `override`.
     `run_info` (plain types, e.g. the data description) is stored beside the settings in config.json.
+    `metric_scale` is the exported model's where neither known motion nor validation truth gives one.
 
-    Returns after the last step (exporting `model.pt`) or after SIGINT/SIGTERM (checkpoint written,
-    `interrupted` names the signal).
+    Returns after the last step (exporting `model.pt`), after `config.early_stop_patience` validations without
+    a better score or once `time_limit_s` seconds have passed (exporting the networks of the best validation,
+    `stopped` says why), or after SIGINT/SIGTERM (checkpoint written, `interrupted` names the signal).
     """
     run_dir = Path(run_dir)
     info = DistInfo.current()
@@ -481,9 +488,13 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
     if config.sync_batchnorm and info.world_size > 1:
         nets = nn.SyncBatchNorm.convert_sync_batchnorm(nets)
     optimizer = build_optimizer(nets, config)
-    ema, step, best_validation = None, 0, None
+    ema, step, best_validation, early_state = None, 0, None, None
     if resume:
-        ema, step, best_validation = _resume(latest_checkpoint(run_dir), nets, optimizer, config, override)
+        ema, step, best_validation, early_state = _resume(latest_checkpoint(run_dir), nets, optimizer, config,
+                                                          override)
+    early = EarlyStop.from_state(early_state, config.early_stop_patience)
+    deadline = None if time_limit_s is None else time.monotonic() + time_limit_s
+    stopped = None
     if config.ema_refresh == "validation" and config.loss.ema and val_set is None:
         raise ValueError("ema_refresh 'validation' needs validation data with ground-truth depth")
     model = DistributedDataParallel(nets) if info.world_size > 1 else nets
@@ -540,34 +551,48 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
                                   **values)
                     bar.update(1)
                     bar.set_postfix(phase=phase, loss=f"{float(losses['loss'].detach()):.4f}", fps=f"{frames_per_s:.1f}")
+                    validated = False
                     if val_set is not None and config.validate_every and step % config.validate_every == 0:
                         summary = _validate(nets, val_set, config, step, log, bar, info)
-                        if summary is not None and phase == FOLLOWUP and improves(summary, best_validation):
+                        validated = summary is not None
+                        if validated and config.validation == "depth" and phase == FOLLOWUP \
+                                and improves(summary, best_validation):
                             if ema is not None and config.ema_refresh == "validation":
                                 ema.apply(nets)
                                 log.write(step=step, phase="ema_refresh")
                             best_validation = {k: min(summary[k], (best_validation or summary)[k])
                                                for k in VALIDATION_IMPROVES}
+                        if validated and early.patience:
+                            stopped = early.update(step, summary["score"])
+                    if deadline is not None and time.monotonic() > deadline and stopped is None:
+                        stopped = f"the time limit of {time_limit_s:.0f} s"
+                    stopped = _agreed_stop(stopped, info, device, elsewhere="stopped on rank 0")
                     interrupted = _agreed_stop(stop.received, info, device)
-                    if info.is_main and (step % config.checkpoint_every == 0 or interrupted
+                    if info.is_main and (step % config.checkpoint_every == 0 or interrupted or stopped
+                                         or (validated and early.best_step == step)
                                          or step == schedule.total_steps):
                         save_checkpoint(run_dir, step, _training_state(nets, ema, optimizer, step, config,
-                                                                       best_validation),
-                                        keep=config.keep_checkpoints)
-                    if interrupted or step >= schedule.total_steps:
+                                                                       best_validation, early),
+                                        keep=config.keep_checkpoints,
+                                        keep_step=early.best_step if early.patience else None)
+                    if interrupted or stopped or step >= schedule.total_steps:
                         break
     finally:
         bar.close()
         for hook in hooks:
             hook.remove()
     model_path = None
+    if interrupted is None and early.patience and early.best_step not in (None, step):  # export the best
+        nets.load_state_dict(load_checkpoint(checkpoint_path(run_dir, early.best_step))["nets"])
+    if stopped and info.is_main:
+        log.write(step=step, phase="stopped", reason=stopped, best_step=early.best_step, best_score=early.best)
     if interrupted is None and info.is_main:
         model_path, summary = _calibrate_and_export(run_dir, nets, config, K_normalised, val_set,
-                                                    provenance or {})
+                                                    provenance or {}, metric_scale)
         if summary is not None:
             log.write(step=step, phase="final", **{f"val_{k}": v for k, v in summary.items()})
     log.close()
-    return TrainResult(run_dir, step, interrupted, model_path, nets, ema)
+    return TrainResult(run_dir, step, interrupted, model_path, nets, ema, stopped, early.best_step, early.best)
 
 
 def _mean_over_ranks(losses: dict, info: DistInfo, device: torch.device) -> dict:
@@ -581,24 +606,76 @@ def _mean_over_ranks(losses: dict, info: DistInfo, device: torch.device) -> dict
     return dict(zip(names, values.tolist()))
 
 
-def _agreed_stop(received: str | None, info: DistInfo, device: torch.device) -> str | None:
-    """Whether to stop after this step; with several processes all stop together if any was signalled."""
+def _agreed_stop(received: str | None, info: DistInfo, device: torch.device,
+                 elsewhere: str = "signal on another rank") -> str | None:
+    """Whether to stop after this step; with several processes all stop together if any was signalled (or
+    decided to stop: `elsewhere` says why on the others)."""
     if info.world_size == 1:
         return received
     flag = torch.tensor([1.0 if received else 0.0], device=device)
     dist.all_reduce(flag, op=dist.ReduceOp.MAX)
-    return (received or "signal on another rank") if flag.item() > 0 else None
+    return (received or elsewhere) if flag.item() > 0 else None
 
 
 def _validate(nets: TrainNets, val_set, config: TrainConfig, step: int, log: _Log, bar, info: DistInfo) -> dict | None:
-    """Validation errors of the live DepthNet (on rank 0; None elsewhere or without ground truth)."""
+    """Validation of the live networks (on rank 0; None elsewhere or without ground truth for "depth"), with its
+    "score" (lower is better): Abs Rel, or the photometric error of `config.validation` "photometric"."""
     if not info.is_main:
         return None
+    if config.validation == "photometric":
+        summary = photometric_validation(nets, val_set, config)
+        log.write(step=step, phase="validation", **{f"val_{k}": v for k, v in summary.items()})
+        bar.write(f"step {step}: validation photometric error {summary['score']:.5f} on {summary['frames']} triplets")
+        return summary
     summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth, config.gt_min_depth,
                              config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
     if summary is not None:
+        summary["score"] = summary["abs_rel"]
         log.write(step=step, phase="validation", **{f"val_{k}": v for k, v in summary.items()})
         bar.write(f"step {step}: validation Abs Rel {summary['abs_rel']:.4f} (constant depth "
                   f"{summary['floor_abs_rel']:.4f}, correlation {summary['correlation']:.3f}) on "
                   f"{summary['frames']} frames")
     return summary
+
+
+@torch.no_grad()
+def photometric_validation(nets: TrainNets, val_set, config: TrainConfig, batch_size: int = 8) -> dict:
+    """The warm-up objective's photometric error (forward warping with the run's motion, no augmentation) of the
+    networks in eval mode, averaged over up to `config.validate_frames` evenly spaced validation triplets: a score
+    that needs no ground truth. {"score", "frames"}."""
+    indices = np.unique(np.linspace(0, len(val_set) - 1, min(config.validate_frames, len(val_set))).round().astype(int))
+    was_training = nets.training
+    nets.eval()
+    total = 0.0
+    try:
+        for start in range(0, len(indices), batch_size):
+            chunk = [int(i) for i in indices[start:start + batch_size]]
+            batch = _to_device(collate_triplets([val_set[i] for i in chunk]), torch.device(config.device))
+            total += warmup_losses(nets.depth, nets.pose, batch, config.loss)["photometric"] * len(chunk)
+    finally:
+        nets.train(was_training)
+    return {"score": total / len(indices), "frames": len(indices)}
+
+
+class EarlyStop:
+    """Counts validations since the best score (lower is better); `update` says why to stop once `patience` of them
+    have not improved on it (0: never). Its state travels in the checkpoint, so a resumed run counts on."""
+
+    def __init__(self, patience: int, best: float | None = None, best_step: int | None = None, stale: int = 0):
+        self.patience, self.best, self.best_step, self.stale = patience, best, best_step, stale
+
+    @classmethod
+    def from_state(cls, state: dict | None, patience: int) -> "EarlyStop":
+        return cls(patience, **(state or {}))
+
+    def state(self) -> dict:
+        return {"best": self.best, "best_step": self.best_step, "stale": self.stale}
+
+    def update(self, step: int, score: float) -> str | None:
+        if self.best is None or score < self.best:
+            self.best, self.best_step, self.stale = float(score), step, 0
+            return None
+        self.stale += 1
+        if self.patience and self.stale >= self.patience:
+            return f"{self.stale} validations without a better score than step {self.best_step}'s {self.best:.5g}"
+        return None
