@@ -209,7 +209,8 @@ def test_style_settings_change_the_image_and_not_the_geometry():
     base = SyntheticConfig(width=64, height=48, frames=2, seed=4, noise_std=0.0)
     frame = render_frame(make_scene(base), 1)
     for change in ({"light_power": 3.0}, {"texture_colour": (0.5, 0.5, 0.5)}, {"falloff": 2.3}, {"specular": 0.0},
-                   {"vignetting": 0.1}):
+                   {"vignetting": 0.1}, {"response_gamma": 1.8}, {"white_balance": (1.1, 1.0, 0.9)},
+                   {"motion_blur": 30.0}, {"jpeg_quality": 40}, {"wetness": 1.0}, {"mucus": 0.5}):
         other = render_frame(make_scene(replace(base, **change)), 1)
         assert not np.array_equal(other.image, frame.image), change
         np.testing.assert_array_equal(other.depth, frame.depth)
@@ -247,7 +248,7 @@ def test_the_narrow_family_draws_from_its_own_ranges():
     assert random_config(1000, family="narrow") != random_config(1000)  # same seed, another scene
     assert random_config(1000, family="narrow") == random_config(1000, family="narrow")
     with pytest.raises(ValueError, match="scene family"):
-        random_config(0, family="stomach")
+        random_config(0, family="bladder")
 
 
 def test_synthetic_set_of_another_family(tmp_path):
@@ -257,3 +258,64 @@ def test_synthetic_set_of_another_family(tmp_path):
                                     "--frames", "2", "--image-size", "64", "64"]) == 0
     scene = json.loads((out / "scenes.json").read_text())["train/seq_1000"]
     assert 0.008 <= scene["radius"] <= 0.013 and 2.4 <= scene["falloff"] <= 3.0
+
+
+def test_the_cavity_families_draw_a_camera_and_wet_tissue_per_scene():
+    """sinus and stomach draw every appearance setting within APPEARANCE_RANGES (JPEG on in most scenes, every
+    field-of-view shape); the colon family draws none, so its seeds render the scenes they always did."""
+    from monopcc.data.synthetic import APPEARANCE_RANGES, SCENE_FAMILIES, random_config
+    for family in ("sinus", "stomach"):
+        configs = [random_config(seed, family=family) for seed in range(40)]
+        for name in ("wetness", "mucus", "response_gamma", "motion_blur"):
+            low, high = APPEARANCE_RANGES[name]
+            values = [getattr(c, name) for c in configs]
+            assert all(low <= v <= high for v in values) and max(values) - min(values) > 0.5 * (high - low), name
+        assert 20 <= sum(c.jpeg_quality > 0 for c in configs) < 40
+        assert {c.fov_shape for c in configs} == set(APPEARANCE_RANGES["fov"][0])
+        assert all(0.8 <= c.white_balance[0] <= 1.2 and c.white_balance[1] == 1.0 for c in configs)
+        for name, (low, high) in SCENE_FAMILIES[family].ranges.items():
+            assert all(low <= getattr(c, name) <= high for c in configs), (family, name)
+    colon = random_config(1000)
+    assert (colon.wetness, colon.mucus, colon.response_gamma, colon.motion_blur, colon.jpeg_quality,
+            colon.white_balance, colon.fov_shape) == (0.0, 0.0, 2.2, 0.0, 0, (1.0, 1.0, 1.0), "full")
+
+
+def test_a_sinus_scene_keeps_its_lumen_open_and_its_highlights_on_the_wet_patches():
+    """The narrow, bulging sinus lumen never closes across the camera's path (finite images, depth beyond 1 mm),
+    and wet patches add highlights to the same scene."""
+    from monopcc.data.synthetic import random_config
+    for seed in (1000, 1002, 1005):
+        config = replace(random_config(seed, frames=40, family="sinus"), width=80, height=64)
+        scene = make_scene(config)
+        for index in (0, 20, 39):
+            frame = render_frame(scene, index)
+            assert np.nanmin(frame.depth) > 1e-3, (seed, index)
+    config = replace(random_config(1001, frames=2, family="sinus"), width=96, height=80, jpeg_quality=0)
+    wet = render_frame(make_scene(replace(config, wetness=1.5, mucus=0.0)), 1)
+    dry = render_frame(make_scene(replace(config, wetness=0.0, mucus=0.0)), 1)
+    np.testing.assert_array_equal(wet.depth, dry.depth)
+    def brightest(frame):  # the mean of the brightest 2 % of the pixels
+        grey = frame.image.mean(axis=2).ravel()
+        return np.sort(grey)[-len(grey) // 50:].mean()
+
+    assert brightest(wet) > brightest(dry) + 10 and np.abs(wet.image.astype(int) - dry.image).mean() > 1
+
+
+def test_make_synthetic_set_keeps_the_family_s_field_of_view_unless_told(tmp_path):
+    """docs/data.md's sinus line, as written but for its size: each scene keeps the field of view it drew."""
+    import shlex
+
+    from readme import readme_commands
+    from training import make_synthetic_set
+    line, = [c for c in readme_commands(".venv/bin/python -m training.make_synthetic_set ") if "--family sinus" in c]
+    argv = shlex.split(line)[4:] + ["--train", "2", "--val", "0", "--test", "0", "--frames", "2", "--image-size", "64",
+                                    "64"]
+    assert make_synthetic_set.main([str(tmp_path / "drawn")] + argv) == 0
+    drawn = json.loads((tmp_path / "drawn" / "scenes.json").read_text())
+    from monopcc.data.synthetic import random_config
+    assert [s["fov_shape"] for s in drawn.values()] == [random_config(s, family="sinus").fov_shape for s in (1000, 1001)]
+    assert make_synthetic_set.main([str(tmp_path / "told")] + argv + ["--fov-shape", "octagon"]) == 0
+    told = json.loads((tmp_path / "told" / "scenes.json").read_text())
+    assert {s["fov_shape"] for s in told.values()} == {"octagon"} and {s["fov_extent"] for s in told.values()} == {0.95}
+    with pytest.raises(SystemExit):
+        make_synthetic_set.main([str(tmp_path / "bad")] + argv + ["--fov-extent", "0.9"])

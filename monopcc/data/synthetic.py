@@ -63,7 +63,7 @@ class SyntheticConfig:
     mucus: float = 0.0            # opacity of pale glossy mucus strands on the wall
     response_gamma: float = 2.2   # the camera's response: image = radiance^(1/response_gamma)
     white_balance: tuple = (1.0, 1.0, 1.0)  # per-channel gains of the light's colour and the sensor
-    motion_blur: float = 0.0      # px: the longest blur along a per-frame direction (hand-held motion)
+    motion_blur: float = 0.0      # px: the longest blur along a direction drawn per frame (hand-held motion)
     jpeg_quality: int = 0         # the recording's JPEG compression (0: none)
     start_stamp_ns: int = 1_700_000_000_000_000_000
 

@@ -524,7 +524,7 @@ def train(config: TrainConfig, train_set: Dataset, run_dir: str | Path, *, K_nor
         bar.write(warning)
     try:
         with _StopSignal() as stop:
-            while step < schedule.total_steps and interrupted is None:
+            while step < schedule.total_steps and interrupted is None and stopped is None:
                 epoch, offset = divmod(step, batches_per_epoch)
                 sampler.set_position(epoch, offset * config.batch_size)
                 items.epoch = epoch
