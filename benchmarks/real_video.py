@@ -3,6 +3,7 @@
     python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60]
     python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt
     python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
+    python -m benchmarks.real_video adapt REAL_SFM_BAG --out out/adapt_real [--also OTHER_SFM_BAG ...] [--minutes 10]
 
 `truth`: per bag with exact truth (synthetic held-out scenes), `monopcc.data.sfm.run_sfm` with the bag's
 intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
@@ -20,12 +21,19 @@ Real frames stay outside the repository: the bags are paths.
 (1: the sources at the offsets −1/+1 themselves; more: the nearest frame with parallax, up to that many frames
 out): the share of the (target, source) pairs usable, and, where the bag has poses, the median rotation and
 direction errors of the usable ones against the true motion of the same pair. Target on slow video: ≥ 80 %.
+
+`adapt`: `monopcc-adapt` (`monopcc.training.adapt.adapt`, the flow's motion: the SfM poses and points are never
+read) of the starting model (default: the bundled one) on the first bag, timed from the start, then the starting
+and the adapted model scored as `score` does on that bag and on each `--also` bag, with the paired t-test of
+their per-frame Abs Rel and correlation. Targets on the adapted clip: ≤ 0.6× a constant depth, correlation ≥ 0.7,
+within 10 minutes on the 2-core CPU.
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -34,8 +42,9 @@ from monopcc.data.fov import detect_mask, recording_mask
 from monopcc.data.sfm import SfmSettings, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
-from monopcc.evaluation.scoring import EvalSettings, evaluate_model, read_sequence, rotation_angle_deg, sfm_agreement
-from monopcc.inference.model_file import resolve_model
+from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, paired_test, read_sequence, rotation_angle_deg,
+                                        sfm_agreement)
+from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
 
@@ -102,6 +111,55 @@ def summary(name: str, rows: list[dict]) -> dict:
     return {"name": name, "frames": len(rows), **mean, "over_constant": mean["abs_rel"] / mean["floor_abs_rel"]}
 
 
+def score_rows(bags: list[str], models: list[str], settings: EvalSettings) -> tuple[list[dict], list]:
+    """The `score` rows (constant, light, each model) on `bags`, and each model's `Evaluation`."""
+    light = light_rows(bags, settings)
+    rows = [{**summary("a constant depth", light), "abs_rel": float(np.mean([r["floor_abs_rel"] for r in light])),
+             "over_constant": 1.0, "correlation": 0.0},
+            summary("the light's falloff: depth ∝ 1/√(grey level), blurred", light)]
+    evaluations = [evaluate_model(resolve_model(path, "cpu"), bags, settings) for path in models]
+    rows += [summary(path, evaluation.rows) for path, evaluation in zip(models, evaluations)]
+    return rows, evaluations
+
+
+def print_score_table(bags: list[str], rows: list[dict]) -> None:
+    print(f"bags: {', '.join(bags)}")
+    print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation |")
+    print("|---|---|---|---|---|---|")
+    for row in rows:
+        print(f"| {row['name']} | {row['frames']} | {row['points']:.0f} | {row['abs_rel']:.3f} | "
+              f"{row['over_constant']:.2f} | {row['correlation']:+.2f} |", flush=True)
+
+
+def adapt_rows(args, settings: EvalSettings) -> list[dict]:
+    """Adapt on the first bag, then score the starting and the adapted model on it and on each `--also` bag."""
+    from monopcc.training.adapt import AdaptSettings, adapt
+
+    start_model = str(args.model or bundled_model_path())
+    out = Path(args.out)
+    adapted = adapt(args.bags[0], out / "model.pt", out / "run", start_model,
+                    AdaptSettings(time_limit_s=args.minutes * 60, shading_weight=args.shading_weight,
+                                  max_steps=args.max_steps, validate_every=args.validate_every, progress=False))
+    best = "no validation" if adapted.best_score is None else \
+        f"{adapted.best_score:.5f} (best step {adapted.best_step})"
+    print(f"adapted on {args.bags[0]}: {adapted.steps} steps in {adapted.seconds / 60:.1f} min "
+          f"({adapted.stopped or 'all steps'}), held-out photometric error {adapted.start_score:.5f} → {best}, "
+          f"{adapted.train_triplets} training triplets")
+    rows = []
+    for bag in [args.bags[0]] + args.also:
+        table, (before, after) = score_rows([bag], [start_model, str(adapted.model_path)], settings)
+        print_score_table([bag], table)
+        test = paired_test(before, after)
+        p_abs_rel, p_correlation = test["abs_rel"]["p_value"], test["correlation"]["p_value"]
+        print("paired t-test, starting against adapted: " + ", ".join(
+            f"{name} p {'–' if value is None else f'{value:.2g}'}"
+            for name, value in (("Abs Rel", p_abs_rel), ("correlation", p_correlation))))
+        rows.append({"bag": bag, "rows": table, "p_abs_rel": p_abs_rel, "p_correlation": p_correlation,
+                     "minutes": adapted.seconds / 60,
+                     "steps": adapted.steps, "best_step": adapted.best_step, "stopped": adapted.stopped})
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="mode", required=True)
@@ -115,7 +173,17 @@ def main(argv=None) -> int:
     motion = sub.add_parser("pairs", help="usable two-view pairs at the offsets and chosen by parallax")
     motion.add_argument("bags", nargs="+")
     motion.add_argument("--max-gap", type=int, nargs="+", default=[1, TwoViewSettings.max_gap])
-    for command in (check, score, motion):
+    adapting = sub.add_parser("adapt", help="monopcc-adapt on a real recording, scored on its SfM truth and others'")
+    adapting.add_argument("bags", nargs=1)
+    adapting.add_argument("--out", required=True, help="folder for the run and the adapted model")
+    adapting.add_argument("--also", nargs="*", default=[], help="other SfM bags to score both models on")
+    adapting.add_argument("--model", help="the starting model (default: the bundled one)")
+    adapting.add_argument("--minutes", type=float, default=10.0)
+    adapting.add_argument("--shading-weight", type=float, default=0.0)
+    adapting.add_argument("--max-steps", type=int, default=400)
+    adapting.add_argument("--validate-every", type=int, default=25)
+    adapting.add_argument("--fov-mask", default="auto")
+    for command in (check, score, motion, adapting):
         command.add_argument("--json", help="also write the rows here")
     args = parser.parse_args(argv)
     print(machine())
@@ -143,21 +211,11 @@ def main(argv=None) -> int:
                                              ("direction_error_deg", ".3f")))
                 print(f"| {bag} | {max_gap} | {row['pairs']} | {row['usable']:.0%} | {gap} | {rotation} | {direction} | "
                       f"{row['seconds']:.0f} |", flush=True)
+    elif args.mode == "adapt":
+        rows = adapt_rows(args, EvalSettings(pictures=0, fov_mask=args.fov_mask))
     else:
-        settings = EvalSettings(pictures=0, fov_mask=args.fov_mask)
-        light = light_rows(args.bags, settings)
-        rows.append({**summary("a constant depth", light), "abs_rel": float(np.mean([r["floor_abs_rel"]
-                                                                                    for r in light])),
-                     "over_constant": 1.0, "correlation": 0.0})
-        rows.append(summary("the light's falloff: depth ∝ 1/√(grey level), blurred", light))
-        for path in args.models:
-            rows.append(summary(path, evaluate_model(resolve_model(path, "cpu"), args.bags, settings).rows))
-        print(f"bags: {', '.join(args.bags)}")
-        print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation |")
-        print("|---|---|---|---|---|---|")
-        for row in rows:
-            print(f"| {row['name']} | {row['frames']} | {row['points']:.0f} | {row['abs_rel']:.3f} | "
-                  f"{row['over_constant']:.2f} | {row['correlation']:+.2f} |")
+        rows, _ = score_rows(args.bags, args.models, EvalSettings(pictures=0, fov_mask=args.fov_mask))
+        print_score_table(args.bags, rows)
     if args.json:
         with open(args.json, "w") as out:
             json.dump(rows, out, indent=1)

@@ -190,11 +190,20 @@ def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
     assert row["depth_abs_rel"] < 0.08 and "| bags/synthetic_colon | 320x256 | 100% | 12 | 100% |" in truth.stdout
     sfm_bag = tmp_path / "sfm"
     made = subprocess.run([sys.executable, "-m", "training.sfm", "bags/synthetic_colon", str(sfm_bag), "--max-frames",
-                           "12"], cwd=REPO, capture_output=True, text=True, timeout=300)
+                           "30"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert made.returncode == 0, made.stderr[-2000:]
     score = benchmark("real_video", "score", str(sfm_bag), "--models", str(MODEL), "--json", str(tmp_path / "score.json"))
     constant, light, model = json.loads((tmp_path / "score.json").read_text())
-    assert constant["over_constant"] == 1.0 and all(r["frames"] == 12 and r["points"] > 50 for r in (light, model))
+    assert constant["over_constant"] == 1.0 and all(r["frames"] == 30 and r["points"] > 50 for r in (light, model))
     assert model["correlation"] > 0.7 and model["over_constant"] < 0.8  # the renders are the model's own domain
     assert -1 <= light["correlation"] <= 1 and light["abs_rel"] > 0 and light["abs_rel"] != model["abs_rel"]
-    assert "| the light's falloff: depth ∝ 1/√(grey level), blurred | 12 |" in score.stdout
+    assert "| the light's falloff: depth ∝ 1/√(grey level), blurred | 30 |" in score.stdout
+
+    adapted = benchmark("real_video", "adapt", str(sfm_bag), "--out", str(tmp_path / "adapt"), "--also", str(sfm_bag),
+                        "--max-steps", "2", "--json", str(tmp_path / "adapt.json"))
+    first, again = json.loads((tmp_path / "adapt.json").read_text())
+    assert first["steps"] == 2 and first["bag"] == again["bag"] == str(sfm_bag)
+    assert first["p_abs_rel"] is None or 0 <= first["p_abs_rel"] <= 1
+    start, adapted_row = first["rows"][2:]
+    assert start["abs_rel"] == pytest.approx(model["abs_rel"]) and adapted_row["name"].endswith("model.pt")
+    assert "adapted on" in adapted.stdout and "paired t-test, starting against adapted" in adapted.stdout
