@@ -143,7 +143,7 @@ def adapt_rows(args, settings: EvalSettings) -> list[dict]:
     best = "no validation" if adapted.best_score is None else \
         f"{adapted.best_score:.5f} (best step {adapted.best_step})"
     print(f"adapted on {args.bags[0]}: {adapted.steps} steps in {adapted.seconds / 60:.1f} min "
-          f"({adapted.stopped or 'all steps'}), held-out photometric error {adapted.start_score:.5f} → {best}, "
+          f"({adapted.stopped or 'all steps'}), held-out two-view error {adapted.start_score:.5f} → {best}, "
           f"{adapted.train_triplets} training triplets")
     rows = []
     for bag in [args.bags[0]] + args.also:

@@ -4,7 +4,7 @@
 
 RECORDING is a bag of your endoscope's video (a folder of images or a video: `monopcc-convert folder` first). The
 model (default: the bundled one) trains on the recording's first 80 % with the camera motion of optical flow, and
-the photometric error on the last 20 % decides when to stop: after 4 validations without a better one, at
+how far its depth is from the points the flow triangulates in the last 20 % decides when to stop: after 4 validations without a better one, at
 --max-steps, or when --minutes are up, whichever comes first. MODEL is the best validation's networks, ready for
 `depth_node --ros-args -p model:=MODEL`. The run's folder (--run-dir) keeps its log and checkpoints.
 """
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
               f"{result.start_score:.5f} at the start")
     print(f"trained {result.steps} steps in {result.seconds / 60:.1f} min on {result.train_triplets} triplets "
           f"(pairs: {pairs}); " + (f"stopped after {result.stopped}; " if result.stopped else "")
-          + f"held-out photometric error ({result.val_triplets} triplets) {change}"
+          + f"held-out two-view error ({result.val_triplets} triplets) {change}"
           + (f", best at step {result.best_step}" if result.best_step is not None else ""))
     if result.best_score is not None and result.best_score >= result.start_score:
         print("the held-out error never fell below the starting model's: keep the starting model for this "

@@ -98,8 +98,9 @@ HELP = {
     "pose_net_kwargs": "JSON dict passed to PoseNet, e.g. '{\"encoder\": \"efficientnet_lite0\"}'",
     "checkpoint_every": "steps between checkpoints",
     "validate_every": "steps between validations (0: only at the end)",
-    "validation": "what validation measures: depth (Abs Rel on the validation bags' ground truth) or photometric "
-                  "(the warm-up objective's photometric error with the run's motion: no truth needed)",
+    "validation": "what validation measures: depth (Abs Rel on the validation bags' ground truth) or two_view "
+                  "(with --motion flow or sfm: the depth against the points that motion triangulates, scale-"
+                  "invariant: no truth needed)",
     "early_stop_patience": "stop after this many validations without a better score and export the best "
                            "validation's networks (0: never)",
     "jitter": "JSON overrides of the colour jitter on the networks' inputs (brightness, contrast, saturation, hue, "

@@ -1,8 +1,8 @@
 """Adapting a model to one endoscope's recording, self-supervised: no pose topic, no depth, no settings to choose.
 
-The recording is split in time: its last `val_fraction` of frames are held out, and the warm-up objective's
-photometric error on them (`monopcc.training.trainer.photometric_validation`) is the score that stops training
-once it no longer improves (`TrainConfig.early_stop_patience`) or the time is up; the networks of the best score
+The recording is split in time: its last `val_fraction` of frames are held out, and how far the depth there is
+from the recording's own two-view geometry (`monopcc.training.trainer.two_view_validation`: the points the flow
+triangulates, scale-invariant) is the score that stops training once it no longer improves (`TrainConfig.early_stop_patience`) or the time is up; the networks of the best score
 are exported. The motion of the warps is two-view geometry of optical flow by default (its sources chosen by
 parallax; rotation and direction from the flow, length by triangulation against the depth, the scale held by the
 anchor), or structure from motion of the recording ("sfm"). The recipe is the one measured on real video in
@@ -24,7 +24,7 @@ from monopcc.method.steps import LossConfig, TWO_VIEW_MOTIONS
 from monopcc.training.config import TrainConfig
 from monopcc.training.init_weights import init_from
 from monopcc.training.run import match_depth_range
-from monopcc.training.trainer import TrainResult, build_nets, photometric_validation, train
+from monopcc.training.trainer import TrainResult, build_nets, two_view_validation, train
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,7 @@ class AdaptResult:
     steps: int
     best_step: int | None
     stopped: str | None          # why it ended before max_steps
-    start_score: float           # the held-out photometric error of the starting model
+    start_score: float           # the held-out two-view error of the starting model
     best_score: float | None     # the same at the exported step
     train_triplets: int
     val_triplets: int
@@ -79,7 +79,7 @@ def adapt_config(model_path: str | Path, settings: AdaptSettings) -> TrainConfig
                        pose_net_kwargs=payload["pose_net_kwargs"], loss=loss, warmup_steps=settings.max_steps,
                        followup_steps=0, epoch_steps=175, lr_depth_encoder=1e-4, lr_rest=5e-5, lr_pose=1e-3,
                        checkpoint_every=settings.validate_every, keep_checkpoints=2,
-                       validate_every=settings.validate_every, validate_frames=64, validation="photometric",
+                       validate_every=settings.validate_every, validate_frames=64, validation="two_view",
                        early_stop_patience=settings.patience, seed=settings.seed, progress=settings.progress)
 
 
@@ -103,7 +103,7 @@ def adapt(recording: str | Path, out: str | Path, run_dir: str | Path, model_pat
     source = init_from(nets.depth, nets.pose, model_path)
     match_depth_range(nets.depth, source, config, train_set)
     torch.manual_seed(config.seed)
-    start_score = photometric_validation(nets, val_set, config)["score"]
+    start_score = two_view_validation(nets, val_set, config)["score"]
     left = settings.time_limit_s - (time.monotonic() - started) - 15.0  # the export and copy
     if left <= 0:
         raise TimeoutError(f"{settings.time_limit_s:.0f} s were spent before training could start (reading "

@@ -14,7 +14,7 @@ from monopcc.method.steps import LossConfig
 
 
 EMA_REFRESHES = ("every", "validation")
-VALIDATIONS = ("depth", "photometric")
+VALIDATIONS = ("depth", "two_view")
 
 
 @dataclass
@@ -72,10 +72,10 @@ class TrainConfig:
     keep_checkpoints: int = 2
     validate_every: int = 1000
     validate_frames: int = 64
-    # What validation measures: "depth" (Abs Rel against the validation bags' ground truth) or "photometric" (the
-    # warm-up objective's photometric error on validation triplets, with the run's motion: no truth needed).
+    # What validation measures: "depth" (Abs Rel against the validation bags' ground truth) or "two_view" (the depth
+    # against the points the run's two-view motion triangulates in the validation bags: no truth needed).
     validation: str = "depth"
-    # Stop after this many validations without a better score (Abs Rel, or the photometric error) and export the
+    # Stop after this many validations without a better score (Abs Rel, or the two-view error) and export the
     # networks of the best one (0: never stop early).
     early_stop_patience: int = 0
     gt_min_depth: float = 1e-3

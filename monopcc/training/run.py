@@ -24,9 +24,9 @@ def run_training(config: TrainConfig, data: DataSpec, run_dir: str | Path, *, in
     (`match_depth_range`)."""
     motion = config.loss.motion if config.loss.motion != "posenet" else None
     train_set = build_dataset(data.train, config, augment=data.augment, perturbation=data.perturbation, motion=motion)
-    photometric = config.validation == "photometric"  # the warps need the run's motion, no truth
-    val_set = build_dataset(data.val, config, augment=False, ground_truth=not photometric,
-                            motion=motion if photometric else None) if data.val else None
+    two_view = config.validation == "two_view"  # the run's two-view motion and its points, no truth
+    val_set = build_dataset(data.val, config, augment=False, ground_truth=not two_view,
+                            motion=motion if two_view else None) if data.val else None
     flags = motion_flags(train_set)
     if flags and config.progress:
         print(f"motion of the training pairs ({config.loss.motion}): " + ", ".join(f"{count} {flag}" for flag, count

@@ -33,7 +33,8 @@ from monopcc.geometry import disp_to_depth
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
 from monopcc.method.ema import EMA
-from monopcc.method.steps import LossConfig, followup_losses, warmup_losses
+from monopcc.method.losses import sparse_depth_loss
+from monopcc.method.steps import LossConfig, followup_losses, full_resolution_depths, warmup_losses
 from monopcc.training.config import TrainConfig, config_differences
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.networks.efficientnet import EfficientNetEncoder
@@ -619,13 +620,13 @@ def _agreed_stop(received: str | None, info: DistInfo, device: torch.device,
 
 def _validate(nets: TrainNets, val_set, config: TrainConfig, step: int, log: _Log, bar, info: DistInfo) -> dict | None:
     """Validation of the live networks (on rank 0; None elsewhere or without ground truth for "depth"), with its
-    "score" (lower is better): Abs Rel, or the photometric error of `config.validation` "photometric"."""
+    "score" (lower is better): Abs Rel, or the two-view error of `config.validation` "two_view"."""
     if not info.is_main:
         return None
-    if config.validation == "photometric":
-        summary = photometric_validation(nets, val_set, config)
+    if config.validation == "two_view":
+        summary = two_view_validation(nets, val_set, config)
         log.write(step=step, phase="validation", **{f"val_{k}": v for k, v in summary.items()})
-        bar.write(f"step {step}: validation photometric error {summary['score']:.5f} on {summary['frames']} triplets")
+        bar.write(f"step {step}: validation two-view error {summary['score']:.5f} on {summary['frames']} triplets")
         return summary
     summary = evaluate_depth(nets.depth, val_set, config.loss.min_depth, config.loss.max_depth, config.gt_min_depth,
                              config.gt_max_depth, max_frames=config.validate_frames, device=config.device)
@@ -639,10 +640,12 @@ def _validate(nets: TrainNets, val_set, config: TrainConfig, step: int, log: _Lo
 
 
 @torch.no_grad()
-def photometric_validation(nets: TrainNets, val_set, config: TrainConfig, batch_size: int = 8) -> dict:
-    """The warm-up objective's photometric error (forward warping with the run's motion, no augmentation) of the
-    networks in eval mode, averaged over up to `config.validate_frames` evenly spaced validation triplets: a score
-    that needs no ground truth. {"score", "frames"}."""
+def two_view_validation(nets: TrainNets, val_set, config: TrainConfig, batch_size: int = 8) -> dict:
+    """How far the DepthNet (in eval mode) is from the recording's own two-view geometry on up to
+    `config.validate_frames` evenly spaced validation triplets: `sparse_depth_loss` of the depth against the
+    points triangulated from each usable pair (the flow's inliers, or the reconstruction's points with "sfm"),
+    scale-invariant. A score that needs no ground truth and, unlike the photometric error, still sees the depth's
+    shape where slow motion leaves little parallax (benchmarks/RESULTS.md). {"score", "frames"}."""
     indices = np.unique(np.linspace(0, len(val_set) - 1, min(config.validate_frames, len(val_set))).round().astype(int))
     was_training = nets.training
     nets.eval()
@@ -651,7 +654,14 @@ def photometric_validation(nets: TrainNets, val_set, config: TrainConfig, batch_
         for start in range(0, len(indices), batch_size):
             chunk = [int(i) for i in indices[start:start + batch_size]]
             batch = _to_device(collate_triplets([val_set[i] for i in chunk]), torch.device(config.device))
-            total += warmup_losses(nets.depth, nets.pose, batch, config.loss)["photometric"] * len(chunk)
+            if "two_view_points" not in batch:
+                raise ValueError("validation 'two_view' needs validation items with two-view motion (motion flow or "
+                                 "sfm)")
+            frames = batch["frames"][:, 0]
+            depth = full_resolution_depths(nets.depth(frames)[:1], *frames.shape[-2:], config.loss)[0]
+            points = batch["two_view_points"].masked_fill(~batch["motion_usable"][..., None, None], float("nan"))
+            loss = sparse_depth_loss(depth.repeat_interleave(points.shape[1], dim=0), points.flatten(0, 1))
+            total += float(loss) * len(chunk)
     finally:
         nets.train(was_training)
     return {"score": total / len(indices), "frames": len(indices)}
