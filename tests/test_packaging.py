@@ -176,7 +176,10 @@ def test_training_tools_are_on_path_after_pip_install():
     assert ("After `pip install .` (and in the `.venv` that `make` creates) the `monopcc-*` commands are on PATH"
             in guides_text())
     bin_dir = Path(sys.prefix) / "bin"
-    found = shutil.which("monopcc-train", path=str(bin_dir))
-    assert found, f"monopcc-train is not in {bin_dir}"
-    done = subprocess.run([found, "--help"], capture_output=True, text=True, timeout=120)
-    assert done.returncode == 0 and "usage: monopcc-train" in done.stdout, done.stderr
+    scripts = re.findall(r'"(monopcc-[a-z-]+) = ', (REPO / "setup.py").read_text())
+    assert {"monopcc-train", "monopcc-adapt", "monopcc-sfm"} <= set(scripts), scripts
+    for script in scripts:  # every command setup.py declares, as the guides name them
+        found = shutil.which(script, path=str(bin_dir))
+        assert found, f"{script} is not in {bin_dir}"
+        done = subprocess.run([found, "--help"], capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0 and f"usage: {script}" in done.stdout, done.stderr
