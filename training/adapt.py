@@ -37,7 +37,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--motion", choices=("flow", "sfm"), default=defaults.motion,
                         help="the warps' camera motion: two-view geometry of optical flow, or structure from "
                              "motion of the recording (pycolmap; slower to start) (default: %(default)s)")
-    parser.add_argument("--max-steps", type=int, default=defaults.max_steps, help="(default: %(default)s)")
+    parser.add_argument("--max-steps", type=int, default=defaults.max_steps,
+                        help="at most this many training steps (default: %(default)s)")
     parser.add_argument("--validate-every", type=int, default=defaults.validate_every,
                         help="steps between validations (default: %(default)s)")
     parser.add_argument("--patience", type=int, default=defaults.patience,
