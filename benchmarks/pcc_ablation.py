@@ -68,7 +68,8 @@ def arm_config(arm: str, args) -> TrainConfig:
     if arm.endswith("_pcp"):
         loss = {**loss, "pcp_weight": args.pcp_weight, "pcp_distance": args.pcp_distance}
     loss = {**loss, "automask": args.automask, "motion": args.motion, "odometry_scale": args.odometry_scale,
-            "flow_length": args.flow_length, "flow_fallback": args.flow_fallback, "shading_weight": args.shading_weight}
+            "flow_length": args.flow_length, "flow_fallback": args.flow_fallback, "shading_weight": args.shading_weight,
+            "min_depth": args.min_depth, "max_depth": args.max_depth}
     shared = dict(height=args.height, width=args.width, batch_size=args.batch_size, depth_net=args.depth_net,
                   depth_net_kwargs=json.loads(args.depth_net_kwargs), pose_net_kwargs=json.loads(args.pose_net_kwargs),
                   warmup_steps=0, followup_steps=args.followup_steps, epoch_steps=args.epoch_steps,
@@ -116,6 +117,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="with --motion flow: what flagged pairs do (monopcc.method.steps.LossConfig)")
     parser.add_argument("--odometry-scale", type=float, default=0.01,
                         help="with --motion odometry: metres per depth unit, the warm-up's (its metric_scale)")
+    parser.add_argument("--min-depth", type=float, default=LossConfig().min_depth,
+                        help="the depth range in model units (a warm-up file of other limits is refitted to it)")
+    parser.add_argument("--max-depth", type=float, default=LossConfig().max_depth)
     parser.add_argument("--shading-weight", type=float, default=0.0,
                         help="the light's shading loss in every arm (monopcc.method.light.shading_loss)")
     parser.add_argument("--threads", type=int, default=2)

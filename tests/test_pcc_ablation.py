@@ -74,3 +74,12 @@ def test_known_motion_reaches_every_arm():
     assert arm_config("release", build_parser().parse_args(["--data", "d", "--test", "t"])).loss.motion == "posenet"
     rates = {arm: arm_config(arm, args).lr_followup for arm in ("paper", "release", "release_paper_rate")}
     assert rates == {"paper": 5e-5, "release": 2e-5, "release_paper_rate": 5e-5}
+
+
+def test_the_shading_loss_and_the_depth_range_reach_every_arm():
+    from benchmarks.pcc_ablation import ARMS, arm_config, build_parser
+    args = build_parser().parse_args(["--data", "d.yaml", "--test", "t", "--shading-weight", "0.05", "--min-depth",
+                                      "0.004355", "--max-depth", "1.3066"])
+    configs = [arm_config(arm, args) for arm in ARMS]
+    assert all((c.loss.shading_weight, c.loss.min_depth, c.loss.max_depth) == (0.05, 0.004355, 1.3066) for c in configs)
+    assert arm_config("paper", build_parser().parse_args(["--data", "d", "--test", "t"])).loss.shading_weight == 0.0
