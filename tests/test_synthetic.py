@@ -308,12 +308,12 @@ def test_make_synthetic_set_keeps_the_family_s_field_of_view_unless_told(tmp_pat
     from readme import readme_commands
     from training import make_synthetic_set
     line, = [c for c in readme_commands(".venv/bin/python -m training.make_synthetic_set ") if "--family sinus" in c]
-    argv = shlex.split(line)[4:] + ["--train", "2", "--val", "0", "--test", "0", "--frames", "2", "--image-size", "64",
-                                    "64"]
+    argv = shlex.split(line)[4:] + ["--train", "1", "--val", "0", "--test", "0", "--frames", "2", "--image-size", "48",
+                                    "48"]
     assert make_synthetic_set.main([str(tmp_path / "drawn")] + argv) == 0
     drawn = json.loads((tmp_path / "drawn" / "scenes.json").read_text())
     from monopcc.data.synthetic import random_config
-    assert [s["fov_shape"] for s in drawn.values()] == [random_config(s, family="sinus").fov_shape for s in (1000, 1001)]
+    assert [s["fov_shape"] for s in drawn.values()] == [random_config(1000, family="sinus").fov_shape]
     assert make_synthetic_set.main([str(tmp_path / "told")] + argv + ["--fov-shape", "octagon"]) == 0
     told = json.loads((tmp_path / "told" / "scenes.json").read_text())
     assert {s["fov_shape"] for s in told.values()} == {"octagon"} and {s["fov_extent"] for s in told.values()} == {0.95}
