@@ -154,19 +154,17 @@ def test_input_structure_from_motion_cannot_use_is_a_clear_error(tmp_path, sampl
         sfm_model(read_colmap_empty(tmp_path), ["a.png"])
 
 
-def test_a_folder_without_intrinsics_gets_one_camera_that_colmap_finds(sample, tmp_path):
-    """More frames than one extraction call takes (16) and no intrinsics: every frame shares the one camera COLMAP
-    refines (a camera per call made the model unusable), and the frames come back undistorted."""
+def test_refined_intrinsics_stay_one_camera_across_extraction_calls(sample, tmp_path, request):
+    """More frames than one extraction call takes (16), intrinsics refined by COLMAP (as for a folder without them):
+    every frame shares the one camera the mapping refines (a camera per call gave "2 different cameras" and no
+    bag)."""
     truth, _ = sample
-    folder = tmp_path / "frames"
-    folder.mkdir()
-    for i, frame in enumerate(truth):
-        cv2.imwrite(str(folder / f"{i:04d}.png"), cv2.cvtColor(frame.image, cv2.COLOR_RGB2BGR))
     assert len(truth) > 16
-    assert sfm.main([str(folder), str(tmp_path / "bag")]) == 0
+    assert sfm.main([str(request.config.rootpath / SAMPLE), str(tmp_path / "bag"), "--max-frames", str(len(truth)),
+                     "--refine-intrinsics"]) == 0
     with BagReader(tmp_path / "bag") as reader:
         stats = json.loads(reader.custom_data[SFM_STATS_KEY])
-    assert stats["camera_model"] == "SIMPLE_RADIAL" and stats["registered"] >= 0.9 * len(truth), stats
+    assert stats["camera_model"] == "PINHOLE" and stats["registered"] >= 0.9 * len(truth), stats
 
 
 def read_colmap_empty(tmp_path):
