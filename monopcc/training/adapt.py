@@ -11,9 +11,10 @@ warping without the auto-mask, batch 8, AdamW 1e-4 (depth encoder), 5e-5 (decode
 """
 from __future__ import annotations
 
+import copy
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -86,11 +87,10 @@ def adapt_config(model_path: str | Path, settings: AdaptSettings) -> TrainConfig
 def split_recording(recording: str | Path, config: TrainConfig, val_fraction: float):
     """(training triplets, augmented, of the first 1 − `val_fraction` of the frames; validation triplets of the
     rest), both with the two-view motion of `config.loss.motion` (computed once, cached)."""
-    source = [BagSource(str(recording))]
-    motion = config.loss.motion
-    train_set = build_dataset(source, config, augment=True, motion=motion).keep_span(0.0, 1.0 - val_fraction)
-    val_set = build_dataset(source, replace(config, progress=False), augment=False, motion=motion)
-    return train_set, val_set.keep_span(1.0 - val_fraction, 1.0)
+    train_set = build_dataset([BagSource(str(recording))], config, augment=True, motion=config.loss.motion)
+    val_set = copy.copy(train_set)  # the same index, mask and motion, read once
+    val_set.augment = False
+    return train_set.keep_span(0.0, 1.0 - val_fraction), val_set.keep_span(1.0 - val_fraction, 1.0)
 
 
 def adapt(recording: str | Path, out: str | Path, run_dir: str | Path, model_path: str | Path,
