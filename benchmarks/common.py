@@ -35,6 +35,7 @@ from monopcc.data.spec import DataSpec, build_dataset
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
+from monopcc.messages import pose_fields
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.training.checkpoint import load_checkpoint
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, autocast_networks, build_nets,
@@ -110,12 +111,27 @@ def random_model(height: int, width: int, depth_net: str = "lite") -> Path:
                         K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
 
 
-def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict | None = None) -> dict:
+def pose_message(odom_T_cam: np.ndarray, stamp, child_frame_id: str) -> Odometry:
+    """nav_msgs/Odometry of a camera pose (4, 4) in "odom" at `stamp` (a builtin_interfaces/Time)."""
+    msg = Odometry()
+    msg.header.stamp, msg.header.frame_id, msg.child_frame_id = stamp, "odom", child_frame_id
+    (msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z), \
+        (msg.pose.pose.orientation.x, msg.pose.pose.orientation.y, msg.pose.pose.orientation.z,
+         msg.pose.pose.orientation.w) = pose_fields(odom_T_cam)
+    return msg
+
+
+def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict | None = None,
+             poses: list | None = None, scale_method: str = "triangulation") -> dict:
     """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll); `env`: the node's
-    environment (default this process's)."""
+    environment (default this process's). With `poses` (the camera's pose (4, 4) in metres, one per frame of
+    `frames`) each frame's pose follows it on /bench/pose (nav_msgs/Odometry, the image's stamp), depth_node's
+    `scale_topic`, measured by `scale_method`; "scale" in the result is the node's last log line on it."""
     command = [sys.executable, "-m", "monopcc_ros.depth_node", "--ros-args", "-p", f"model:={model}",
                "-p", "summary_period:=0.0", "-p", f"backend:={args.backend}", "-p", f"device:={args.device}",
                "-r", "image:=/bench/image", "-r", "depth/image_rect:=/bench/depth", "-r", "odom:=/bench/odom"]
+    if poses is not None:
+        command += ["-p", "scale_topic:=/bench/pose", "-p", f"scale_method:={scale_method}"]
     if args.input_size:
         height, width = args.input_size.split("x")
         command += ["-p", f"input_height:={height}", "-p", f"input_width:={width}"]
@@ -128,6 +144,7 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict |
     arrivals = {"depth": [], "odom": []}
     with client_node("node_latency") as node:
         publisher = node.create_publisher(Image, "/bench/image", qos_profile_sensor_data)
+        pose_publisher = node.create_publisher(Odometry, "/bench/pose", 100) if poses is not None else None
         node.create_subscription(Image, "/bench/depth", lambda m: arrivals["depth"].append((time.time(), m.header.stamp)),
                                  10)
         node.create_subscription(Odometry, "/bench/odom", lambda m: arrivals["odom"].append(time.time()), 10)
@@ -152,6 +169,8 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict |
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp, 1_000_000_000)
             msg.header.frame_id = "endoscope_optical_frame"
             publisher.publish(msg)
+            if pose_publisher is not None:
+                pose_publisher.publish(pose_message(poses[i % len(poses)], msg.header.stamp, msg.header.frame_id))
             sent += measure_from is not None
             i += 1
         measure_to = time.time()
@@ -167,7 +186,9 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict |
     odom_in_window = [t for t in arrivals["odom"] if measure_from <= t <= measure_to]
     stamp_to_receive = [t - (s.sec + s.nanosec * 1e-9) for t, s in depth_in_window]
     g = match.groups()
-    return {"rate": rate, "sent": sent, "depth_hz": len(depth_in_window) / seconds, "odom_hz": len(odom_in_window) / seconds,
+    scale_lines = [line for line in output.splitlines() if "scale from /bench/pose" in line]
+    return {"scale": scale_lines[-1].split("scale from /bench/pose: ", 1)[-1] if scale_lines else "stored",
+            "rate": rate, "sent": sent, "depth_hz": len(depth_in_window) / seconds, "odom_hz": len(odom_in_window) / seconds,
             "node_in": int(g[0]), "node_out": int(g[1]), "dropped": int(g[2]), "errors": int(g[4]),
             "receive_to_publish": (float(g[6]), float(g[7])), "stamp_to_publish": (float(g[8]), float(g[9])),
             "network": (float(g[10]), float(g[11])), "overhead": (float(g[12]), float(g[13])),

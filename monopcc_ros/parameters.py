@@ -56,9 +56,9 @@ PARAMETERS = {
                                      "image's frame_id) | pose_stamped (geometry_msgs/PoseStamped of the image's camera)",
                          {}),
     "scale_method": ("triangulation", "how far the camera went in model units, against the recorded poses: "
-                                      "triangulation (two-view flow aligned with the frame's depth: metric depth "
-                                      "frame by frame, costs optical flow per frame) | posenet (the PoseNet's "
-                                      "translation)", {}),
+                                      "triangulation (the frame's corners tracked into the one before, "
+                                      "triangulated with the recorded motion, aligned with the frame's depth: "
+                                      "metric depth frame by frame) | posenet (the PoseNet's translation)", {}),
     "scale_window": (0, "moving frames over which the scale is measured; 0 = the method's own (triangulation "
                         f"{SCALE_WINDOWS['triangulation']}, posenet {SCALE_WINDOWS['posenet']})", _int_range(0, 600)),
     "scale_min_motion": (2e-4, "frames whose recorded translation is below this (m) are left out of the scale",

@@ -45,16 +45,19 @@ def reference_dir() -> Path:
     return REFERENCE
 
 
-_next_domain = [40 + (os.getpid() % 50)]
+# Each pytest process (pytest-xdist's workers: gw0, gw1, …) takes domains from a range of its own.
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+_DOMAINS = range(40 + 50 * (_WORKER % 3), 90 + 50 * (_WORKER % 3))
+_next_domain = [os.getpid() % len(_DOMAINS)]
 
 
 @pytest.fixture
 def ros_domain(monkeypatch):
     """A ROS domain of its own, on localhost only, so that graph tests never hear each other."""
-    _next_domain[0] = 40 + (_next_domain[0] - 39) % 150
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(_next_domain[0]))
+    _next_domain[0] = (_next_domain[0] + 1) % len(_DOMAINS)
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(_DOMAINS[_next_domain[0]]))
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    return _next_domain[0]
+    return _DOMAINS[_next_domain[0]]
 
 
 @pytest.fixture

@@ -29,17 +29,20 @@ def pairs(cells: list[str]) -> list[tuple[float, float]]:
 
 
 def test_node_latency_feeds_depth_node_a_live_stream(ros_domain):
+    """Without scale_topic and with it (the sample bag's poses beside its frames): the node's rates and
+    latencies, and a scale it measured."""
     run = benchmark("node_latency", "--model", str(MODEL), "--input-size", "64x64", "--rates", "10",
-                    "--seconds", "2")
-    rows = [line.split() for line in run.stdout.splitlines() if re.match(r"^\s+10 ", line)]
-    assert len(rows) == 1, run.stdout
-    rate, depth_hz, odom_hz, dropped_of_in, *cells = rows[0]
-    dropped, received = map(int, dropped_of_in.split("/"))
-    assert 0 < float(depth_hz) <= 12 and 0 < float(odom_hz) <= 12 and 0 <= dropped < received
-    (receive, _), (stamp, _), _, (network, _), _ = latencies = pairs(cells)
-    assert all(math.isfinite(v) for pair in latencies for v in pair)
-    assert 0 < network <= receive <= stamp  # per frame: the forwards within receive→publish, within stamp→publish
+                    "--seconds", "2", "--scale", "off,triangulation")
+    rows = [line.split() for line in run.stdout.splitlines() if re.match(r"^\s*(off|triangulation) +10 ", line)]
+    assert [row[0] for row in rows] == ["off", "triangulation"], run.stdout
+    for scale, rate, depth_hz, odom_hz, dropped_of_in, *cells in rows:
+        dropped, received = map(int, dropped_of_in.split("/"))
+        assert 0 < float(depth_hz) <= 12 and 0 < float(odom_hz) <= 12 and 0 <= dropped < received
+        (receive, _), (stamp, _), _, (network, _), _ = latencies = pairs(cells)
+        assert all(math.isfinite(v) for pair in latencies for v in pair)
+        assert 0 < network <= receive <= stamp  # per frame: the forwards within receive→publish, within stamp→publish
     assert f"model {MODEL}, network input 64x64" in run.stdout
+    assert re.search(r"triangulation at 10 Hz: estimated, [0-9.e+-]+ m per model unit", run.stdout), run.stdout
 
 
 def test_soak_loops_the_sample_bag_and_reads_the_node_memory(ros_domain):

@@ -196,9 +196,66 @@ def _sample_bag():
     return read_sequence(Path(__file__).resolve().parents[1] / "bags" / "synthetic_colon", EvalSettings())
 
 
+def _pair_tracks(frames, index, source_image=None):
+    from monopcc.inference.live import PairTracks
+    frame, before = frames[index], frames[index - 1]
+    K = K_pixels(frame.K_normalised, *frame.image.shape[:2])
+    tracks = PairTracks.of(frame.image, before.image if source_image is None else source_image, K, frame.depth / 0.23)
+    return tracks, np.linalg.inv(before.odom_T_cam) @ frame.odom_T_cam, K
+
+
+def test_pair_tracks_measure_the_recorded_step_in_the_depth_s_units():
+    """The sample bag's corners tracked into the frame before and triangulated with the recorded motion, at the
+    true depth in units of 0.23 m: every step's length within 10 % of ‖t‖ / 0.23, the median within 2 %
+    (measured: 0.92–1.04, median 0.99)."""
+    frames = _sample_bag()[:60]
+    ratios = []
+    for index in range(1, 60, 3):
+        tracks, T, _ = _pair_tracks(frames, index)
+        assert len(tracks.points_target) >= 100
+        ratios.append(tracks.length(T) / (np.linalg.norm(T[:3, 3]) / 0.23))
+    assert 0.9 <= min(ratios) and max(ratios) <= 1.1
+    assert np.median(ratios) == pytest.approx(1.0, abs=0.02)
+
+
+def test_pair_tracks_leave_out_what_moved_by_itself():
+    """A patch of the frame before moved by 6 px on its own (an instrument crossing the view): its tracks are
+    far from the recorded motion's epipolar geometry and left out; the length holds."""
+    from monopcc.data.two_view import sampson_distance
+    from monopcc.inference.live import MAX_SAMPSON_PX
+    frames = _sample_bag()[:12]
+    before = frames[9].image.copy()
+    before[90:170, 120:200] = frames[9].image[90:170, 126:206]
+    tracks, T, K = _pair_tracks(frames, 10, before)
+    target = tracks.points_target
+    in_patch = (target[:, 0] > 124) & (target[:, 0] < 196) & (target[:, 1] > 94) & (target[:, 1] < 166)
+    distance = sampson_distance(target, tracks.points_source, T, K)
+    assert in_patch.sum() >= 5 and np.median(distance[in_patch]) > 3 * MAX_SAMPSON_PX
+    assert np.median(distance[~in_patch]) < MAX_SAMPSON_PX / 2
+    assert tracks.length(T) / (np.linalg.norm(T[:3, 3]) / 0.23) == pytest.approx(1.0, abs=0.05)
+
+
+def test_odometry_scale_takes_a_length_that_needs_the_recorded_motion_once_its_poses_are_in():
+    """A length given as a function of the recorded motion (this frame's camera into the one before) waits for
+    both poses, gets exactly that motion, and a None from it is no ratio."""
+    from monopcc.inference.live import OdometryScale
+    stamps, poses = _recorded_trajectory()
+    scale = OdometryScale(stored_scale=0.5, min_frames=1)
+    seen = []
+    scale.add_pose(stamps[0], poses[0])
+    assert not scale.add_length(stamps[0], stamps[1], lambda T: seen.append(T) or np.linalg.norm(T[:3, 3]) / 0.23)
+    assert seen == [] and len(scale.waiting) == 1
+    scale.add_pose(stamps[1], poses[1])
+    np.testing.assert_allclose(seen[0], np.linalg.inv(poses[0]) @ poses[1])
+    assert scale.estimate(stamps[1]).value == pytest.approx(0.23)
+    scale.add_pose(stamps[2], poses[2])
+    assert not scale.add_length(stamps[1], stamps[2], lambda T: None) and len(scale.ratios) == 1
+
+
 def test_live_scale_measures_each_frame_s_own_triangulated_step():
     """The sample bag's frames with their true depth in units of 0.23 m: the stored scale until 3 steps match,
-    then 0.23 m per unit; a restart starts from the stored scale again."""
+    then 0.23 m per unit, also where the poses come after their frames; a restart starts from the stored scale
+    again."""
     from monopcc.inference.live import LiveScale
     frames = _sample_bag()[:30]
     scale = LiveScale(0.5, "triangulation", window=3, min_motion=2e-4, max_age_s=2.0)
@@ -207,7 +264,12 @@ def test_live_scale_measures_each_frame_s_own_triangulated_step():
     estimates = [scale.add_frame(f.stamp_ns, f.image, f.depth / 0.23, f.K_normalised, None) for f in frames]
     assert [e.source for e in estimates[:3]] == ["stored"] * 3 and estimates[0].value == 0.5
     assert estimates[-1].source == "estimated" and estimates[-1].frames_used == 3
-    assert estimates[-1].value == pytest.approx(0.23, rel=0.1)
+    assert estimates[-1].value == pytest.approx(0.23, rel=0.05)
+    late = LiveScale(0.5, "triangulation", window=3, min_motion=2e-4, max_age_s=2.0)
+    for frame in frames:  # each pose 1 frame after its image, as a slower tracker would deliver them
+        late.add_frame(frame.stamp_ns, frame.image, frame.depth / 0.23, frame.K_normalised, None)
+        late.add_pose(frame.stamp_ns, "odom", "cam", lambda: frame.odom_T_cam, ["cam"])
+    assert late.estimator.estimate(frames[-1].stamp_ns).value == pytest.approx(estimates[-1].value, rel=1e-6)
     scale.restart()
     assert scale.add_frame(frames[0].stamp_ns, frames[0].image, frames[0].depth, frames[0].K_normalised,
                            None).source == "stored" and scale.estimator.pose_stamps == []

@@ -209,13 +209,16 @@ def test_each_probe_names_its_question_and_the_results_section_with_the_answer(p
     assert titles and all(any(title.lower() in heading for heading in headings) for title in titles), titles
 
 
-def test_scale_window_scores_each_window_and_flow_size_on_the_sample_bag():
+def test_scale_window_scores_each_window_flow_size_and_hand_eye_error_on_the_sample_bag():
     run = probe("scale_window", str(REPO / "bags" / "synthetic_colon"), "--max-frames", "12", "--from-frame", "6",
-                "--windows", "1", "3", "--flow-scale", "1", "0.5")
-    rows = re.findall(r"flow at ([0-9.]+)× the image, window +(\d+): metric Abs Rel ([0-9.]+), ([0-9.]+)× the "
-                      r"median-scaled \((\d+) usable pairs\)", run.stdout)
-    assert [(r[0], r[1]) for r in rows] == [("1", "1"), ("1", "3"), ("0.5", "1"), ("0.5", "3")], run.stdout
-    assert all(0 < float(r[2]) < 1 and float(r[3]) > 0 and 0 < int(r[4]) <= 11 for r in rows), run.stdout
+                "--windows", "1", "3", "--flow-scale", "1", "0.5", "--hand-eye-error", "0", "5")
+    rows = re.findall(r"flow at ([0-9.]+)× the image, window +(\d+)(?:, hand-eye error (\d+)° \(axis (\d)\))?: "
+                      r"metric Abs Rel ([0-9.]+), ([0-9.]+)× the median-scaled \((\d+) frames measured\)", run.stdout)
+    assert [r[:4] for r in rows] == [(scale, window, degrees, axis) for scale in ("1", "0.5") for window in ("1", "3")
+                                     for degrees, axis in (("", ""), ("5", "0"), ("5", "1"), ("5", "2"))], run.stdout
+    assert all(0 < float(r[4]) < 1 and float(r[5]) > 0 and 0 < int(r[6]) <= 11 for r in rows), run.stdout
+    exact = {(r[0], r[1]): float(r[4]) for r in rows if not r[2]}
+    assert all(float(r[4]) != exact[r[0], r[1]] for r in rows if r[2]), run.stdout  # the error reaches the scale
 
 
 def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros_domain):

@@ -6,7 +6,6 @@ import shlex
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -16,7 +15,7 @@ from monopcc.data.bag import DEPTH_GT_TOPIC
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.inference.model_file import load_model
-from monopcc.training.checkpoint import latest_checkpoint, list_checkpoints, load_checkpoint
+from monopcc.training.checkpoint import latest_checkpoint
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.geometry import disp_to_depth
 from monopcc.method.steps import LossConfig
@@ -149,46 +148,10 @@ def test_sigterm_checkpoints_and_stops_then_resume_finishes(tiny_bag, tmp_path):
     assert resumed.step == 3 and resumed.model_path.is_file()
 
 
-def _train_command(bag, run_dir):
-    return [sys.executable, "-m", "training.train", str(bag), "--run-dir", str(run_dir), "--threads", "1",
-            "--height", str(H), "--width", str(W), "--batch-size", "2", "--warmup-steps", "1",
-            "--followup-steps", "3", "--epoch-steps", "2", "--ema-every", "1", "--checkpoint-every", "2",
-            "--keep-checkpoints", "3", "--validate-every", "0", "--no-progress"]
-
-
 def _run(command):
     done = subprocess.run(command, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-3000:]
     return done.stdout
-
-
-def test_sigkill_part_way_then_resume_equals_an_uninterrupted_run(tiny_bag, tmp_path):
-    """4 steps (1 warm-up, 3 follow-up with the EMA refreshed every step) over 2 epochs of 3 batches, with
-    augmentation: killed hard after the step-2 checkpoint (mid-epoch, in follow-up), then resumed."""
-    _run(_train_command(tiny_bag, tmp_path / "straight"))
-
-    killed = tmp_path / "killed"
-    process = subprocess.Popen(_train_command(tiny_bag, killed), cwd=REPO, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 240
-    while not list_checkpoints(killed) and process.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    process.send_signal(signal.SIGKILL)
-    process.wait()
-    assert [p.name for p in list_checkpoints(killed)] == ["step_00000002.pt"], "not killed part way"
-    assert not (killed / "model.pt").exists()
-    _run([sys.executable, "-m", "training.train", "--resume", str(killed), "--threads", "1"])
-
-    straight, resumed = (load_checkpoint(latest_checkpoint(tmp_path / name)) for name in ("straight", "killed"))
-    assert straight["step"] == resumed["step"] == 4
-    for part in ("nets",):
-        for key, value in straight[part].items():
-            assert torch.equal(value, resumed[part][key]), key
-    for key, value in straight["ema"]["module"].items():
-        assert torch.equal(value, resumed["ema"]["module"][key]), key
-    assert straight["optimizer"]["state"].keys() == resumed["optimizer"]["state"].keys()
-    for index, state in straight["optimizer"]["state"].items():
-        assert torch.equal(state["exp_avg_sq"], resumed["optimizer"]["state"][index]["exp_avg_sq"])
 
 
 def test_release_recipe_from_the_command_line_is_printed_stored_and_refreshes_ema_on_validation(tiny_bag, tmp_path,

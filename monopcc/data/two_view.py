@@ -100,6 +100,15 @@ def dense_flow(from_grey: np.ndarray, to_grey: np.ndarray) -> np.ndarray:
     return dis.calc(from_grey, to_grey, None)
 
 
+def unusable_pixels(grey: np.ndarray, settings: TwoViewSettings, fov: np.ndarray | None = None) -> np.ndarray:
+    """(H, W) bool: highlights, the dark border and pixels outside the field of view `fov` ((H, W) bool, True
+    inside), grown by 2 px."""
+    unusable = (grey >= settings.saturated) | (grey <= settings.dark)
+    if fov is not None:
+        unusable |= ~fov
+    return cv2.dilate(unusable.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+
+
 def correspondences(target_grey: np.ndarray, source_grey: np.ndarray, settings: TwoViewSettings,
                     fov: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """Grid points of the target (N, 2) and where the flow puts them in the source (N, 2), in px, after the
@@ -120,15 +129,33 @@ def correspondences(target_grey: np.ndarray, source_grey: np.ndarray, settings: 
     inside = (xt >= margin) & (xt < width - margin) & (yt >= margin) & (yt < height - margin)
     back = cv2.remap(backward, xt.reshape(1, -1), yt.reshape(1, -1), cv2.INTER_LINEAR)[0]
     consistent = np.hypot(moved[:, 0] + back[:, 0], moved[:, 1] + back[:, 1]) <= settings.max_fb_error
-    outside = np.zeros_like(target_grey, bool) if fov is None else ~fov
-    unusable = ((target_grey >= settings.saturated) | (target_grey <= settings.dark) | outside).astype(np.uint8)
-    unusable = cv2.dilate(unusable, np.ones((5, 5), np.uint8)).astype(bool)
-    source_unusable = cv2.dilate(((source_grey >= settings.saturated) | (source_grey <= settings.dark) | outside)
-                                 .astype(np.uint8), np.ones((5, 5), np.uint8))
-    exposed = ~unusable[ys.astype(int), xs.astype(int)]
+    source_unusable = unusable_pixels(source_grey, settings, fov).astype(np.uint8)
+    exposed = ~unusable_pixels(target_grey, settings, fov)[ys.astype(int), xs.astype(int)]
     exposed &= cv2.remap(source_unusable, xt.reshape(1, -1), yt.reshape(1, -1), cv2.INTER_NEAREST)[0] == 0
     keep = inside & consistent & exposed
     return (np.stack([xs[keep], ys[keep]], 1), np.stack([xt[keep], yt[keep]], 1), median_flow)
+
+
+def tracked_corners(target_grey: np.ndarray, source_grey: np.ndarray, settings: TwoViewSettings = TwoViewSettings(),
+                    corners: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """Up to `corners` Shi–Tomasi corners of the target (N, 2) away from highlights and the dark border
+    (`unusable_pixels`), and where pyramidal Lucas–Kanade tracks them in the source (N, 2), px: the tracks that
+    come back within `settings.max_fb_error` and stay `settings.margin` inside the image. A few hundred
+    correspondences in about a tenth of `correspondences`' time, for where time is short (the live scale)."""
+    found = cv2.goodFeaturesToTrack(target_grey, corners, 0.01, 7,
+                                    mask=(~unusable_pixels(target_grey, settings)).astype(np.uint8))
+    if found is None:
+        return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+    lucas_kanade = dict(winSize=(11, 11), maxLevel=2)
+    tracked, ok, _ = cv2.calcOpticalFlowPyrLK(target_grey, source_grey, found, None, **lucas_kanade)
+    back, ok_back, _ = cv2.calcOpticalFlowPyrLK(source_grey, target_grey, tracked, None, **lucas_kanade)
+    found, tracked, back = found.reshape(-1, 2), tracked.reshape(-1, 2), back.reshape(-1, 2)
+    height, width = target_grey.shape
+    margin = settings.margin
+    keep = (ok.ravel() == 1) & (ok_back.ravel() == 1) & (np.hypot(*(back - found).T) <= settings.max_fb_error)
+    keep &= (tracked[:, 0] >= margin) & (tracked[:, 0] < width - margin)
+    keep &= (tracked[:, 1] >= margin) & (tracked[:, 1] < height - margin)
+    return found[keep], tracked[keep]
 
 
 def homography_parallax(points_target: np.ndarray, points_source: np.ndarray, settings: TwoViewSettings) -> float:
@@ -163,6 +190,21 @@ def triangulated_points(points_target: np.ndarray, points_source: np.ndarray, T:
         out[side, :len(chosen), :2] = points[chosen] / scale
         out[side, :len(chosen), 2] = z[chosen]
     return out[0], out[1]
+
+
+def sampson_distance(points_target: np.ndarray, points_source: np.ndarray, T: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """(N,) px: how far each correspondence (px, (N, 2) each) is from the epipolar geometry of the motion
+    T_target_to_source (4, 4) of a camera with pixel K (3, 3), to first order (Sampson): a track that moved
+    with the camera is near 0, one on something that moved by itself (an instrument, a highlight) is not."""
+    t = T[:3, 3] / max(np.linalg.norm(T[:3, 3]), 1e-12)
+    skew = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
+    K_inv = np.linalg.inv(K)
+    F = K_inv.T @ skew @ T[:3, :3] @ K_inv
+    x_t = np.column_stack([points_target, np.ones(len(points_target))])
+    x_s = np.column_stack([points_source, np.ones(len(points_source))])
+    line_s, line_t = x_t @ F.T, x_s @ F  # epipolar lines in the source and in the target
+    residual = np.sum(x_s * line_s, axis=1)
+    return np.abs(residual) / np.sqrt(line_s[:, 0] ** 2 + line_s[:, 1] ** 2 + line_t[:, 0] ** 2 + line_t[:, 1] ** 2)
 
 
 def estimate_motion(target: np.ndarray, source: np.ndarray, K: np.ndarray,

@@ -26,7 +26,7 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMP
 from monopcc.data.fov import recording_mask
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
-from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, two_view_length
+from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, PairTracks
 from monopcc.messages import K_normalised_from_camera_info, K_pixels, pose_from_odometry
 from monopcc.evaluation.metrics import (DEPTH_ERROR_NAMES, accumulate_local_poses, collapse_diagnostics, evaluate_depth_image,
                                         evaluate_pose_snippets, local_motions, path_length_ratios, range_saturation)
@@ -205,7 +205,7 @@ def network_input(images: list, model, device) -> torch.Tensor:
 
 def odometry_scales(model, frames: list, settings: EvalSettings) -> list[tuple[float, str]]:
     """Per frame, the metric scale (metres per model unit) and its source that `OdometryScale` gives a node fed
-    the bag's recorded poses and, by `settings.scale_method`, each frame's `two_view_length` at its depth or
+    the bag's recorded poses and, by `settings.scale_method`, each frame's `PairTracks` at its depth or
     the model's PoseNet motion, up to that frame (causal: as live; depth_node computes the same)."""
     if any(f.odom_T_cam is None for f in frames):
         raise ValueError("scale_from_odometry needs a recorded pose for every frame (the bag's odometry topic)")
@@ -225,8 +225,8 @@ def odometry_scales(model, frames: list, settings: EvalSettings) -> list[tuple[f
                                           model.min_depth, model.max_depth)[0]
             depth = 1.0 / cv2.resize(disparity, frame.image.shape[1::-1], interpolation=cv2.INTER_LINEAR)
             K = frame.K_normalised if frame.K_normalised is not None else model.K_normalised
-            lengths.append(two_view_length(frame.image, frames[index - 1].image, K_pixels(K, *frame.image.shape[:2]),
-                                           depth))
+            lengths.append(PairTracks.of(frame.image, frames[index - 1].image, K_pixels(K, *frame.image.shape[:2]),
+                                         depth).length)
     estimator = OdometryScale(metres_per_model_unit(model), window=SCALE_WINDOWS[settings.scale_method],
                               min_frames=min(5, SCALE_WINDOWS[settings.scale_method]))
     scales = []

@@ -5,6 +5,7 @@ node only decodes, calls these and publishes.
 from __future__ import annotations
 
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -13,7 +14,7 @@ import torch
 from scipy.spatial.transform import Rotation
 
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask
-from monopcc.data.two_view import TwoViewError, estimate_motion
+from monopcc.data.two_view import grey_levels, sampson_distance, tracked_corners, triangulated_points
 from monopcc.messages import NS_PER_S, K_pixels
 from monopcc.geometry import triangulation_scale
 
@@ -206,26 +207,45 @@ class OdometryChain:
         return step
 
 
-# How `OdometryScale` measures the path in model units, and each method's window (moving frames): the two-view
-# translation aligned with the frame's depth (`two_view_length`), or the PoseNet's translation. Measured:
-# benchmarks/RESULTS.md, "Metric scale from the robot".
+# How `OdometryScale` measures the path in model units, and each method's window (moving frames): the frame's
+# corners tracked into the frame before, triangulated with the recorded motion and aligned with the frame's depth
+# (`PairTracks`), or the PoseNet's translation. Measured: benchmarks/RESULTS.md, "Metric scale from the robot".
 SCALE_WINDOWS = {"triangulation": 3, "posenet": 30}
+MAX_SAMPSON_PX = 1.0  # tracks further than this from the recorded motion's epipolar geometry moved by themselves
 
 
-def two_view_length(rgb: np.ndarray, previous_rgb: np.ndarray, K: np.ndarray, depth: np.ndarray) -> float | None:
-    """How far the camera went from the previous frame to this one, in the units of this frame's `depth` (H,W):
-    the two-view translation of the pair (`monopcc.data.two_view.estimate_motion`, frames (H,W,3) uint8 RGB,
-    pixel K (3,3)) at the length that aligns its triangulated inliers with `depth`
-    (`monopcc.geometry.triangulation_scale`); None for a pair two-view geometry flags or cannot use."""
-    try:
-        motion = estimate_motion(rgb, previous_rgb, K)
-    except TwoViewError:  # e.g. a blank frame: no measure for this one
-        return None
-    if not motion.usable:
-        return None
-    length = float(triangulation_scale(torch.from_numpy(np.ascontiguousarray(depth, np.float32))[None, None],
-                                       torch.from_numpy(motion.points_target).float()[None])[0])
-    return length if np.isfinite(length) else None
+@dataclass(frozen=True)
+class PairTracks:
+    """A frame's corners tracked into the frame before (`monopcc.data.two_view.tracked_corners`: points_target,
+    points_source (N, 2), px), the camera's pixel K (3, 3) at the frames' size (width, height), and the frame's
+    depth (H', W') in model units. `length(T)` is how far the camera went in those units along a recorded motion:
+    cheap enough for every frame of a live stream, and only once the recorded poses are in."""
+
+    points_target: np.ndarray
+    points_source: np.ndarray
+    K: np.ndarray
+    size: tuple[int, int]
+    depth: np.ndarray
+
+    @classmethod
+    def of(cls, rgb: np.ndarray, previous_rgb: np.ndarray, K: np.ndarray, depth: np.ndarray) -> PairTracks:
+        """The tracks of frame `rgb` into `previous_rgb` ((H, W, 3) uint8 RGB each, or (H, W) grey)."""
+        grey, previous = grey_levels(rgb), grey_levels(previous_rgb)
+        return cls(*tracked_corners(grey, previous), np.asarray(K, np.float64), grey.shape[::-1], depth)
+
+    def length(self, T_target_to_source: np.ndarray) -> float | None:
+        """The recorded motion's translation (T (4, 4), this frame's camera into the one before) in the depth's
+        units: the tracks that agree with its epipolar geometry (`MAX_SAMPSON_PX`) triangulated with it at unit
+        length, and the median of depth ÷ their depth (`monopcc.geometry.triangulation_scale`); None where no
+        track triangulates in front of both cameras."""
+        T = np.array(T_target_to_source, dtype=np.float64)
+        T[:3, 3] /= max(np.linalg.norm(T[:3, 3]), 1e-12)
+        agree = sampson_distance(self.points_target, self.points_source, T, self.K) <= MAX_SAMPSON_PX
+        points, _ = triangulated_points(self.points_target[agree], self.points_source[agree], T, self.K, self.size,
+                                        max(int(agree.sum()), 1))
+        length = float(triangulation_scale(torch.from_numpy(np.ascontiguousarray(self.depth, np.float32))[None, None],
+                                           torch.from_numpy(points).float()[None])[0])
+        return length if np.isfinite(length) and length > 0 else None
 
 
 @dataclass
@@ -253,9 +273,10 @@ class OdometryScale:
     kinematics with a hand-eye calibration, or a tracker): over the last `window` moving frames, the distance
     the recorded poses travelled ÷ the distance the frames say the camera went in model units between the same
     stamps: the PoseNet's translations (`add_motion`; the depth and the PoseNet's translation share one unit),
-    or the two-view translation aligned with each frame's depth (`add_length`), which follows the depth's own
-    scale frame by frame. A ratio of path lengths, not a median of
-    per-frame ratios: one frame's PoseNet translation is noisy, and dividing by it biases the ratio. Recorded poses are matched to the frames' stamps within `tolerance_s`;
+    or the recorded motion's length at each frame's depth (`add_length` of `PairTracks.length`), which follows
+    the depth's own scale frame by frame. A ratio of path lengths, not a median of per-frame ratios: one frame's
+    PoseNet translation is noisy, and dividing by it biases the ratio. Recorded poses are matched to the frames'
+    stamps within `tolerance_s`;
     frames whose recorded translation is below `min_motion` metres are left out (their ratio is noise). A motion
     whose poses have not arrived yet (live, a pose may come after its frame) waits until the recorded stamps pass
     its own by `tolerance_s`. With fewer than `min_frames` ratios, or none newer than `max_age_s`, the last good
@@ -273,7 +294,7 @@ class OdometryScale:
         self.pose_stamps: list[int] = []
         self.poses: list[np.ndarray] = []
         self.ratios: list[tuple[int, float, float]] = []   # (frame stamp, recorded m, predicted units)
-        self.waiting: list[tuple[int, int, float]] = []    # (previous stamp, stamp, predicted units) without poses yet
+        self.waiting: list[tuple] = []  # (previous stamp, stamp, predicted units or their function) without poses yet
         self.last_good: ScaleEstimate | None = None
 
     def add_pose(self, stamp_ns: int, odom_T_cam: np.ndarray) -> None:
@@ -298,13 +319,14 @@ class OdometryScale:
         """The PoseNet's motion (4, 4), model units, between two frames: `add_length` of its translation."""
         return self.add_length(previous_stamp_ns, stamp_ns, float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3])))
 
-    def add_length(self, previous_stamp_ns: int, stamp_ns: int, predicted: float) -> bool:
-        """How far the camera went between two frames in model units (the PoseNet's translation, or the
-        triangulated length at the depth, `monopcc.geometry.triangulation_scale`); True when it gave a
-        ratio at once (else it waits for its poses, or is left out)."""
-        if not predicted > 0:  # also NaN: no length
+    def add_length(self, previous_stamp_ns: int, stamp_ns: int, predicted: float | Callable) -> bool:
+        """How far the camera went between two frames in model units: a number (the PoseNet's translation), or
+        a function of the recorded motion T_target_to_source (4, 4), this frame's camera into the one before,
+        that gives it or None (`PairTracks.length`); True when it gave a ratio at once (else it waits for its
+        poses, or is left out)."""
+        if not callable(predicted) and not predicted > 0:  # also NaN: no length
             return False
-        self.waiting.append((int(previous_stamp_ns), int(stamp_ns), float(predicted)))
+        self.waiting.append((int(previous_stamp_ns), int(stamp_ns), predicted if callable(predicted) else float(predicted)))
         del self.waiting[:-self.window]
         return int(stamp_ns) in self._match_waiting()
 
@@ -321,8 +343,13 @@ class OdometryScale:
             previous = self._pose_at(previous_stamp_ns)
             if current is None or previous is None:
                 continue
-            recorded = float(np.linalg.norm((np.linalg.inv(previous) @ current)[:3, 3]))
-            if recorded >= self.min_motion:
+            motion = np.linalg.inv(previous) @ current  # T_target_to_source: this frame's camera into the one before
+            recorded = float(np.linalg.norm(motion[:3, 3]))
+            if recorded < self.min_motion:
+                continue
+            if callable(predicted):
+                predicted = predicted(motion)
+            if predicted is not None:
                 self.ratios.append((stamp_ns, recorded, predicted))
                 del self.ratios[:-self.window]
                 matched.append(stamp_ns)
@@ -345,10 +372,11 @@ class OdometryScale:
 class LiveScale:
     """`OdometryScale` fed by a live stream: `add_frame` with each frame once the network has run on it gives
     the scale to apply to that frame. With `method` "posenet" the measure is the PoseNet's translation; with
-    "triangulation", `two_view_length` of the frame and the one before at the frame's own depth: the frame's
-    own step goes into its scale (on the sample bag, a scale one frame late, or measured on every second
-    frame, is 1.2× further from the truth). Poses (`add_pose`) come from another thread. `restart()` starts a
-    new sequence."""
+    "triangulation", the frame's corners tracked into the frame before (`PairTracks`), triangulated with the
+    recorded motion once its poses are in: the frame's own step goes into its scale (on the sample bag, a scale
+    one frame late, or measured on every second frame, is 1.2× further from the truth), and no two-view
+    geometry is estimated on the publishing path. Poses (`add_pose`) come from another thread. `restart()`
+    starts a new sequence."""
 
     def __init__(self, stored_scale: float, method: str, window: int, min_motion: float, max_age_s: float):
         if method not in SCALE_WINDOWS:
@@ -396,7 +424,7 @@ class LiveScale:
         if self.method == "posenet":
             length = None if T_prev_to_curr is None else float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
         elif previous[1].shape == rgb.shape:
-            length = two_view_length(rgb, previous[1], K_pixels(K_normalised, *rgb.shape[:2]), depth)
+            length = PairTracks.of(rgb, previous[1], K_pixels(K_normalised, *rgb.shape[:2]), depth).length
         else:
             length = None
         with self._lock:
