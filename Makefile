@@ -28,7 +28,7 @@ demo: install
 	$(PY) -m monopcc_ros.demo --out out/demo
 
 test: install
-	$(PY) -m pytest -q -p no:cacheprovider --durations=15 tests
+	$(PY) -m pytest -q -p no:cacheprovider -n 2 --dist loadfile --durations=15 tests
 
 clean:
 	rm -rf out build *.egg-info
