@@ -151,7 +151,7 @@ def test_saturation_reads_every_checkpoint_of_the_run(data, tiny_run):
 def test_loss_probe_prefers_the_true_geometry_in_both_objectives():
     from monopcc.data.synthetic import PERTURBATIONS
     run = probe("loss_probe", "--height", "32", "--width", "40", "--targets", "2")
-    rows = re.findall(r"^\| 0\.12 \| 0\.002 \| (\S+) \| (forward|cycle) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| "
+    rows = re.findall(r"^\| 0\.12 m/s, noise 0\.002 \| (\S+) \| (forward|cycle) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| "
                       r"([\d.]+) \| ([\d.]+) \|$", run.stdout, re.M)
     assert [row[:2] for row in rows] == [(p, o) for p in PERTURBATIONS for o in ("forward", "cycle")]
     losses = {row[:2]: [float(v) for v in row[2:]] for row in rows}
@@ -159,6 +159,15 @@ def test_loss_probe_prefers_the_true_geometry_in_both_objectives():
         assert 0 < truth < min(constant, half_translation, identity)
         assert signal == pytest.approx(constant / truth, abs=0.006)
     assert losses["global", "forward"][0] > losses["none", "forward"][0]  # a brightness change the warp cannot undo
+
+
+def test_loss_probe_reads_a_scene_family_s_own_scenes():
+    run = probe("loss_probe", "--family", "sinus", "--family-seeds", "1000", "--perturbations", "none",
+                "--targets", "2")
+    rows = re.findall(r"^\| sinus 1000 \| none \| (forward|cycle) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+) \| "
+                      r"([\d.]+) \|$", run.stdout, re.M)
+    assert [row[0] for row in rows] == ["forward", "cycle"], run.stdout
+    assert all(0 < float(row[1]) for row in rows) and "of sinus scenes [1000]" in run.stdout
 
 
 def _step_times(stdout: str) -> dict:

@@ -16,13 +16,18 @@ draws, so the rows differ only in what the flags say.
 
     .venv/bin/python -m benchmarks.probes.loss_probe                           # the ablation's settings
     .venv/bin/python -m benchmarks.probes.loss_probe --speed 0.04 --noise-std 0.008
+    .venv/bin/python -m benchmarks.probes.loss_probe --family sinus --family-seeds 1000 1001 1002 --perturbations none
+
+With `--family`, the scenes are that family's `random_config` of each of `--family-seeds` (the training sets'
+seeds; their own speed, noise, camera and wet tissue) instead of the `--speed` × `--noise-std` grid.
 """
 import argparse
 
 import numpy as np
 import torch
 
-from monopcc.data.synthetic import PERTURBATIONS, SyntheticConfig, make_scene, render_frame
+from monopcc.data.synthetic import (PERTURBATIONS, SCENE_FAMILIES, SyntheticConfig, make_scene, random_config,
+                                    render_frame)
 from monopcc.geometry import reproject, scale_intrinsics
 from monopcc.method.cycle import warp_target_to_source
 from monopcc.method.losses import photometric_error
@@ -91,24 +96,32 @@ def main() -> None:
     parser.add_argument("--noise-std", type=float, nargs="+", default=[0.002], help="sensor noise level(s)")
     parser.add_argument("--scene-seed", type=int, default=11)
     parser.add_argument("--targets", type=int, nargs="+", default=[20, 60, 100, 140])
+    parser.add_argument("--perturbations", nargs="+", default=list(PERTURBATIONS), choices=PERTURBATIONS)
+    parser.add_argument("--family", choices=SCENE_FAMILIES, help="scenes of this family instead of the speed grid")
+    parser.add_argument("--family-seeds", type=int, nargs="+", default=[1000, 1001, 1002])
     args = parser.parse_args()
     torch.set_num_threads(1)
     frames = max(args.targets) + 2
-    print("| speed m/s | noise | perturbation | objective | " + " | ".join(GEOMETRIES) + " | depth signal |")
-    print("|---|---|---|---|" + "---|" * (len(GEOMETRIES) + 1))
+    if args.family:
+        scenes = [(f"{args.family} {seed}", lambda perturbation, seed=seed: random_config(
+            seed, frames, perturbation, family=args.family)) for seed in args.family_seeds]
+    else:
+        scenes = [(f"{speed} m/s, noise {noise}", lambda perturbation, speed=speed, noise=noise: SyntheticConfig(
+            width=args.width, height=args.height, frames=frames, seed=args.scene_seed, perturbation=perturbation,
+            speed=speed, noise_std=noise)) for speed in args.speed for noise in args.noise_std]
+    print("| scene | perturbation | objective | " + " | ".join(GEOMETRIES) + " | depth signal |")
+    print("|---|---|---|" + "---|" * (len(GEOMETRIES) + 1))
     with torch.no_grad():
-        for speed in args.speed:
-            for noise in args.noise_std:
-                for perturbation in PERTURBATIONS:
-                    config = SyntheticConfig(width=args.width, height=args.height, frames=frames, seed=args.scene_seed,
-                                             perturbation=perturbation, speed=speed, noise_std=noise)
-                    samples = triplets(config, args.targets)
-                    for objective in ("forward", "cycle"):
-                        losses = {g: np.mean([probe(s, objective, g) for s in samples]) for g in GEOMETRIES}
-                        cells = " | ".join(f"{losses[g]:.4f}" for g in GEOMETRIES)
-                        print(f"| {speed} | {noise} | {perturbation} | {objective} | {cells} | "
-                              f"{losses['constant depth'] / losses['truth']:.2f} |", flush=True)
-    print(f"mean over target frames {args.targets} of scene {args.scene_seed}, {args.height}x{args.width}")
+        for name, config_of in scenes:
+            for perturbation in args.perturbations:
+                samples = triplets(config_of(perturbation), args.targets)
+                for objective in ("forward", "cycle"):
+                    losses = {g: np.mean([probe(s, objective, g) for s in samples]) for g in GEOMETRIES}
+                    cells = " | ".join(f"{losses[g]:.4f}" for g in GEOMETRIES)
+                    print(f"| {name} | {perturbation} | {objective} | {cells} | "
+                          f"{losses['constant depth'] / losses['truth']:.2f} |", flush=True)
+    where = f"{args.family} scenes {args.family_seeds}" if args.family else f"scene {args.scene_seed}, {args.height}x{args.width}"
+    print(f"mean over target frames {args.targets} of {where}")
 
 
 if __name__ == "__main__":
