@@ -35,12 +35,12 @@ from monopcc.data.spec import DataSpec, build_dataset
 from monopcc.geometry import SCARED_K_NORMALISED, scale_intrinsics
 from monopcc.inference.backends import cpu_supports_bf16
 from monopcc.inference.model_file import export_model
-from monopcc.messages import pose_fields
 from monopcc.networks import PoseNet, build_depth_net
 from monopcc.training.checkpoint import load_checkpoint
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, autocast_networks, build_nets,
                                       build_optimizer, learning_rates, new_ema, train_step)
 from monopcc.training.config import TrainConfig
+from monopcc_ros.conversions import odometry
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -111,16 +111,6 @@ def random_model(height: int, width: int, depth_net: str = "lite") -> Path:
                         K_normalised=SCARED_K_NORMALISED, min_depth=0.1, max_depth=100.0)
 
 
-def pose_message(odom_T_cam: np.ndarray, stamp, child_frame_id: str) -> Odometry:
-    """nav_msgs/Odometry of a camera pose (4, 4) in "odom" at `stamp` (a builtin_interfaces/Time)."""
-    msg = Odometry()
-    msg.header.stamp, msg.header.frame_id, msg.child_frame_id = stamp, "odom", child_frame_id
-    (msg.pose.pose.position.x, msg.pose.pose.position.y, msg.pose.pose.position.z), \
-        (msg.pose.pose.orientation.x, msg.pose.pose.orientation.y, msg.pose.pose.orientation.z,
-         msg.pose.pose.orientation.w) = pose_fields(odom_T_cam)
-    return msg
-
-
 def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict | None = None,
              poses: list | None = None, scale_method: str = "triangulation") -> dict:
     """One depth_node process fed `rate` Hz for `seconds` (after one second of pre-roll); `env`: the node's
@@ -170,7 +160,7 @@ def run_rate(model: Path, rate: float, seconds: float, frames, args, env: dict |
             msg.header.frame_id = "endoscope_optical_frame"
             publisher.publish(msg)
             if pose_publisher is not None:
-                pose_publisher.publish(pose_message(poses[i % len(poses)], msg.header.stamp, msg.header.frame_id))
+                pose_publisher.publish(odometry(poses[i % len(poses)], msg.header, "odom", msg.header.frame_id))
             sent += measure_from is not None
             i += 1
         measure_to = time.time()

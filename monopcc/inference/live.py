@@ -388,7 +388,7 @@ class LiveScale:
         self.fixed_frame: str | None = None  # frame_id of the first pose taken: the only one from then on
         self.refusal: str | None = None  # why the newest pose was refused, until one is taken
         self._lock = threading.Lock()
-        self._previous: tuple[int, np.ndarray | None] | None = None  # (stamp, RGB) of the frame before
+        self._previous: tuple[int, np.ndarray | None] | None = None  # (stamp, grey levels) of the frame before
 
     def add_pose(self, stamp_ns: int, frame_id: str, child_frame_id: str | None, pose, cameras: list[str]) -> str | None:
         """A recorded pose of the camera: `pose()` gives it (4, 4) in `frame_id`, of `child_frame_id` (None for a
@@ -418,13 +418,14 @@ class LiveScale:
                   T_prev_to_curr: np.ndarray | None) -> ScaleEstimate:
         """A frame: (H, W, 3) uint8 RGB, its depth (H', W') in model units, normalised K (3, 3) and the PoseNet's
         motion from the frame before (4, 4, or None). The scale to apply to it."""
-        previous, self._previous = self._previous, (stamp_ns, rgb if self.method == "triangulation" else None)
+        grey = grey_levels(rgb) if self.method == "triangulation" else None  # kept as the next frame's source
+        previous, self._previous = self._previous, (stamp_ns, grey)
         if previous is None:
             return self.estimate
         if self.method == "posenet":
             length = None if T_prev_to_curr is None else float(np.linalg.norm(np.asarray(T_prev_to_curr)[:3, 3]))
-        elif previous[1].shape == rgb.shape:
-            length = PairTracks.of(rgb, previous[1], K_pixels(K_normalised, *rgb.shape[:2]), depth).length
+        elif previous[1].shape == grey.shape:
+            length = PairTracks.of(grey, previous[1], K_pixels(K_normalised, *grey.shape), depth).length
         else:
             length = None
         with self._lock:
