@@ -4,7 +4,7 @@
 
 RECORDING is a bag (its frames and, unless --intrinsics is given, the intrinsics of its CameraInfo) or a folder of
 images (the intrinsics then from --intrinsics, else found by COLMAP with a radial distortion, and the frames
-undistorted). pycolmap runs SIFT features, sequential matching and incremental mapping on the 2 CPU cores; the
+undistorted). pycolmap runs SIFT features, sequential matching and global mapping (or --mapper incremental); the
 bag OUT holds every frame, sparse depth (each point a frame observes, at its observed pixel, 0 elsewhere) and the
 camera poses, at SfM's own scale: `monopcc-evaluate` scores such a bag median-scaled only. Frames keep the
 recording's stamps (a folder's get --fps).
@@ -59,6 +59,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--fps", type=float, default=30.0, help="stamps of a folder's frames")
     parser.add_argument("--overlap", type=int, default=SfmSettings.overlap, help="sequential neighbours matched")
     parser.add_argument("--max-features", type=int, default=SfmSettings.max_features, help="SIFT features per frame")
+    parser.add_argument("--mapper", choices=("global", "incremental"), default=SfmSettings.mapper,
+                        help="COLMAP's global mapper (GLOMAP: rotation averaging, then positions) or its incremental one")
     parser.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine known "
                                                                           "intrinsics")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
@@ -81,7 +83,7 @@ def main(argv=None) -> int:
         mask = None if args.mask == "none" else detect_mask(frames) if args.mask == "auto" else \
             read_mask(args.mask, (width, height))
         settings = SfmSettings(overlap=args.overlap, max_features=args.max_features,
-                               refine_intrinsics=args.refine_intrinsics)
+                               refine_intrinsics=args.refine_intrinsics, mapper=args.mapper)
         bars = {}
 
         def progress(stage: str, done: int, total: int) -> None:

@@ -1,8 +1,11 @@
 """Structure from motion of a recording (COLMAP through pycolmap): geometric truth and camera motion on real video.
 
 A monocular endoscope has no depth sensor; the field takes its truth and its motion from the video itself. COLMAP
-finds SIFT features, matches each frame with its sequential neighbours, and registers the frames incrementally with
-bundle adjustment. What comes out is, per registered frame, the camera pose and the sparse points it observes, all
+finds SIFT features, matches each frame with its sequential neighbours, and registers the frames: by default all
+at once (GLOMAP's global mapper: the rotations averaged over every matched pair, then the positions and points, then
+bundle adjustment), or incrementally from an initial pair. The global mapper holds where the camera moves forward
+through a narrow view, which the incremental one confuses with rotation (benchmarks/RESULTS.md). Every stage runs
+on one thread, so that a run repeats exactly. What comes out is, per registered frame, the camera pose and the sparse points it observes, all
 at one scale of its own: SfM has no metres, so depth from it is scored median-scaled only.
 
 Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
@@ -39,14 +42,16 @@ class SfmError(ValueError):
 class SfmSettings:
     """What `run_sfm` asks of COLMAP."""
 
+    mapper: str = "global"           # COLMAP's global mapper (GLOMAP: rotation averaging, then positions), or
+    #                                  "incremental" (one frame at a time from an initial pair)
     overlap: int = 10                # sequential neighbours each frame is matched with
     max_features: int = 8192         # SIFT features per frame
     peak_threshold: float = 0.002    # SIFT's contrast threshold (COLMAP's default 0.0067 finds too few on wet tissue)
     equalise: bool = True            # features on CLAHE-equalised lightness (the truth is the frames' own)
     mask_highlights: bool = True     # no features on specular highlights (`highlights`): they move with the light
-    min_inliers: int = 30            # inlier matches of the initial pair (COLMAP: 100) and 15 of a frame to register
+    min_inliers: int = 30            # incremental: inlier matches of the initial pair (COLMAP: 100), 15 of a frame
     min_frames: int = 3
-    seed: int = 0                    # COLMAP's random seed (RANSAC, initial pair): runs repeat exactly
+    seed: int = 0                    # COLMAP's random seed; with one thread a run repeats exactly
     refine_intrinsics: bool = False  # with known intrinsics: keep them fixed (True: let bundle adjustment refine them)
     max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
     #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
@@ -320,8 +325,8 @@ def equalised(frame: np.ndarray) -> np.ndarray:
 def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndarray | None = None,
             settings: SfmSettings = SfmSettings(), progress: Callable[[str, int, int], None] | None = None,
             workdir: str | Path | None = None) -> SfmModel:
-    """Structure from motion of a sequence: SIFT features, sequential matching, incremental mapping, the model
-    with the most registered frames.
+    """Structure from motion of a sequence: SIFT features, sequential matching, global or incremental mapping
+    (`settings.mapper`), the model with the most registered frames.
 
     frames: F (H, W, 3) uint8 RGB frames of one size, in recording order; K: pixel intrinsics (3, 3) at that
     size (fixed unless `settings.refine_intrinsics`), or None to let COLMAP find a SIMPLE_RADIAL camera (frames
@@ -370,6 +375,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.sift.max_num_features = settings.max_features
         extraction.sift.peak_threshold = settings.peak_threshold
+        extraction.num_threads = 1
         chunk = 16  # images per call, for the progress; every call after the first adds to the first's camera
         for start in range(0, len(names), chunk):
             pycolmap.extract_features(database, images, image_names=names[start:start + chunk],
@@ -381,28 +387,41 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             report("features", min(start + chunk, len(names)), len(names))
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = settings.overlap
-        pycolmap.match_sequential(database, pairing_options=pairing, device=pycolmap.Device.cpu)
+        matching = pycolmap.FeatureMatchingOptions()
+        matching.num_threads = 1
+        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
         report("matching", len(names), len(names))
-        options = pycolmap.IncrementalPipelineOptions()
-        options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = settings.seed
-        options.min_num_matches = 10
-        options.mapper.init_min_num_inliers = settings.min_inliers
-        options.mapper.abs_pose_min_num_inliers = max(settings.min_inliers // 2, 6)
-        options.mapper.abs_pose_min_inlier_ratio = 0.1
-        options.mapper.init_min_tri_angle = 4.0
-        if K is not None and not settings.refine_intrinsics:
-            options.ba_refine_focal_length = options.ba_refine_extra_params = False
-            options.ba_refine_principal_point = False
-            options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = False
-        registered = [0]
-
-        def next_image():
-            registered[0] += 1
-            report("mapping", min(registered[0], len(names)), len(names))
-
         (root / "sparse").mkdir(exist_ok=True)
-        models = pycolmap.incremental_mapping(database, images, root / "sparse", options=options,
-                                              next_image_callback=next_image)
+        if settings.mapper == "global":
+            options = pycolmap.GlobalPipelineOptions()
+            options.random_seed = options.mapper.random_seed = settings.seed
+            options.num_threads = options.mapper.num_threads = 1
+            options.min_num_matches = 10
+            if K is not None and not settings.refine_intrinsics:
+                ba = options.mapper.bundle_adjustment
+                ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False
+            models = pycolmap.global_mapping(database, images, root / "sparse", options=options)
+        else:
+            options = pycolmap.IncrementalPipelineOptions()
+            options.random_seed = options.mapper.random_seed = options.triangulation.random_seed = settings.seed
+            options.min_num_matches = 10
+            options.num_threads = 1
+            options.mapper.init_min_num_inliers = settings.min_inliers
+            options.mapper.abs_pose_min_num_inliers = max(settings.min_inliers // 2, 6)
+            options.mapper.abs_pose_min_inlier_ratio = 0.1
+            options.mapper.init_min_tri_angle = 4.0
+            if K is not None and not settings.refine_intrinsics:
+                options.ba_refine_focal_length = options.ba_refine_extra_params = False
+                options.ba_refine_principal_point = False
+                options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = False
+            registered = [0]
+
+            def next_image():
+                registered[0] += 1
+                report("mapping", min(registered[0], len(names)), len(names))
+
+            models = pycolmap.incremental_mapping(database, images, root / "sparse", options=options,
+                                                  next_image_callback=next_image)
         report("mapping", len(names), len(names))
     if not models:
         raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
