@@ -49,17 +49,17 @@ from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
 
 
-def truth(bag: str, max_frames: int | None) -> dict:
+def truth(bag: str, max_frames: int | None, mapper: str) -> dict:
     frames = read_sequence(bag, EvalSettings(max_frames=max_frames))
     height, width = frames[0].image.shape[:2]
     images = [f.image for f in frames]
     mask = detect_mask(images)
     start = time.perf_counter()
     model = run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
-                    SfmSettings())
+                    SfmSettings(mapper=mapper))
     seconds = time.perf_counter() - start
     return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames]),
-            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}"}
+            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": mapper}
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -166,6 +166,7 @@ def main(argv=None) -> int:
     check = sub.add_parser("truth", help="SfM against the exact truth of synthetic bags")
     check.add_argument("bags", nargs="+")
     check.add_argument("--max-frames", type=int)
+    check.add_argument("--mapper", nargs="+", choices=("global", "incremental"), default=[SfmSettings.mapper])
     score = sub.add_parser("score", help="models against the SfM truth of real recordings")
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
@@ -189,13 +190,13 @@ def main(argv=None) -> int:
     print(machine())
     rows = []
     if args.mode == "truth":
-        print("| bag | size | field of view | frames | registered | rotation error ° (true per frame) | direction "
-              "error ° | depth Abs Rel (one scale) | points/frame | s |")
-        print("|---|---|---|---|---|---|---|---|---|---|")
-        for bag in args.bags:
-            row = truth(bag, args.max_frames)
+        print("| bag | mapper | size | field of view | frames | registered | rotation error ° (true per frame) | "
+              "direction error ° | depth Abs Rel (one scale) | points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
+        for bag, mapper in ((bag, mapper) for bag in args.bags for mapper in args.mapper):
+            row = truth(bag, args.max_frames, mapper)
             rows.append(row)
-            print(f"| {bag} | {row['size']} | {row['fov']:.0%} | {row['frames']} | {row['registered']:.0%} | "
+            print(f"| {bag} | {mapper} | {row['size']} | {row['fov']:.0%} | {row['frames']} | {row['registered']:.0%} | "
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
                   f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)

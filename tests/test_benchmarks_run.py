@@ -186,11 +186,14 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
 
 
 def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
-    truth = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--json",
-                      str(tmp_path / "truth.json"))
-    row, = json.loads((tmp_path / "truth.json").read_text())
-    assert row["frames"] == 12 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
-    assert row["depth_abs_rel"] < 0.08 and "| bags/synthetic_colon | 320x256 | 100% | 12 | 100% |" in truth.stdout
+    truth = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--mapper", "global",
+                      "incremental", "--json", str(tmp_path / "truth.json"))
+    rows = json.loads((tmp_path / "truth.json").read_text())
+    assert [row["mapper"] for row in rows] == ["global", "incremental"]
+    for row in rows:
+        assert row["frames"] == 12 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
+        assert row["depth_abs_rel"] < 0.08
+        assert f"| bags/synthetic_colon | {row['mapper']} | 320x256 | 100% | 12 | 100% |" in truth.stdout
     sfm_bag = tmp_path / "sfm"
     made = subprocess.run([sys.executable, "-m", "training.sfm", "bags/synthetic_colon", str(sfm_bag), "--max-frames",
                            "30"], cwd=REPO, capture_output=True, text=True, timeout=300)

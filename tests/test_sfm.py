@@ -116,6 +116,21 @@ def test_convert_colmap_reads_binary_and_text_models(tmp_path, sample):
             np.testing.assert_allclose(g.odom_T_cam, w.odom_T_cam, atol=1e-9)
 
 
+@pytest.mark.parametrize("mapper", ["global", "incremental"])
+def test_each_mapper_repeats_exactly_and_agrees_with_the_truth(sample, mapper):
+    """One thread a stage and a fixed seed: the same frames give the same model twice (several threads did not:
+    one run of four on a forward-moving narrow render was 10× off in depth)."""
+    truth, _ = sample
+    frames = [f.image for f in truth[:12]]
+    K = K_pixels(truth[0].K_normalised, *frames[0].shape[:2])
+    first, second = (run_sfm(frames, K, settings=SfmSettings(mapper=mapper)) for _ in range(2))
+    assert first.stats["registered"] == 12
+    for a, b in zip(first.views, second.views):
+        assert np.array_equal(a.cam_T_world, b.cam_T_world) and np.array_equal(a.points, b.points)
+    agreement = sfm_agreement(first, [f.odom_T_cam for f in truth[:12]], [f.depth for f in truth[:12]])
+    assert agreement["rotation_error_deg"] < 0.2 and agreement["depth_abs_rel"] < 0.05, agreement
+
+
 def test_undistortion_maps_invert_the_camera_model():
     camera = pycolmap.Camera.create_from_model_name(1, "OPENCV", 200.0, 160, 128)
     camera.params = [200.0, 205.0, 80.5, 64.5, -0.25, 0.05, 0.001, -0.002]
