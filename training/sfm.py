@@ -57,7 +57,8 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--frame-step", type=int, default=1, help="every N-th frame")
     parser.add_argument("--max-frames", type=int, help="at most this many frames")
     parser.add_argument("--fps", type=float, default=30.0, help="stamps of a folder's frames")
-    parser.add_argument("--overlap", type=int, default=SfmSettings.overlap, help="sequential neighbours matched")
+    parser.add_argument("--overlap", type=int, default=SfmSettings.overlap,
+                        help="each frame is matched with the frames 2^k after it, k < OVERLAP")
     parser.add_argument("--max-features", type=int, default=SfmSettings.max_features, help="SIFT features per frame")
     parser.add_argument("--mapper", choices=("global", "incremental"), default=SfmSettings.mapper,
                         help="COLMAP's global mapper (GLOMAP: rotation averaging, then positions) or its incremental one")

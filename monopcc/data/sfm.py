@@ -44,7 +44,8 @@ class SfmSettings:
 
     mapper: str = "global"           # COLMAP's global mapper (GLOMAP: rotation averaging, then positions), or
     #                                  "incremental" (one frame at a time from an initial pair)
-    overlap: int = 10                # sequential neighbours each frame is matched with
+    overlap: int = 10                # sequential matching: each frame with the frames 2^k after it, k < overlap
+    #                                  (COLMAP's quadratic overlap; 1, 2 … 10 frames after it did no better)
     max_features: int = 8192         # SIFT features per frame
     peak_threshold: float = 0.002    # SIFT's contrast threshold (COLMAP's default 0.0067 finds too few on wet tissue)
     equalise: bool = True            # features on CLAHE-equalised lightness (the truth is the frames' own)
