@@ -39,7 +39,7 @@ import numpy as np
 
 from benchmarks.common import machine
 from monopcc.data.fov import detect_mask, recording_mask
-from monopcc.data.sfm import SfmSettings, run_sfm
+from monopcc.data.sfm import MAPPERS, SfmSettings, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, paired_test, read_sequence, rotation_angle_deg,
@@ -166,7 +166,7 @@ def main(argv=None) -> int:
     check = sub.add_parser("truth", help="SfM against the exact truth of synthetic bags")
     check.add_argument("bags", nargs="+")
     check.add_argument("--max-frames", type=int)
-    check.add_argument("--mapper", nargs="+", choices=("global", "incremental"), default=[SfmSettings.mapper])
+    check.add_argument("--mapper", nargs="+", choices=MAPPERS, default=[SfmSettings.mapper])
     score = sub.add_parser("score", help="models against the SfM truth of real recordings")
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
@@ -196,7 +196,8 @@ def main(argv=None) -> int:
         for bag, mapper in ((bag, mapper) for bag in args.bags for mapper in args.mapper):
             row = truth(bag, args.max_frames, mapper)
             rows.append(row)
-            print(f"| {bag} | {mapper} | {row['size']} | {row['fov']:.0%} | {row['frames']} | {row['registered']:.0%} | "
+            print(f"| {bag} | {mapper} | {row['size']} | {row['fov']:.0%} | {row['frames']} | "
+                  f"{row['registered']:.0%} | "
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
                   f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)

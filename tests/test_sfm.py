@@ -161,6 +161,8 @@ def test_input_structure_from_motion_cannot_use_is_a_clear_error(tmp_path, sampl
         run_sfm([np.full((128, 160, 3), 90, np.uint8)] * 6)
     with pytest.raises(SfmError, match="mask"):
         run_sfm(frames[:4], mask=np.ones((10, 10), bool))
+    with pytest.raises(SfmError, match="mapper must be one of global, incremental"):
+        run_sfm(frames[:4], settings=SfmSettings(mapper="hierarchical"))
     assert sfm.main([str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
     assert "missing" in capsys.readouterr().err
     assert convert.main(["colmap", str(tmp_path), str(tmp_path), str(tmp_path / "bag")]) == 2

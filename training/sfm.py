@@ -21,7 +21,7 @@ from tqdm import tqdm
 from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
-from monopcc.data.sfm import SfmError, SfmSettings, run_sfm, write_sfm_bag
+from monopcc.data.sfm import MAPPERS, SfmError, SfmSettings, run_sfm, write_sfm_bag
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 
@@ -60,8 +60,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--overlap", type=int, default=SfmSettings.overlap,
                         help="each frame is matched with the frames 2^k after it, k < OVERLAP")
     parser.add_argument("--max-features", type=int, default=SfmSettings.max_features, help="SIFT features per frame")
-    parser.add_argument("--mapper", choices=("global", "incremental"), default=SfmSettings.mapper,
-                        help="COLMAP's global mapper (GLOMAP: rotation averaging, then positions) or its incremental one")
+    parser.add_argument("--mapper", choices=MAPPERS, default=SfmSettings.mapper,
+                        help="COLMAP's global mapper (GLOMAP: rotation averaging, then positions) or its "
+                             "incremental one")
     parser.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine known "
                                                                           "intrinsics")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")

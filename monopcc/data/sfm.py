@@ -5,8 +5,9 @@ finds SIFT features, matches each frame with its sequential neighbours, and regi
 at once (GLOMAP's global mapper: the rotations averaged over every matched pair, then the positions and points, then
 bundle adjustment), or incrementally from an initial pair. The global mapper holds where the camera moves forward
 through a narrow view, which the incremental one confuses with rotation (benchmarks/RESULTS.md). Every stage runs
-on one thread, so that a run repeats exactly. What comes out is, per registered frame, the camera pose and the sparse points it observes, all
-at one scale of its own: SfM has no metres, so depth from it is scored median-scaled only.
+on one thread, so that a run repeats exactly. What comes out is, per registered frame, the camera pose and the
+sparse points it observes, all at one scale of its own: SfM has no metres, so depth from it is scored
+median-scaled only.
 
 Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
 COLMAP's put it at (0.5, 0.5), and `_COLMAP_PIXEL` converts. Poses `cam_T_world` map world points into the camera
@@ -30,6 +31,7 @@ import numpy as np
 _COLMAP_PIXEL = 0.5  # COLMAP's pixel coordinate of the centre of pixel (0, 0)
 SCALE_NOTE = "arbitrary: structure from motion, median point depth 1"
 SFM_STATS_KEY = "monopcc.sfm"  # custom_data of an SfM bag: the model's stats, JSON
+MAPPERS = ("global", "incremental")  # `SfmSettings.mapper`: COLMAP's global (GLOMAP) or incremental mapper
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
 
@@ -337,6 +339,8 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
     """
     import pycolmap
 
+    if settings.mapper not in MAPPERS:
+        raise SfmError(f"the mapper must be one of {', '.join(MAPPERS)}, got {settings.mapper!r}")
     if len(frames) < settings.min_frames:
         raise SfmError(f"structure from motion needs at least {settings.min_frames} frames, got {len(frames)}")
     shapes = {frame.shape for frame in frames}
@@ -390,7 +394,8 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         pairing.overlap = settings.overlap
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = 1
-        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
+        pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
+                                  device=pycolmap.Device.cpu)
         report("matching", len(names), len(names))
         (root / "sparse").mkdir(exist_ok=True)
         if settings.mapper == "global":
