@@ -91,3 +91,16 @@ def test_a_file_that_does_not_fit_names_it(tmp_path):
     torch.save({"_conv_stem.weight": torch.zeros(8, 3, 3, 3)}, path)
     with pytest.raises(InitWeightsError, match="wrong.pth"):
         init_efficientnet(EfficientNetLite0(), path)
+
+
+def test_exposure_norm_makes_the_depth_blind_to_gain_offset_and_contrast():
+    torch.manual_seed(0)
+    image = 0.2 + 0.5 * torch.rand(2, 3, 64, 96)
+    changed = 0.3 * image + 0.1  # a darker, flatter exposure, still inside [0, 1]
+    normed = build_depth_net("efficientnet_lite0", exposure_norm=True).eval()
+    plain = build_depth_net("efficientnet_lite0").eval()
+    normed.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        same = (normed(image)[0] - normed(changed)[0]).abs().max().item()
+        moved = (plain(image)[0] - plain(changed)[0]).abs().max().item()
+    assert same < 1e-4 < moved / 10

@@ -27,6 +27,8 @@ NUM_CH_ENC = tuple(BLOCKS[i][3] for i in FEATURE_BLOCKS)  # (16, 24, 40, 112, 32
 DECODER_CHANNELS = (16, 24, 48, 96, 160)  # chosen by measurement (benchmarks/RESULTS.md)
 INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
+EXPOSURE_MEAN = 0.45   # `exposure_normalised`: each image's grey brought to ImageNet's mean and spread in [0, 1]
+EXPOSURE_STD = 0.225
 
 _FILE_NAMES = ((r"^_conv_stem\.", "stem.conv."), (r"^_bn0\.", "stem.bn."),
                (r"^_conv_head\.", "head.conv."), (r"^_bn1\.", "head.bn."), (r"^_fc\.", "fc."),
@@ -134,17 +136,30 @@ def file_to_module_names(state: dict) -> dict:
     return renamed
 
 
+def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
+    """image (B,3,H,W) → the same with the mean and standard deviation of its grey level (over the whole frame)
+    brought to `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
+    x ↦ a·x + b with a > 0, leaves it unchanged (up to clipping and quantisation), while the light's falloff
+    over the frame, a relative pattern, is kept."""
+    grey = image.mean(dim=1, keepdim=True)
+    mean = grey.mean(dim=(2, 3), keepdim=True)
+    std = (grey - mean).square().mean(dim=(2, 3), keepdim=True).sqrt()
+    return (image - mean) / (std + 1e-4) * EXPOSURE_STD + EXPOSURE_MEAN
+
+
 class EfficientNetDepthNet(nn.Module):
     """DepthNet: EfficientNet-Lite0 encoder and the Monodepth2-style decoder of `lite`.
 
     forward(image (B,3,H,W) in [0,1], H and W multiples of 32) -> 4 sigmoid disparities, index
-    s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first).
+    s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
+    `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure).
     """
 
-    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS):
+    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False):
         super().__init__()
+        self.exposure_norm = bool(exposure_norm)
         self.encoder = EfficientNetEncoder()
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(num_ch_dec))
 
     def forward(self, image: torch.Tensor) -> list:
-        return self.decoder(self.encoder(image))
+        return self.decoder(self.encoder(exposure_normalised(image) if self.exposure_norm else image))
