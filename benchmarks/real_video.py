@@ -1,6 +1,7 @@
 """Depth on real endoscope video, scored against its structure from motion, and that truth itself checked.
 
-    python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60]
+    python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60] \
+        [--mapper global incremental] [--max-point-error PX] [--colmap STAGE.NAME=VALUE ...]
     python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt
     python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
     python -m benchmarks.real_video adapt REAL_SFM_BAG --out out/adapt_real [--also OTHER_SFM_BAG ...] [--minutes 10]
@@ -39,7 +40,7 @@ import numpy as np
 
 from benchmarks.common import machine
 from monopcc.data.fov import detect_mask, recording_mask
-from monopcc.data.sfm import MAPPERS, SfmSettings, run_sfm
+from monopcc.data.sfm import MAPPERS, SfmSettings, colmap_option_pairs, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, paired_test, read_sequence, rotation_angle_deg,
@@ -49,17 +50,17 @@ from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
 
 
-def truth(bag: str, max_frames: int | None, mapper: str) -> dict:
+def truth(bag: str, max_frames: int | None, settings: SfmSettings) -> dict:
     frames = read_sequence(bag, EvalSettings(max_frames=max_frames))
     height, width = frames[0].image.shape[:2]
     images = [f.image for f in frames]
     mask = detect_mask(images)
     start = time.perf_counter()
     model = run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
-                    SfmSettings(mapper=mapper))
+                    settings)
     seconds = time.perf_counter() - start
     return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames]),
-            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": mapper}
+            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper}
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -167,6 +168,8 @@ def main(argv=None) -> int:
     check.add_argument("bags", nargs="+")
     check.add_argument("--max-frames", type=int)
     check.add_argument("--mapper", nargs="+", choices=MAPPERS, default=[SfmSettings.mapper])
+    check.add_argument("--max-point-error", type=float, default=SfmSettings.max_point_error)
+    check.add_argument("--colmap", nargs="+", default=[], metavar="STAGE.NAME=VALUE", help="as monopcc-sfm's")
     score = sub.add_parser("score", help="models against the SfM truth of real recordings")
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
@@ -194,7 +197,8 @@ def main(argv=None) -> int:
               "direction error ° | depth Abs Rel (one scale) | points/frame | s |")
         print("|---|---|---|---|---|---|---|---|---|---|---|")
         for bag, mapper in ((bag, mapper) for bag in args.bags for mapper in args.mapper):
-            row = truth(bag, args.max_frames, mapper)
+            row = truth(bag, args.max_frames, SfmSettings(mapper=mapper, max_point_error=args.max_point_error,
+                                                          colmap=colmap_option_pairs(args.colmap)))
             rows.append(row)
             print(f"| {bag} | {mapper} | {row['size']} | {row['fov']:.0%} | {row['frames']} | "
                   f"{row['registered']:.0%} | "

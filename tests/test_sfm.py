@@ -1,7 +1,9 @@
 """Structure from motion on real pycolmap runs: `monopcc-sfm` on the sample bag's frames against their exact
 truth, `convert colmap` on COLMAP's own model files, undistortion, and the errors of input it cannot use."""
 import json
+import re
 import shlex
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -11,8 +13,8 @@ import torch
 
 from monopcc.data.bag import BagReader, RecordingWriter
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, SfmSettings, read_colmap, run_sfm, sfm_model,
-                              undistortion_maps, write_sfm_bag)
+from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
+                              run_sfm, sfm_model, undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -22,9 +24,16 @@ from monopcc.messages import K_pixels
 from readme import readme_commands
 from training import convert, evaluate, sfm
 
+ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = "bags/synthetic_colon"
 SFM_LINE = shlex.split(readme_commands("monopcc-sfm ")[0], comments=True)  # docs/data.md's, as a user runs it
 FRAMES = int(SFM_LINE[SFM_LINE.index("--max-frames") + 1])
+
+
+def sfm_stats(bag) -> dict:
+    """The stats monopcc-sfm wrote into an SfM bag's metadata."""
+    with BagReader(bag) as reader:
+        return json.loads(reader.custom_data[SFM_STATS_KEY])
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +52,7 @@ def test_monopcc_sfm_agrees_with_the_bags_truth(sample):
     truth, out = sample
     with BagReader(out) as reader:
         assert reader.depth_scale == SCALE_NOTE
-        stats = json.loads(reader.custom_data[SFM_STATS_KEY])
+    stats = sfm_stats(out)
     assert stats["registered"] == FRAMES and stats["camera_model"] == "PINHOLE"
     frames = read_sequence(out, EvalSettings())
     assert [f.stamp_ns for f in frames] == [f.stamp_ns for f in truth]  # the recording's own stamps
@@ -131,6 +140,33 @@ def test_each_mapper_repeats_exactly_and_agrees_with_the_truth(sample, mapper):
     assert agreement["rotation_error_deg"] < 0.2 and agreement["depth_abs_rel"] < 0.05, agreement
 
 
+def test_colmap_options_reach_colmap_and_wrong_ones_are_refused_before_the_work(sample, tmp_path, capsys):
+    """docs/data.md's second monopcc-sfm line (a Cauchy loss in bundle adjustment, points ≤ 0.5 px) against its
+    first on the same frames; an extraction option; and every kind of wrong option."""
+    truth, plain = sample
+    line = shlex.split(readme_commands("monopcc-sfm ")[1], comments=True)
+    assert line[1] == SAMPLE and "--colmap" in line
+    assert sfm.main([str(ROOT / SAMPLE), str(tmp_path / "cauchy")] + line[3:]) == 0
+    cauchy, default = sfm_stats(tmp_path / "cauchy"), sfm_stats(plain)
+    assert cauchy["registered"] == default["registered"] == FRAMES
+    assert cauchy["reprojection_error_px"] != default["reprojection_error_px"]  # another bundle adjustment
+    assert cauchy["observations_per_frame"] < default["observations_per_frame"]  # stricter points
+    frames = [f.image for f in truth[:8]]
+    K = K_pixels(truth[0].K_normalised, *frames[0].shape[:2])
+    few = run_sfm(frames, K, settings=SfmSettings(colmap=colmap_option_pairs(["extraction.sift.max_num_features=40"])))
+    assert few.stats["points"] < run_sfm(frames, K).stats["points"] / 4  # 40 features a frame instead of thousands
+    for texts, message in ((["mapping.mapper.no_such_option=1"], "no option 'mapping.mapper.no_such_option'"),
+                           (["verification.ransac.max_error=far"], "max_error cannot be 'far'"),
+                           (["mapping.mapper.bundle_adjustment.ceres.loss_function_type=SOFT"], "cannot be 'SOFT'"),
+                           (["mapping.mapper.skip_retriangulation=maybe"], "cannot be 'maybe'"),
+                           (["ransac.max_error=2"], "STAGE one of extraction, matching, verification, mapping"),
+                           (["extraction.sift.max_num_features"], "STAGE.NAME=VALUE")):
+        with pytest.raises(SfmError, match=re.escape(message)):
+            run_sfm([np.zeros((8, 8, 3), np.uint8)] * 3, settings=SfmSettings(colmap=colmap_option_pairs(texts)))
+    assert sfm.main([str(ROOT / SAMPLE), str(tmp_path / "out"), "--max-frames", "4", "--colmap", "mapping.nothing=1"]) == 2
+    assert "no option 'mapping.nothing'" in capsys.readouterr().err and not (tmp_path / "out").exists()
+
+
 def test_undistortion_maps_invert_the_camera_model():
     camera = pycolmap.Camera.create_from_model_name(1, "OPENCV", 200.0, 160, 128)
     camera.params = [200.0, 205.0, 80.5, 64.5, -0.25, 0.05, 0.001, -0.002]
@@ -179,8 +215,7 @@ def test_refined_intrinsics_stay_one_camera_across_extraction_calls(sample, tmp_
     assert len(truth) > 16
     assert sfm.main([str(request.config.rootpath / SAMPLE), str(tmp_path / "bag"), "--max-frames", str(len(truth)),
                      "--refine-intrinsics"]) == 0
-    with BagReader(tmp_path / "bag") as reader:
-        stats = json.loads(reader.custom_data[SFM_STATS_KEY])
+    stats = sfm_stats(tmp_path / "bag")
     assert stats["camera_model"] == "PINHOLE" and stats["registered"] >= 0.9 * len(truth), stats
 
 

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
-from monopcc.data.sfm import MAPPERS, SfmError, SfmSettings, run_sfm, write_sfm_bag
+from monopcc.data.sfm import MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm, write_sfm_bag
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 
@@ -63,6 +63,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--mapper", choices=MAPPERS, default=SfmSettings.mapper,
                         help="COLMAP's global mapper (GLOMAP: rotation averaging, then positions) or its "
                              "incremental one")
+    parser.add_argument("--max-point-error", type=float, default=SfmSettings.max_point_error,
+                        help="px: points of a larger mean reprojection error are not kept as truth")
+    parser.add_argument("--colmap", nargs="+", default=[], metavar="STAGE.NAME=VALUE",
+                        help="further COLMAP options, STAGE one of extraction, matching, verification, mapping "
+                             "(e.g. mapping.mapper.bundle_adjustment.ceres.loss_function_type=CAUCHY)")
     parser.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine known "
                                                                           "intrinsics")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
@@ -85,7 +90,8 @@ def main(argv=None) -> int:
         mask = None if args.mask == "none" else detect_mask(frames) if args.mask == "auto" else \
             read_mask(args.mask, (width, height))
         settings = SfmSettings(overlap=args.overlap, max_features=args.max_features,
-                               refine_intrinsics=args.refine_intrinsics, mapper=args.mapper)
+                               refine_intrinsics=args.refine_intrinsics, mapper=args.mapper,
+                               max_point_error=args.max_point_error, colmap=colmap_option_pairs(args.colmap))
         bars = {}
 
         def progress(stage: str, done: int, total: int) -> None:

@@ -32,6 +32,7 @@ _COLMAP_PIXEL = 0.5  # COLMAP's pixel coordinate of the centre of pixel (0, 0)
 SCALE_NOTE = "arbitrary: structure from motion, median point depth 1"
 SFM_STATS_KEY = "monopcc.sfm"  # custom_data of an SfM bag: the model's stats, JSON
 MAPPERS = ("global", "incremental")  # `SfmSettings.mapper`: COLMAP's global (GLOMAP) or incremental mapper
+COLMAP_STAGES = ("extraction", "matching", "verification", "mapping")  # `SfmSettings.colmap`: which options object
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
 
@@ -59,6 +60,7 @@ class SfmSettings:
     max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
     #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
     min_point_angle: float = 4.0     # degrees: points seen under a smaller triangulation angle are not kept as truth
+    colmap: tuple = ()               # further COLMAP options, ("STAGE.NAME", "VALUE") pairs (`set_colmap_options`)
 
 
 @dataclass
@@ -307,6 +309,49 @@ def _quiet_colmap() -> None:
     pycolmap.logging.stderrthreshold = 3
 
 
+def colmap_option_pairs(texts) -> tuple:
+    """"STAGE.NAME=VALUE" texts (a command line's) → `SfmSettings.colmap` pairs; SfmError on a malformed one."""
+    pairs = []
+    for text in texts:
+        name, equals, value = text.partition("=")
+        if not equals or name.split(".")[0] not in COLMAP_STAGES or "." not in name:
+            raise SfmError(f"a COLMAP option is STAGE.NAME=VALUE with STAGE one of {', '.join(COLMAP_STAGES)}, "
+                           f"got {text!r}")
+        pairs.append((name, value))
+    return tuple(pairs)
+
+
+def set_colmap_options(stage: str, options, pairs) -> None:
+    """Set the `SfmSettings.colmap` pairs of `stage` on that stage's pycolmap options object (FeatureExtractionOptions,
+    FeatureMatchingOptions, TwoViewGeometryOptions, or the mapper's Global/IncrementalPipelineOptions). A name is
+    a dotted path under it ("mapper.bundle_adjustment.ceres.loss_function_type"); the value, text or not, is read
+    as the type the option has (a number, true/false, an enum member's name). SfmError names a wrong one."""
+    for name, value in pairs:
+        if name.split(".")[0] != stage:
+            continue
+        *path, last = name.split(".")[1:]
+        target = options
+        try:
+            for part in path:
+                target = getattr(target, part)
+            current = getattr(target, last)
+        except AttributeError:
+            raise SfmError(f"COLMAP has no option {name!r} ({type(options).__name__})") from None
+        try:
+            if isinstance(current, bool):
+                text = str(value).lower()
+                if text not in ("true", "false", "1", "0"):
+                    raise ValueError(value)
+                value = text in ("true", "1")
+            elif isinstance(current, (int, float)) and not hasattr(type(current), "__members__"):
+                value = type(current)(value)
+            elif hasattr(type(current), "__members__"):
+                value = type(current).__members__[str(value).upper()]
+            setattr(target, last, value)
+        except (KeyError, TypeError, ValueError):
+            raise SfmError(f"COLMAP's {name} cannot be {value!r} (it is {current!r})") from None
+
+
 def highlights(frame: np.ndarray, saturated: int = 230, relative: float = 1.3, radius: int = 15) -> np.ndarray:
     """(H, W) bool: the specular highlights of an (H, W, 3) uint8 RGB frame, near-saturated pixels and pixels
     `relative` times brighter than their surroundings' median (a `radius` px box), grown by 3 px. The light rides on
@@ -350,6 +395,10 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
     if mask is not None and mask.shape != (height, width):
         raise SfmError(f"the field-of-view mask is {mask.shape[::-1]} (width, height), the frames "
                        f"{(width, height)}")
+    for stage, options in zip(COLMAP_STAGES, (pycolmap.FeatureExtractionOptions, pycolmap.FeatureMatchingOptions,
+                                              pycolmap.TwoViewGeometryOptions, pycolmap.GlobalPipelineOptions
+                                              if settings.mapper == "global" else pycolmap.IncrementalPipelineOptions)):
+        set_colmap_options(stage, options(), settings.colmap)  # a wrong option fails before the work starts
     _quiet_colmap()
     pycolmap.set_random_seed(settings.seed)
     report = progress or (lambda stage, done, total: None)
@@ -381,6 +430,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         extraction.sift.max_num_features = settings.max_features
         extraction.sift.peak_threshold = settings.peak_threshold
         extraction.num_threads = 1
+        set_colmap_options("extraction", extraction, settings.colmap)
         chunk = 16  # images per call, for the progress; every call after the first adds to the first's camera
         for start in range(0, len(names), chunk):
             pycolmap.extract_features(database, images, image_names=names[start:start + chunk],
@@ -394,8 +444,11 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         pairing.overlap = settings.overlap
         matching = pycolmap.FeatureMatchingOptions()
         matching.num_threads = 1
+        set_colmap_options("matching", matching, settings.colmap)
+        verification = pycolmap.TwoViewGeometryOptions()
+        set_colmap_options("verification", verification, settings.colmap)
         pycolmap.match_sequential(database, matching_options=matching, pairing_options=pairing,
-                                  device=pycolmap.Device.cpu)
+                                  verification_options=verification, device=pycolmap.Device.cpu)
         report("matching", len(names), len(names))
         (root / "sparse").mkdir(exist_ok=True)
         if settings.mapper == "global":
@@ -406,6 +459,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             if K is not None and not settings.refine_intrinsics:
                 ba = options.mapper.bundle_adjustment
                 ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False
+            set_colmap_options("mapping", options, settings.colmap)
             models = pycolmap.global_mapping(database, images, root / "sparse", options=options)
         else:
             options = pycolmap.IncrementalPipelineOptions()
@@ -420,6 +474,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
                 options.ba_refine_focal_length = options.ba_refine_extra_params = False
                 options.ba_refine_principal_point = False
                 options.mapper.abs_pose_refine_focal_length = options.mapper.abs_pose_refine_extra_params = False
+            set_colmap_options("mapping", options, settings.colmap)
             registered = [0]
 
             def next_image():
