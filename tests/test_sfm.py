@@ -141,16 +141,16 @@ def test_each_mapper_repeats_exactly_and_agrees_with_the_truth(sample, mapper):
 
 
 def test_colmap_options_reach_colmap_and_wrong_ones_are_refused_before_the_work(sample, tmp_path, capsys):
-    """docs/data.md's second monopcc-sfm line (a Cauchy loss in bundle adjustment, points ≤ 0.5 px) against its
-    first on the same frames; an extraction option; and every kind of wrong option."""
+    """docs/data.md's second monopcc-sfm line (COLMAP's Huber loss in bundle adjustment, points ≤ 0.5 px) against
+    its first on the same frames; an extraction option; and every kind of wrong option."""
     truth, plain = sample
     line = shlex.split(readme_commands("monopcc-sfm ")[1], comments=True)
     assert line[1] == SAMPLE and "--colmap" in line
-    assert sfm.main([str(ROOT / SAMPLE), str(tmp_path / "cauchy")] + line[3:]) == 0
-    cauchy, default = sfm_stats(tmp_path / "cauchy"), sfm_stats(plain)
-    assert cauchy["registered"] == default["registered"] == FRAMES
-    assert cauchy["reprojection_error_px"] != default["reprojection_error_px"]  # another bundle adjustment
-    assert cauchy["observations_per_frame"] < default["observations_per_frame"]  # stricter points
+    assert sfm.main([str(ROOT / SAMPLE), str(tmp_path / "huber")] + line[3:]) == 0
+    huber, default = sfm_stats(tmp_path / "huber"), sfm_stats(plain)
+    assert huber["registered"] == default["registered"] == FRAMES
+    assert huber["reprojection_error_px"] != default["reprojection_error_px"]  # another bundle adjustment
+    assert huber["observations_per_frame"] < default["observations_per_frame"]  # stricter points
     frames = [f.image for f in truth[:8]]
     K = K_pixels(truth[0].K_normalised, *frames[0].shape[:2])
     few = run_sfm(frames, K, settings=SfmSettings(colmap=colmap_option_pairs(["extraction.sift.max_num_features=40"])))

@@ -456,8 +456,10 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             options.random_seed = options.mapper.random_seed = settings.seed
             options.num_threads = options.mapper.num_threads = 1
             options.min_num_matches = 10
+            ba = options.mapper.bundle_adjustment
+            # Cauchy's loss instead of COLMAP's Huber: a lower rotation error on all 8 validation renders
+            ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
             if K is not None and not settings.refine_intrinsics:
-                ba = options.mapper.bundle_adjustment
                 ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False
             set_colmap_options("mapping", options, settings.colmap)
             models = pycolmap.global_mapping(database, images, root / "sparse", options=options)
