@@ -194,6 +194,12 @@ def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
         assert row["frames"] == 12 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
         assert row["depth_abs_rel"] < 0.08
         assert f"| bags/synthetic_colon | {row['mapper']} | 320x256 | 100% | 12 | 100% |" in truth.stdout
+    benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--max-point-error", "0.5",
+              "--colmap", "mapping.mapper.bundle_adjustment.ceres.loss_function_type=HUBER", "--json",
+              str(tmp_path / "strict.json"))
+    strict = json.loads((tmp_path / "strict.json").read_text())[0]
+    assert strict["registered"] == 1.0 and strict["points_per_frame"] < rows[0]["points_per_frame"]  # fewer points
+    assert strict["rotation_error_deg"] != rows[0]["rotation_error_deg"]  # another bundle adjustment
     sfm_bag = tmp_path / "sfm"
     made = subprocess.run([sys.executable, "-m", "training.sfm", "bags/synthetic_colon", str(sfm_bag), "--max-frames",
                            "30"], cwd=REPO, capture_output=True, text=True, timeout=300)
