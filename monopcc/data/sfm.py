@@ -338,15 +338,15 @@ def set_colmap_options(stage: str, options, pairs) -> None:
         except AttributeError:
             raise SfmError(f"COLMAP has no option {name!r} ({type(options).__name__})") from None
         try:
-            if isinstance(current, bool):
+            if hasattr(type(current), "__members__"):  # an enum
+                value = type(current).__members__[str(value).upper()]
+            elif isinstance(current, bool):
                 text = str(value).lower()
                 if text not in ("true", "false", "1", "0"):
                     raise ValueError(value)
                 value = text in ("true", "1")
-            elif isinstance(current, (int, float)) and not hasattr(type(current), "__members__"):
+            elif isinstance(current, (int, float)):
                 value = type(current)(value)
-            elif hasattr(type(current), "__members__"):
-                value = type(current).__members__[str(value).upper()]
             setattr(target, last, value)
         except (KeyError, TypeError, ValueError):
             raise SfmError(f"COLMAP's {name} cannot be {value!r} (it is {current!r})") from None
