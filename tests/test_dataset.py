@@ -11,7 +11,7 @@ from torch.utils.data import DataLoader
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, DEPTH_GT_TOPIC, IMAGE_TOPIC, ODOM_GT_TOPIC, TYPESTORE, BagError,
                               BagWriter, MissingTopicError, camera_info_msg, compressed_image_msg, depth_msg, header,
                               odometry_msg)
-from monopcc.data.dataset import BagTripletDataset, collate_triplets
+from monopcc.data.dataset import BagTripletDataset, collate_triplets, points_inside
 
 REPO = Path(__file__).resolve().parents[1]
 SAMPLE_BAG = REPO / "bags" / "synthetic_colon"
@@ -206,6 +206,35 @@ def test_augmentation_flips_everything_and_jitters_only_frames_aug(tmp_path):
                                torch.stack([torch.linalg.inv(flipped_poses[s]) @ flipped_poses[1] for s in (0, 2)]))
     unflipped = BagTripletDataset(bag, augment=True, flip_probability=0.0, jitter=dict(hue=0.0), **options)[0]
     assert torch.equal(unflipped["frames"], plain["frames"])
+
+
+def test_drawn_field_of_view_blacks_out_the_inputs_and_keeps_the_losses_inside(tmp_path):
+    bag = write_bag(tmp_path / "bag")
+    plain = BagTripletDataset(bag, height=H, width=W)[0]
+    torch.manual_seed(0)
+    dataset = BagTripletDataset(bag, height=H, width=W, augment=True, flip_probability=0.0, fov_augment=1.0)
+    masks = []
+    for i in range(6):
+        item = dataset[i % len(dataset)]
+        inside = item["fov_mask"][0] > 0.5
+        assert 0.2 < inside.float().mean() < 1.0
+        assert (item["frames_aug"][:, :, ~inside] == 0).all()  # the networks see a black frame
+        assert (item["frames_aug"][:, :, inside] > 0).any() and (item["frames"][:, :, ~inside] > 0).any()
+        masks.append(inside)
+    assert not all(torch.equal(masks[0], m) for m in masks[1:])  # one drawn view per item
+    assert torch.equal(dataset[0]["frames"], plain["frames"])  # the losses' images unchanged
+    assert "fov_mask" not in BagTripletDataset(bag, height=H, width=W, fov_augment=1.0)[0]  # no augmentation
+    with pytest.raises(ValueError, match="fov_augment"):
+        BagTripletDataset(bag, height=H, width=W, fov_augment=1.5)
+
+
+def test_points_outside_a_drawn_field_of_view_are_left_out():
+    mask = np.zeros((5, 9), bool)
+    mask[1:4, 2:7] = True
+    points = torch.tensor([[[0.5, 0.5, 2.0], [0.0, 0.0, 3.0], [float("nan")] * 3, [6 / 8, 3 / 4, 4.0]]])
+    kept = points_inside(points, mask)
+    assert torch.equal(kept[0, 0], points[0, 0]) and torch.equal(kept[0, 3], points[0, 3])
+    assert kept[0, 1:3].isnan().all()
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])

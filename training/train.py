@@ -60,6 +60,9 @@ HELP = {
     "max_steps": "stop after this many steps in total",
     "fov_mask": "field of view the losses and two-view motion keep to: auto (each bag's fov_mask.png, else the dark "
                 "frame its images share), a mask image (non-zero inside), or none",
+    "fov_augment": "share of training items whose networks see a drawn field of view (circle, octagon or "
+                   "rounded rectangle, stretched and moved) in a black frame, the losses kept inside it: that a "
+                   "real endoscope's black border is no dark lumen (0: none)",
     "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
     "lr_pose": "warm-up learning rate of the PoseNet (None: --lr-rest)",
     "lr_cooldown_steps": "scale every rate down linearly over the run's last N steps (0: none)",

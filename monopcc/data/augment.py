@@ -10,6 +10,8 @@ import cv2
 import numpy as np
 import torch
 
+from .fov import SHAPES, shape_mask
+
 
 @dataclass(frozen=True)
 class ColourJitter:
@@ -45,6 +47,21 @@ class ColourJitter:
             hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * self.hue, 360.0)
             out = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
         return out
+
+
+def random_field_of_view(height: int, width: int) -> np.ndarray:
+    """(H, W) bool: an endoscope's field of view drawn for one training item, so that the networks learn that a
+    black frame is no dark lumen. The shape uniform over `SHAPES` but "full", its height ÷ the image's uniform in
+    [0.8, 1.25] (above 1 the sensor crops it), stretched across by a factor in [0.8, 1.4] (a sensor's aspect
+    resized to the network's) and moved off-centre by up to 5 % of the image each way."""
+    u = torch.rand(5).tolist()
+    shapes = [shape for shape in SHAPES if shape != "full"]
+    shape = shapes[min(int(u[0] * len(shapes)), len(shapes) - 1)]
+    stretch = 0.8 + 0.6 * u[2]
+    drawn = shape_mask(shape, height, max(1, round(width / stretch)), 0.8 + 0.45 * u[1])
+    mask = cv2.resize(drawn.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
+    shift = np.float32([[1, 0, 0.05 * width * (2 * u[3] - 1)], [0, 1, 0.05 * height * (2 * u[4] - 1)]])
+    return cv2.warpAffine(mask, shift, (width, height), flags=cv2.INTER_NEAREST) > 0
 
 
 def flip_intrinsics(K: torch.Tensor, width: int) -> torch.Tensor:

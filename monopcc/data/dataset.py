@@ -20,7 +20,7 @@ from torch.utils.data import Dataset, default_collate
 from tqdm import tqdm
 
 from ..geometry import scale_intrinsics
-from .augment import ColourJitter, flip_intrinsics, flip_pose
+from .augment import ColourJitter, flip_intrinsics, flip_pose, random_field_of_view
 from .synthetic import PERTURBATIONS, perturb_brightness
 from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
@@ -104,7 +104,9 @@ class BagTripletDataset(Dataset):
     cy/H), which is required for bags without CameraInfo and overrides it otherwise. `max_gap` (seconds)
     splits a bag where consecutive frames are further apart; by default 2.5 × the bag's median interval.
     A `depth_topic` that is missing falls back to its `/compressedDepth`. With `augment`, each item gets one
-    colour jitter (on `frames_aug`) and, with probability `flip_probability`, a horizontal flip of everything.
+    colour jitter (on `frames_aug`) and, with probability `flip_probability`, a horizontal flip of everything;
+    with probability `fov_augment` also a drawn field of view (`monopcc.data.augment.random_field_of_view`): the
+    networks' inputs (`frames_aug`) go black outside it and the item's `fov_mask` keeps the losses inside it.
     `perturbation` ("global", "global+local") changes each frame's brightness independently with MonoPCC's
     perturbations (`monopcc.data.synthetic.perturb_brightness`), as if recorded that way: on `frames` and
     `frames_aug` alike, drawn from NumPy's global generator (which `SeededItems` seeds per item).
@@ -121,13 +123,17 @@ class BagTripletDataset(Dataset):
                  max_gap: float | None = None, sync_tolerance: float = 0.005, augment: bool = False,
                  flip_probability: float = 0.5, jitter: dict | None = None, perturbation: str = "none",
                  require_poses: bool = False, two_view: TwoViewSettings | SfmSettings | None = None, two_view_cache=None,
-                 require_motion: bool = False, fov_mask: str | None = None, progress: bool = True):
+                 require_motion: bool = False, fov_mask: str | None = None, fov_augment: float = 0.0,
+                 progress: bool = True):
         self.frame_offsets = tuple(int(o) for o in frame_offsets)
         if 0 in self.frame_offsets:
             raise ValueError(f"frame_offsets must not contain 0 (the target is always included): {frame_offsets}")
         self.height, self.width = int(height), int(width)
         self.K = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
         self.augment, self.flip_probability = augment, flip_probability
+        if not 0.0 <= fov_augment <= 1.0:
+            raise ValueError(f"fov_augment is a probability in [0, 1], got {fov_augment}")
+        self.fov_augment = float(fov_augment)
         if perturbation not in PERTURBATIONS:
             raise ValueError(f"perturbation must be one of {PERTURBATIONS}, got {perturbation!r}")
         self.perturbation = perturbation
@@ -465,13 +471,20 @@ class BagTripletDataset(Dataset):
                     item["T_target_to_sources"] = flip_pose(item["T_target_to_sources"])
                 if "two_view_points" in item:
                     item["two_view_points"][..., 0] = 1 - item["two_view_points"][..., 0]
+        drawn = None
+        if self.augment and self.fov_augment and torch.rand(1).item() < self.fov_augment:
+            drawn = random_field_of_view(self.height, self.width)
+            jittered = jittered * drawn.astype(np.float32)
+            if "two_view_points" in item:
+                item["two_view_points"] = points_inside(item["two_view_points"], drawn)
         item["frames"] = torch.from_numpy(np.ascontiguousarray(images))
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))
         item["K"], item["inv_K"] = K, torch.linalg.inv(K)
-        if self.fov_mask is not None:
+        if self.fov_mask is not None or (self.augment and self.fov_augment):
             mask = np.ones((self.height, self.width), np.float32) if index.fov is None else cv2.resize(
                 index.fov.astype(np.uint8), (self.width, self.height), interpolation=cv2.INTER_NEAREST).astype(np.float32)
-            item["fov_mask"] = torch.from_numpy(np.ascontiguousarray(mask[:, ::-1] if flipped else mask))[None]
+            mask = mask[:, ::-1] if flipped else mask
+            item["fov_mask"] = torch.from_numpy(np.ascontiguousarray(mask if drawn is None else mask * drawn))[None]
         return item
 
     def __getitem__(self, sample: int) -> dict:
@@ -488,6 +501,17 @@ class BagTripletDataset(Dataset):
                               f"process; latest {self.bags[failure.bag].path} {failure.key[0]} at stamp "
                               f"{failure.key[2]}: {failure.error}", RuntimeWarning)
         raise BagError("no item of the dataset could be decoded: " + ", ".join(str(b.path) for b in self.bags))
+
+
+def points_inside(points: torch.Tensor, mask: np.ndarray) -> torch.Tensor:
+    """points (…, N, 3) rows (x, y in [0, 1] of the image, pixel centres at 0 and 1; z), NaN rows pad → the same
+    with the rows outside `mask` (H, W) bool set to NaN."""
+    height, width = mask.shape
+    x = (points[..., 0] * (width - 1)).round().nan_to_num(-1).long()
+    y = (points[..., 1] * (height - 1)).round().nan_to_num(-1).long()
+    inside = (x >= 0) & (x < width) & (y >= 0) & (y < height)
+    inside[inside.clone()] = torch.from_numpy(mask)[y[inside], x[inside]]
+    return points.masked_fill(~inside[..., None], float("nan"))
 
 
 def collate_triplets(items: list[dict]) -> dict:

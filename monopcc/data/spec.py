@@ -147,6 +147,7 @@ def build_dataset(sources: list, config, augment: bool, ground_truth: bool = Fal
                                   require_poses=motion == "odometry", two_view=two_view,
                                   require_motion=flow and config.loss.flow_fallback == "skip", jitter=config.jitter,
                                   fov_mask=None if config.fov_mask == "none" else config.fov_mask,
+                                  fov_augment=config.fov_augment if augment else 0.0,
                                   progress=config.progress, **{f"{key}_topic": topic for key, topic in topics})
                 for topics, paths in groups.items()]
     return datasets[0] if len(datasets) == 1 else ConcatDataset(datasets)

@@ -33,6 +33,8 @@ class TrainConfig:
     # The field of view the losses and the two-view geometry keep to: "auto" (each bag's mask file, else the dark
     # frame its images share; the whole frame where there is none), a mask image, or "none".
     fov_mask: str = "auto"
+    # The share of training items given a drawn field of view in a black frame (`BagTripletDataset.fov_augment`).
+    fov_augment: float = 0.0
     batch_size: int = 12
     # Overrides of the colour jitter's ranges on the networks' inputs (`monopcc.data.augment.ColourJitter.draw`:
     # brightness, contrast, saturation, hue, gamma), e.g. {"brightness": 0.8, "contrast": 0.8, "gamma": 1.0}.
@@ -187,6 +189,7 @@ _SETTING_LIMITS = {
     **{name: (_non_negative, "zero or more") for name in ("warmup_epochs", "followup_epochs", "weight_decay",
                                                           "gt_min_depth")},
     "lr_decay": (lambda v: 0 < v <= 1, "in (0, 1]"),
+    "fov_augment": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "ema_alpha": (lambda v: 0 <= v <= 1, "in [0, 1]"),
     "jitter": (lambda v: isinstance(v, dict) and set(v) <= set(JITTER_RANGES)
                and all(_non_negative(x) and x <= JITTER_RANGES[k] for k, x in v.items()),
