@@ -104,3 +104,22 @@ def test_exposure_norm_makes_the_depth_blind_to_gain_offset_and_contrast():
         same = (normed(image)[0] - normed(changed)[0]).abs().max().item()
         moved = (plain(image)[0] - plain(changed)[0]).abs().max().item()
     assert same < 1e-4 < moved / 10
+
+
+def test_grey_makes_the_depth_blind_to_the_colour_and_not_to_the_grey_level():
+    torch.manual_seed(0)
+    image = 0.2 + 0.5 * torch.rand(2, 3, 64, 96)
+    luma = torch.tensor([0.299, 0.587, 0.114])[None, :, None, None]
+    grey = (image * luma).sum(1, keepdim=True)
+    recoloured = grey + 0.6 * (image - grey).roll(1, dims=1)  # another tint ...
+    recoloured = recoloured + grey - (recoloured * luma).sum(1, keepdim=True)  # ... at the same grey level
+    assert torch.allclose((recoloured * luma).sum(1), grey[:, 0], atol=1e-6)
+    blind = build_depth_net("efficientnet_lite0", grey=True).eval()
+    plain = build_depth_net("efficientnet_lite0").eval()
+    blind.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        same = (blind(image)[0] - blind(recoloured)[0]).abs().max().item()
+        moved = (plain(image)[0] - plain(recoloured)[0]).abs().max().item()
+        darker = (blind(image)[0] - blind(0.7 * image)[0]).abs().max().item()
+    assert same < 1e-5 < moved / 10
+    assert darker > 10 * max(same, 1e-5)  # the grey level still counts

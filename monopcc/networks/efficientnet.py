@@ -29,6 +29,7 @@ INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
 EXPOSURE_MEAN = 0.45   # `exposure_normalised`: each image's grey brought to ImageNet's mean and spread in [0, 1]
 EXPOSURE_STD = 0.225
+LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
 
 _FILE_NAMES = ((r"^_conv_stem\.", "stem.conv."), (r"^_bn0\.", "stem.bn."),
                (r"^_conv_head\.", "head.conv."), (r"^_bn1\.", "head.bn."), (r"^_fc\.", "fc."),
@@ -136,6 +137,13 @@ def file_to_module_names(state: dict) -> dict:
     return renamed
 
 
+def grey_level(image: torch.Tensor) -> torch.Tensor:
+    """image (B,3,H,W) → (B,3,H,W), each pixel's luma (`LUMA`) on all three channels: the tissue's colour, which
+    differs between renders, organs and endoscopes, is gone; the light's falloff and incidence, in the grey
+    level, stay."""
+    return (image * image.new_tensor(LUMA)[None, :, None, None]).sum(dim=1, keepdim=True).expand_as(image)
+
+
 def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
     """image (B,3,H,W) → the same with the mean and standard deviation of its grey level (over the whole frame)
     brought to `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
@@ -152,14 +160,16 @@ class EfficientNetDepthNet(nn.Module):
 
     forward(image (B,3,H,W) in [0,1], H and W multiples of 32) -> 4 sigmoid disparities, index
     s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
-    `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure).
+    `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure);
+    with `grey` through `grey_level` before that (the depth then ignores the colour).
     """
 
-    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False):
+    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False, grey: bool = False):
         super().__init__()
-        self.exposure_norm = bool(exposure_norm)
+        self.exposure_norm, self.grey = bool(exposure_norm), bool(grey)
         self.encoder = EfficientNetEncoder()
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(num_ch_dec))
 
     def forward(self, image: torch.Tensor) -> list:
+        image = grey_level(image) if self.grey else image
         return self.decoder(self.encoder(exposure_normalised(image) if self.exposure_norm else image))
