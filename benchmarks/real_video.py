@@ -2,7 +2,8 @@
 
     python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60] \
         [--mapper global incremental] [--max-point-error PX] [--colmap STAGE.NAME=VALUE ...]
-    python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt
+    python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt \
+        [--pictures OUT_FOLDER]
     python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
     python -m benchmarks.real_video adapt REAL_SFM_BAG --out out/adapt_real [--also OTHER_SFM_BAG ...] [--minutes 10]
 
@@ -16,7 +17,9 @@ frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, dept
 frame inside the field of view). Rows: a constant depth (the median-scaled floor), the light's inverse-square
 falloff alone (`monopcc.method.light.irradiance_disparity`), then each model; per row the frames, the points per
 frame, Abs Rel, Abs Rel ÷ the constant's, and Pearson's r between predicted and SfM depth, means over frames.
-Real frames stay outside the repository: the bags are paths.
+`--pictures` writes a PNG per bag into that folder: four frames, each beside the light's falloff and each model's
+depth, with the SfM points drawn over them in the colour of their depth. Real frames stay outside the repository:
+the bags and the pictures are paths.
 
 `pairs`: the two-view motion of optical flow that `--motion flow` trains with, per bag and per `--max-gap`
 (1: the sources at the offsets −1/+1 themselves; more: the nearest frame with parallax, up to that many frames
@@ -36,6 +39,7 @@ import json
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from benchmarks.common import machine
@@ -43,7 +47,9 @@ from monopcc.data.fov import detect_mask, recording_mask
 from monopcc.data.sfm import MAPPERS, SfmSettings, colmap_option_pairs, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
-from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, paired_test, read_sequence, rotation_angle_deg,
+from monopcc.evaluation.visualize import sparse_truth_panel
+from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, network_input, paired_test, predict_disparity,
+                                        read_sequence, rotation_angle_deg,
                                         sfm_agreement)
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_pixels
@@ -123,6 +129,54 @@ def score_rows(bags: list[str], models: list[str], settings: EvalSettings) -> tu
     return rows, evaluations
 
 
+def model_label(path: str) -> str:
+    """A short name for a model in pictures: a run folder's name (also for its model.pt), else the file's stem."""
+    path = Path(path)
+    return path.name if path.is_dir() else path.parent.name if path.name == "model.pt" else path.stem
+
+
+def write_pictures(bags: list[str], models: list[str], settings: EvalSettings, folder: Path, count: int = 4
+                   ) -> list[Path]:
+    """Per bag, `folder/<bag name>.png`: `count` frames spread over those with at least the median number of SfM
+    points, one row each: the frame, then the light's falloff and each model's depth inside the field of view,
+    median-scaled to the truth and drawn on one colour scale per row (the truth's 2nd–98th percentiles), with the
+    points over them in the colour of their depth (`sparse_truth_panel`: a point that stands out is a depth the
+    prediction misses). Returns the files."""
+    loaded = [resolve_model(path, "cpu") for path in models]
+    folder.mkdir(parents=True, exist_ok=True)
+    written = []
+    for bag in bags:
+        frames = [frame for frame in read_sequence(bag, settings) if frame.depth is not None]
+        mask = recording_mask(bag, [f.image for f in frames], settings.fov_mask)
+        points = np.array([np.count_nonzero(np.nan_to_num(f.depth) > 0) for f in frames])
+        rich = np.flatnonzero(points >= np.median(points))
+        rows = []
+        for index in sorted(set(rich[np.linspace(0, len(rich) - 1, count).round().astype(int)].tolist())):
+            frame = frames[index]
+            height, width = frame.depth.shape
+            inside = np.ones((height, width), bool) if mask is None else cv2.resize(
+                mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+            truth = np.where(inside, frame.depth, np.nan)
+            valid = np.isfinite(truth) & (truth > 0)
+            disparities = [irradiance_disparity(frame.image)] + [
+                predict_disparity(m.depth_net, network_input([frame.image], m, "cpu"), m.min_depth, m.max_depth)[0]
+                for m in loaded]
+            low, high = np.percentile(truth[valid], (2.0, 98.0))
+            panels = [cv2.cvtColor(cv2.resize(frame.image, (width, height)), cv2.COLOR_RGB2BGR)]
+            for name, disparity in zip(["light's falloff"] + [model_label(m) for m in models], disparities):
+                depth = 1.0 / np.maximum(cv2.resize(disparity, (width, height)), 1e-6)
+                depth = np.where(inside, depth * np.median(truth[valid]) / np.median(depth[valid]), np.nan)
+                panel = sparse_truth_panel(depth, truth, low, high)[0]
+                cv2.putText(panel, name, (6, 18), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+                panels.append(panel)
+            rows.append(np.hstack(panels))
+        path = folder / f"{Path(bag).name}.png"
+        if not cv2.imwrite(str(path), np.vstack(rows)):
+            raise OSError(f"{path}: cannot write the picture")
+        written.append(path)
+    return written
+
+
 def print_score_table(bags: list[str], rows: list[dict]) -> None:
     print(f"bags: {', '.join(bags)}")
     print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation |")
@@ -174,6 +228,7 @@ def main(argv=None) -> int:
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
     score.add_argument("--fov-mask", default="auto")
+    score.add_argument("--pictures", help="folder for a picture per bag: frames beside each depth, SfM points over")
     motion = sub.add_parser("pairs", help="usable two-view pairs at the offsets and chosen by parallax")
     motion.add_argument("bags", nargs="+")
     motion.add_argument("--max-gap", type=int, nargs="+", default=[1, TwoViewSettings.max_gap])
@@ -222,6 +277,10 @@ def main(argv=None) -> int:
     else:
         rows, _ = score_rows(args.bags, args.models, EvalSettings(pictures=0, fov_mask=args.fov_mask))
         print_score_table(args.bags, rows)
+        if args.pictures:
+            for path in write_pictures(args.bags, args.models, EvalSettings(pictures=0, fov_mask=args.fov_mask),
+                                       Path(args.pictures)):
+                print(f"wrote {path}")
     if args.json:
         with open(args.json, "w") as out:
             json.dump(rows, out, indent=1)

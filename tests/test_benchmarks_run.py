@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import pytest
 import torch
 
@@ -204,7 +205,11 @@ def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
     made = subprocess.run([sys.executable, "-m", "training.sfm", "bags/synthetic_colon", str(sfm_bag), "--max-frames",
                            "30"], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert made.returncode == 0, made.stderr[-2000:]
-    score = benchmark("real_video", "score", str(sfm_bag), "--models", str(MODEL), "--json", str(tmp_path / "score.json"))
+    score = benchmark("real_video", "score", str(sfm_bag), "--models", str(MODEL), "--json", str(tmp_path / "score.json"),
+                      "--pictures", str(tmp_path / "pictures"))
+    picture = cv2.imread(str(tmp_path / "pictures" / "sfm.png"))
+    assert picture.shape == (4 * 256, 3 * 320, 3)  # four frames: the frame, the light's falloff, the model
+    assert picture[:, 320:].std() > 10 and f"wrote {tmp_path / 'pictures' / 'sfm.png'}" in score.stdout
     constant, light, model = json.loads((tmp_path / "score.json").read_text())
     assert constant["over_constant"] == 1.0 and all(r["frames"] == 30 and r["points"] > 50 for r in (light, model))
     assert model["correlation"] > 0.7 and model["over_constant"] < 0.8  # the renders are the model's own domain
