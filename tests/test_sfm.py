@@ -103,6 +103,20 @@ def test_the_guide_s_evaluation_of_an_sfm_bag_counts_and_draws_its_points(sample
     assert 0.005 < (np.abs(with_points - prediction).sum(axis=2) > 30).mean() < 0.2  # dots, not a dense map
 
 
+def test_the_guide_s_real_video_score_draws_frames_beside_each_depth(sample, tmp_path, capsys):
+    from benchmarks import real_video
+    _, out = sample
+    line = shlex.split(readme_commands(".venv/bin/python -m benchmarks.real_video score out/colon_sfm ")[0],
+                       comments=True)
+    args = [str(out) if a == "out/colon_sfm" else str(tmp_path / "pictures") if a == "out/sfm_pictures" else a
+            for a in line[3:]]
+    assert real_video.main(args) == 0
+    printed = capsys.readouterr().out
+    assert "| models/monopcc_efficientnet_synthetic.pt | 30 |" in printed
+    picture = cv2.imread(str(tmp_path / "pictures" / "sample_sfm.png"))
+    assert picture.shape == (4 * 256, 3 * 320, 3)  # four frames: the frame │ the light's falloff │ the model
+
+
 def test_convert_colmap_reads_binary_and_text_models(tmp_path, sample):
     truth, _ = sample
     frames = [f.image for f in truth[:12]]
