@@ -149,7 +149,10 @@ def write_pictures(bags: list[str], models: list[str], settings: EvalSettings, f
         frames = [frame for frame in read_sequence(bag, settings) if frame.depth is not None]
         mask = recording_mask(bag, [f.image for f in frames], settings.fov_mask)
         points = np.array([np.count_nonzero(np.nan_to_num(f.depth) > 0) for f in frames])
-        rich = np.flatnonzero(points >= np.median(points))
+        rich = np.flatnonzero(points >= max(np.median(points), 1)) if frames else points
+        if not rich.size:
+            print(f"{bag}: no frame with SfM points, no picture")
+            continue
         rows = []
         for index in sorted(set(rich[np.linspace(0, len(rich) - 1, count).round().astype(int)].tolist())):
             frame = frames[index]
