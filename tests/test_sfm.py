@@ -300,7 +300,7 @@ def test_monopcc_train_with_sfm_motion_trains_on_a_bag_without_poses(sample, tmp
     written = cached[0].stat().st_mtime_ns
     assert main(common + ["--run-dir", str(tmp_path / "again"), "--fov-augment", "1"]) == 0  # drawn views too
     assert cached[0].stat().st_mtime_ns == written
-    assert json.loads((tmp_path / "again" / "config.json").read_text())["fov_augment"] == 1.0
+    assert json.loads((tmp_path / "again" / "config.json").read_text())["train"]["fov_augment"] == 1.0
     with pytest.raises(ValueError, match="sparse_depth_weight"):
         LossConfig(motion="flow", sparse_depth_weight=0.1)
 
