@@ -43,7 +43,7 @@ import cv2
 import numpy as np
 
 from benchmarks.common import machine
-from monopcc.data.fov import detect_mask, recording_mask
+from monopcc.data.fov import detect_mask, recording_mask, resized_mask
 from monopcc.data.sfm import MAPPERS, SfmSettings, colmap_option_pairs, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
@@ -157,8 +157,7 @@ def write_pictures(bags: list[str], models: list[str], settings: EvalSettings, f
         for index in sorted(set(rich[np.linspace(0, len(rich) - 1, count).round().astype(int)].tolist())):
             frame = frames[index]
             height, width = frame.depth.shape
-            inside = np.ones((height, width), bool) if mask is None else cv2.resize(
-                mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+            inside = np.ones((height, width), bool) if mask is None else resized_mask(mask, height, width)
             truth = np.where(inside, frame.depth, np.nan)
             valid = np.isfinite(truth) & (truth > 0)
             disparities = [irradiance_disparity(frame.image)] + [

@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import torch
 
-from .fov import SHAPES, shape_mask
+from .fov import SHAPES, resized_mask, shape_mask
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ def random_field_of_view(height: int, width: int) -> np.ndarray:
     shape = shapes[min(int(u[0] * len(shapes)), len(shapes) - 1)]
     stretch = 0.8 + 0.6 * u[2]
     drawn = shape_mask(shape, height, max(1, round(width / stretch)), 0.8 + 0.45 * u[1])
-    mask = cv2.resize(drawn.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST)
+    mask = resized_mask(drawn, height, width).astype(np.uint8)
     shift = np.float32([[1, 0, 0.05 * width * (2 * u[3] - 1)], [0, 1, 0.05 * height * (2 * u[4] - 1)]])
     return cv2.warpAffine(mask, shift, (width, height), flags=cv2.INTER_NEAREST) > 0
 

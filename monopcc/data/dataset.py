@@ -25,7 +25,7 @@ from .synthetic import PERTURBATIONS, perturb_brightness
 from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
                   bag_digest, depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
-from .fov import recording_mask
+from .fov import recording_mask, resized_mask
 from .sfm import SfmSettings, run_sfm
 from .two_view import TwoViewSettings, cached_sequence_motions, default_cache_dir, motion_cache_key, sequence_motions
 
@@ -481,8 +481,8 @@ class BagTripletDataset(Dataset):
         item["frames_aug"] = item["frames"] if jittered is images else torch.from_numpy(np.ascontiguousarray(jittered))
         item["K"], item["inv_K"] = K, torch.linalg.inv(K)
         if self.fov_mask is not None or (self.augment and self.fov_augment):
-            mask = np.ones((self.height, self.width), np.float32) if index.fov is None else cv2.resize(
-                index.fov.astype(np.uint8), (self.width, self.height), interpolation=cv2.INTER_NEAREST).astype(np.float32)
+            mask = np.ones((self.height, self.width), np.float32) if index.fov is None else \
+                resized_mask(index.fov, self.height, self.width).astype(np.float32)
             mask = mask[:, ::-1] if flipped else mask
             item["fov_mask"] = torch.from_numpy(np.ascontiguousarray(mask if drawn is None else mask * drawn))[None]
         return item

@@ -82,6 +82,11 @@ def write_mask(path: str | Path, mask: np.ndarray) -> None:
         raise FieldOfViewError(f"{path}: cannot write the mask")
 
 
+def resized_mask(mask: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(h, w) bool mask → (height, width) bool, nearest neighbour: the same field of view at another size."""
+    return cv2.resize(mask.astype(np.uint8), (width, height), interpolation=cv2.INTER_NEAREST) > 0
+
+
 def shape_mask(shape: str, height: int, width: int, extent: float = 0.95) -> np.ndarray:
     """(H, W) bool mask of a field of view drawn as `shape` (`SHAPES`), centred; `extent` is its height ÷ the
     image's (a circle's diameter, an octagon's height across flats, a rounded rectangle's height)."""

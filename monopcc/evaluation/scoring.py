@@ -23,7 +23,7 @@ from torch import nn
 from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMPRESSED_IMAGE_TOPIC, DEPTH_GT_TOPIC,
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
-from monopcc.data.fov import recording_mask
+from monopcc.data.fov import recording_mask, resized_mask
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, PairTracks
@@ -259,8 +259,7 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
         if mask is not None:
             for frame in frames:
                 if frame.depth is not None:
-                    frame.depth = np.where(cv2.resize(mask.astype(np.uint8), frame.depth.shape[::-1],
-                                                      interpolation=cv2.INTER_NEAREST) > 0, frame.depth, np.nan)
+                    frame.depth = np.where(resized_mask(mask, *frame.depth.shape), frame.depth, np.nan)
         if corruption is not None:
             for i, frame in enumerate(frames):
                 frame.image = corrupt(frame.image, *corruption, np.random.default_rng([seed, bag_index, i]))
@@ -296,8 +295,7 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
                     pred = cv2.resize(1.0 / disp, frame.depth.shape[::-1])
                     pred = pred * (ratio if settings.median_scaling else scale)
                     if mask is not None:  # depth where the scope sees, as depth_node publishes it
-                        outside = cv2.resize(mask.astype(np.uint8), pred.shape[::-1], interpolation=cv2.INTER_NEAREST) == 0
-                        pred[outside] = np.nan
+                        pred[~resized_mask(mask, *pred.shape)] = np.nan
                     result.pictures.append((f"{Path(bag).name}_{start + offset:05d}", frame.image, pred, frame.depth))
         if len(frames) >= 2 and all(f.odom_T_cam is not None for f in frames):
             images = torch.cat(inputs)

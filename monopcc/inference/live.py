@@ -13,7 +13,7 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation
 
-from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask
+from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, resized_mask
 from monopcc.data.two_view import grey_levels, sampson_distance, tracked_corners, triangulated_points
 from monopcc.messages import NS_PER_S, K_pixels
 from monopcc.geometry import triangulation_scale
@@ -117,8 +117,7 @@ class LiveFieldOfView:
         if self._mask is None:
             return depth
         if depth.shape not in self._sized:
-            self._sized[depth.shape] = cv2.resize(self._mask.astype(np.uint8), depth.shape[::-1],
-                                                  interpolation=cv2.INTER_NEAREST).astype(bool)
+            self._sized[depth.shape] = resized_mask(self._mask, *depth.shape)
         depth[~self._sized[depth.shape]] = np.nan
         return depth
 
