@@ -497,16 +497,20 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
     listener = rclpy.create_node("listener", context=context)
     executor = SingleThreadedExecutor(context=context)
     try:
-        depth = []
-        listener.create_subscription(Image, "/depth/image_rect", depth.append, 10)
+        arrivals = []
+        listener.create_subscription(Image, "/depth/image_rect", lambda _: arrivals.append(time.monotonic()), 10)
         executor.add_node(listener)
         deadline = time.monotonic() + 120.0
-        while len(depth) < 2 and time.monotonic() < deadline and node.running():
-            executor.spin_once(timeout_sec=0.1)
-        assert len(depth) == 2, node.tail()  # frames keep coming: the worker is in the middle of the next one
+        while len(arrivals) < 2 and time.monotonic() < deadline and node.running():
+            executor.spin_once(timeout_sec=0.05)
+        assert len(arrivals) == 2, node.tail()
+        # frames keep coming (30 Hz against a frame time of a few hundred ms): the worker took the next one
+        # as it published the second; a quarter of a frame time later it is surely in the middle of it
+        quarter = 0.25 * (arrivals[1] - arrivals[0])
+        time.sleep(quarter)
         node.popen.send_signal(signal.SIGINT)  # the terminal's
-        time.sleep(0.1)
-        assert node.running(), node.tail()  # still stopping
+        time.sleep(min(0.1, quarter))
+        assert node.running(), node.tail()  # still stopping: the frame in hand
         node.popen.send_signal(signal.SIGINT)  # launch's
         status = node.popen.wait(timeout=60.0)
     finally:
@@ -519,7 +523,8 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
     assert status == 0, output[-3000:]
     assert "Traceback" not in output and "terminate called" not in output, output[-3000:]
     assert "Failed to publish" not in output and "[ERROR]" not in output, output[-3000:]
-    assert re.search(r"frames in \d+, out [1-9]", output), output[-3000:]
+    out = re.search(r"frames in \d+, out (\d+)", output)
+    assert out and int(out.group(1)) >= 3, output[-3000:]  # the frame in hand was published
 
 
 def test_demo_tells_a_steady_input_from_a_burst_after_the_player_fell_behind():
