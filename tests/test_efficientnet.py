@@ -123,3 +123,18 @@ def test_grey_makes_the_depth_blind_to_the_colour_and_not_to_the_grey_level():
         darker = (blind(image)[0] - blind(0.7 * image)[0]).abs().max().item()
     assert same < 1e-5 < moved / 10
     assert darker > 10 * max(same, 1e-5)  # the grey level still counts
+
+
+@pytest.mark.parametrize("kwargs", [{}, {"grey": True}, {"exposure_norm": True}, {"grey": True, "exposure_norm": True}])
+def test_training_s_encoder_then_decoder_is_the_depth_net(kwargs):
+    """Training calls `decoder(encoder(images))` on batched views (the cycle's first warp, L_pcp's features):
+    the input transforms must be in that path, as in `forward`."""
+    torch.manual_seed(0)
+    image = 0.2 + 0.5 * torch.rand(2, 3, 64, 96)
+    net = build_depth_net("efficientnet_lite0", **kwargs).eval()
+    with torch.no_grad():
+        assert torch.equal(net.decoder(net.encoder(image))[0], net(image)[0])
+        if kwargs:  # and they do something there
+            plain = build_depth_net("efficientnet_lite0").eval()
+            plain.load_state_dict(net.state_dict())
+            assert (plain.decoder(plain.encoder(image))[0] - net.decoder(net.encoder(image))[0]).abs().max() > 1e-4

@@ -110,23 +110,6 @@ class EfficientNetLite0(nn.Module):
         return self.fc(self.head(self.features(x)[-1]).mean(dim=(2, 3)))
 
 
-class EfficientNetEncoder(nn.Module):
-    """Multi-scale EfficientNet-Lite0 features of one image (or `num_input_images` stacked images).
-
-    forward(x (B,3·n,H,W) in [0,1]) -> the 5 features of `EfficientNetLite0.features` (channels
-    `num_ch_enc` = 16, 24, 40, 112, 320). The input is normalised with (x − 0.5)/0.5 first.
-    """
-
-    def __init__(self, num_input_images: int = 1):
-        super().__init__()
-        self.num_ch_enc = NUM_CH_ENC
-        self.num_input_images = num_input_images
-        self.net = EfficientNetLite0(3 * num_input_images, classifier=False)
-
-    def forward(self, x: torch.Tensor) -> list:
-        return self.net.features((x - INPUT_MEAN) / INPUT_STD)
-
-
 def file_to_module_names(state: dict) -> dict:
     """Rename a state dict from the EfficientNet-PyTorch naming of the weights file to this module's."""
     renamed = {}
@@ -155,21 +138,43 @@ def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
     return (image - mean) / (std + 1e-4) * EXPOSURE_STD + EXPOSURE_MEAN
 
 
+class EfficientNetEncoder(nn.Module):
+    """Multi-scale EfficientNet-Lite0 features of one image (or `num_input_images` stacked images).
+
+    forward(x (B,3·n,H,W) in [0,1]) -> the 5 features of `EfficientNetLite0.features` (channels
+    `num_ch_enc` = 16, 24, 40, 112, 320). The input goes through `grey_level` when `grey`, then
+    `exposure_normalised` when `exposure_norm` (one image only), then (x − 0.5)/0.5.
+    """
+
+    def __init__(self, num_input_images: int = 1, exposure_norm: bool = False, grey: bool = False):
+        super().__init__()
+        if num_input_images != 1 and (exposure_norm or grey):
+            raise ValueError("grey and exposure_norm act on one image")
+        self.num_ch_enc = NUM_CH_ENC
+        self.num_input_images = num_input_images
+        self.exposure_norm, self.grey = bool(exposure_norm), bool(grey)
+        self.net = EfficientNetLite0(3 * num_input_images, classifier=False)
+
+    def forward(self, x: torch.Tensor) -> list:
+        x = grey_level(x) if self.grey else x
+        x = exposure_normalised(x) if self.exposure_norm else x
+        return self.net.features((x - INPUT_MEAN) / INPUT_STD)
+
+
 class EfficientNetDepthNet(nn.Module):
     """DepthNet: EfficientNet-Lite0 encoder and the Monodepth2-style decoder of `lite`.
 
     forward(image (B,3,H,W) in [0,1], H and W multiples of 32) -> 4 sigmoid disparities, index
     s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
     `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure);
-    with `grey` through `grey_level` before that (the depth then ignores the colour).
+    with `grey` through `grey_level` before that (the depth then ignores the colour). Both happen in the
+    encoder, so that `decoder(encoder(image))`, as training calls it, is `forward(image)`.
     """
 
     def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False, grey: bool = False):
         super().__init__()
-        self.exposure_norm, self.grey = bool(exposure_norm), bool(grey)
-        self.encoder = EfficientNetEncoder()
+        self.encoder = EfficientNetEncoder(exposure_norm=exposure_norm, grey=grey)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(num_ch_dec))
 
     def forward(self, image: torch.Tensor) -> list:
-        image = grey_level(image) if self.grey else image
-        return self.decoder(self.encoder(exposure_normalised(image) if self.exposure_norm else image))
+        return self.decoder(self.encoder(image))
