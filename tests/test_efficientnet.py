@@ -125,16 +125,32 @@ def test_grey_makes_the_depth_blind_to_the_colour_and_not_to_the_grey_level():
     assert darker > 10 * max(same, 1e-5)  # the grey level still counts
 
 
-@pytest.mark.parametrize("kwargs", [{}, {"grey": True}, {"exposure_norm": True}, {"grey": True, "exposure_norm": True}])
-def test_training_s_encoder_then_decoder_is_the_depth_net(kwargs):
-    """Training calls `decoder(encoder(images))` on batched views (the cycle's first warp, L_pcp's features):
-    the input transforms must be in that path, as in `forward`."""
+@pytest.mark.parametrize("kwargs", [{}, {"grey": True}, {"exposure_norm": True}, {"grey": True, "exposure_norm": True},
+                                    {"falloff_prior": True}])
+def test_training_s_batched_path_is_the_depth_net(kwargs):
+    """Training calls `decode(encoder(images), images)` on batched views (the cycle's first warp, L_pcp's
+    features): the input transforms and the prior must be in that path, as in `forward`."""
     torch.manual_seed(0)
     image = 0.2 + 0.5 * torch.rand(2, 3, 64, 96)
     net = build_depth_net("efficientnet_lite0", **kwargs).eval()
     with torch.no_grad():
-        assert torch.equal(net.decoder(net.encoder(image))[0], net(image)[0])
+        assert torch.equal(net.decode(net.encoder(image), image)[0], net(image)[0])
         if kwargs:  # and they do something there
             plain = build_depth_net("efficientnet_lite0").eval()
-            plain.load_state_dict(net.state_dict())
-            assert (plain.decoder(plain.encoder(image))[0] - net.decoder(net.encoder(image))[0]).abs().max() > 1e-4
+            plain.load_state_dict(net.state_dict(), strict=False)
+            assert (plain(image)[0] - net.decode(net.encoder(image), image)[0]).abs().max() > 1e-4
+
+
+def test_falloff_prior_starts_the_disparity_at_the_light_s_falloff_and_learns_its_gain():
+    from monopcc.method.light import falloff_log_disparity
+    torch.manual_seed(0)
+    net = build_depth_net("efficientnet_lite0", falloff_prior=True)
+    for layer in net.decoder.dispconv:  # a decoder that adds nothing: the logits are the prior alone
+        torch.nn.init.zeros_(layer.conv.weight)
+        torch.nn.init.zeros_(layer.conv.bias)
+    image = 0.1 + 0.8 * torch.rand(2, 3, 64, 96)
+    disparities = net(image)
+    grey = (image * torch.tensor([0.299, 0.587, 0.114])[None, :, None, None]).sum(1, keepdim=True)
+    assert torch.allclose(torch.logit(disparities[0]), falloff_log_disparity(grey), atol=1e-5)
+    disparities[0].sum().backward()
+    assert net.falloff_gain.grad is not None and net.falloff_gain.grad.abs() > 0

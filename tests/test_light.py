@@ -6,7 +6,7 @@ import pytest
 
 from monopcc.data.synthetic import SyntheticConfig, make_scene, render_frame
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
-from monopcc.method.light import irradiance_disparity
+from monopcc.method.light import falloff_log_disparity, irradiance_disparity
 
 
 def depth_correlation(image: np.ndarray, depth: np.ndarray) -> float:
@@ -23,6 +23,24 @@ def test_the_falloff_alone_gives_the_depth_of_a_uniform_wall():
     steeper = render_frame(make_scene(dataclasses.replace(plain, falloff=3.0)), 0)
     assert depth_correlation(steeper.image, steeper.depth) > 0.85  # the ranking survives another falloff
     assert irradiance_disparity(np.zeros((8, 8, 3), np.uint8)).min() >= 1e-3  # a black frame stays finite
+
+
+def test_the_falloff_in_log_is_minus_the_log_depth_of_a_uniform_wall():
+    """The DepthNet's prior (`falloff_prior`): on the light-only render, ½·log Ī against −log d, up to a constant."""
+    import torch
+    plain = SyntheticConfig(width=160, height=128, frames=1, vessel_strength=0.01, texture_contrast=0.01, specular=0.0,
+                            vignetting=0.0, noise_std=0.0, exposure_variation=0.0, response_gamma=1.0)
+    frame = render_frame(make_scene(plain), 0)
+    grey = torch.from_numpy(frame.image.astype(np.float32) @ np.float32([0.299, 0.587, 0.114]) / 255)[None, None]
+    prior = falloff_log_disparity(grey)[0, 0].numpy()
+    valid = np.isfinite(frame.depth)
+    log_depth = np.log(frame.depth[valid])
+    assert np.corrcoef(prior[valid], log_depth)[0, 1] < -0.9
+    slope = np.polyfit(log_depth, prior[valid], 1)[0]
+    assert -1.2 < slope < -0.8  # disparity ∝ √I ∝ 1/d (a linear response), with the incidence in the spread
+    lit = 0.1 + 0.8 * torch.rand(1, 1, 64, 96)
+    assert float((falloff_log_disparity(0.3 * lit) - falloff_log_disparity(lit)).abs().max()) < 1e-5  # blind to a gain
+    assert torch.isfinite(falloff_log_disparity(torch.zeros(1, 1, 16, 16))).all()  # a black frame
 
 
 def test_the_falloff_follows_the_depth_of_the_sample_bag():

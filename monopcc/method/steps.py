@@ -396,7 +396,7 @@ def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig
     images = torch.cat(([views.target_aug] if with_target_features else []) + views.sources_aug)
     features = depth_net.encoder(images)
     sources_features = [feature[first_source:] for feature in features]
-    disparities = depth_net.decoder(sources_features)
+    disparities = depth_net.decode(sources_features, torch.cat(views.sources_aug))
     depths = warp_depth(disparities[0], config).split(batch)
     per_source = [[feature[i:i + batch] for feature in sources_features]
                   for i in range(0, len(views.sources) * batch, batch)]
@@ -417,7 +417,7 @@ def followup_losses(depth_net, pose_net, first_depth_net, first_pose_net, batch:
     views = views_from_batch(batch, config)
     height, width = views.target.shape[-2:]
     target_features = depth_net.encoder(views.target_aug)
-    disparities = depth_net.decoder(target_features)
+    disparities = depth_net.decode(target_features, views.target_aug)
     depths = full_resolution_depths(disparities, height, width, config)
     T_target_to_sources, motion_terms = warp_motion(pose_net, views, batch, depths[0], config)
     motion_terms |= depth_terms(views, depths[0], config)

@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from monopcc.method.light import falloff_log_disparity
 from monopcc.networks.lite import DepthDecoder
 
 
@@ -168,13 +169,23 @@ class EfficientNetDepthNet(nn.Module):
     s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
     `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure);
     with `grey` through `grey_level` before that (the depth then ignores the colour). Both happen in the
-    encoder, so that `decoder(encoder(image))`, as training calls it, is `forward(image)`.
+    encoder. With `falloff_prior` the disparities are a residual over the endoscope's light: their logits start
+    from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level, so that the
+    untrained net's depth already follows 1/√I.
     """
 
-    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False, grey: bool = False):
+    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False, grey: bool = False,
+                 falloff_prior: bool = False):
         super().__init__()
         self.encoder = EfficientNetEncoder(exposure_norm=exposure_norm, grey=grey)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(num_ch_dec))
+        self.falloff_gain = nn.Parameter(torch.ones(())) if falloff_prior else None
+
+    def decode(self, features: list, image: torch.Tensor) -> list:
+        """The disparities from `encoder(image)`'s features: training's batched path to `forward`."""
+        if self.falloff_gain is None:
+            return self.decoder(features)
+        return self.decoder(features, self.falloff_gain * falloff_log_disparity(grey_level(image)[:, :1]))
 
     def forward(self, image: torch.Tensor) -> list:
-        return self.decoder(self.encoder(image))
+        return self.decode(self.encoder(image), image)

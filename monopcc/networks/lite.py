@@ -25,8 +25,9 @@ class ConvBlock(nn.Module):
 class DepthDecoder(nn.Module):
     """U-Net decoder: at each level a conv, ×2 nearest upsampling, the skip feature, another conv.
 
-    forward(features: 5 maps from `ResnetEncoder`) -> 4 disparities, index s = (B,1,H/2^s,W/2^s),
-    sigmoid so that `disp_to_depth` can map them to a bounded depth range.
+    forward(features: 5 maps from `ResnetEncoder`, logit_offset (B,1,H,W) or None) -> 4 disparities, index
+    s = (B,1,H/2^s,W/2^s), sigmoid so that `disp_to_depth` can map them to a bounded depth range; the offset,
+    resized to each scale, is added to the logits before the sigmoid.
     """
 
     def __init__(self, num_ch_enc=encoder_channels(), num_ch_dec=NUM_CH_DEC):
@@ -39,7 +40,7 @@ class DepthDecoder(nn.Module):
             ConvBlock(num_ch_dec[i] + (num_ch_enc[i - 1] if i > 0 else 0), num_ch_dec[i]) for i in levels)
         self.dispconv = nn.ModuleList(ConvBlock(num_ch_dec[s], 1, activate=False) for s in range(NUM_SCALES))
 
-    def forward(self, features: list) -> list:
+    def forward(self, features: list, logit_offset: torch.Tensor | None = None) -> list:
         x = features[-1]
         disparities = [None] * NUM_SCALES
         for i in reversed(range(len(self.upconv_in))):
@@ -48,7 +49,11 @@ class DepthDecoder(nn.Module):
                 x = torch.cat([x, features[i - 1]], dim=1)
             x = self.upconv_out[i](x)
             if i < NUM_SCALES:
-                disparities[i] = torch.sigmoid(self.dispconv[i](x))
+                logits = self.dispconv[i](x)
+                if logit_offset is not None:
+                    logits = logits + F.interpolate(logit_offset, logits.shape[-2:], mode="bilinear",
+                                                    align_corners=False)
+                disparities[i] = torch.sigmoid(logits)
         return disparities
 
 
@@ -64,5 +69,9 @@ class LiteDepthNet(nn.Module):
         self.encoder = ResnetEncoder(num_input_images=1, width=width)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(max(4, c * width // WIDTH) for c in NUM_CH_DEC))
 
+    def decode(self, features: list, image: torch.Tensor) -> list:
+        """The disparities from `encoder(image)`'s features: training's batched path to `forward`."""
+        return self.decoder(features)
+
     def forward(self, image: torch.Tensor) -> list:
-        return self.decoder(self.encoder(image))
+        return self.decode(self.encoder(image), image)

@@ -427,8 +427,12 @@ class MonoViTDepthNet(nn.Module):
         self.encoder = MPViTEncoder(drop_path_rate)
         self.decoder = HRDepthDecoder()
 
+    def decode(self, features: list, image: torch.Tensor) -> list:
+        """The disparities from `encoder(image)`'s features: training's batched path to `forward`."""
+        return self.decoder(features)
+
     def forward(self, image: torch.Tensor) -> list:
         height, width = image.shape[-2:]
         if height % STRIDE or width % STRIDE:
             raise ValueError(f"MonoViT needs height and width divisible by {STRIDE}, got {height}x{width}")
-        return self.decoder(self.encoder(image))
+        return self.decode(self.encoder(image), image)
