@@ -48,9 +48,8 @@ from monopcc.data.sfm import MAPPERS, SfmSettings, colmap_option_pairs, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.visualize import sparse_truth_panel
-from monopcc.evaluation.scoring import (EvalSettings, evaluate_model, network_input, paired_test, predict_disparity,
-                                        read_sequence, rotation_angle_deg,
-                                        sfm_agreement)
+from monopcc.evaluation.scoring import (EvalSettings, Evaluation, evaluate_model, network_input, paired_test,
+                                        predict_disparity, read_sequence, rotation_angle_deg, sfm_agreement)
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
@@ -106,8 +105,8 @@ def light_rows(bags: list[str], settings: EvalSettings) -> list[dict]:
             depth = frame.depth if mask is None else np.where(mask, frame.depth, np.nan)
             disparity = irradiance_disparity(frame.image)
             errors, _ = evaluate_depth_image(depth, disparity, settings.gt_min_depth, settings.gt_max_depth)
-            rows.append({**errors, **collapse_diagnostics(depth, disparity, settings.gt_min_depth,
-                                                          settings.gt_max_depth),
+            rows.append({"bag": str(bag), "stamp_ns": frame.stamp_ns, **errors,
+                         **collapse_diagnostics(depth, disparity, settings.gt_min_depth, settings.gt_max_depth),
                          "points": int(np.count_nonzero(np.nan_to_num(depth) > settings.gt_min_depth))})
     return rows
 
@@ -119,13 +118,17 @@ def summary(name: str, rows: list[dict]) -> dict:
 
 
 def score_rows(bags: list[str], models: list[str], settings: EvalSettings) -> tuple[list[dict], list]:
-    """The `score` rows (constant, light, each model) on `bags`, and each model's `Evaluation`."""
+    """The `score` rows (constant, light, each model) on `bags`, and each model's `Evaluation`; a model's row has
+    `p_against_light`, the paired t-test of its per-frame Abs Rel against the light's falloff's."""
     light = light_rows(bags, settings)
     rows = [{**summary("a constant depth", light), "abs_rel": float(np.mean([r["floor_abs_rel"] for r in light])),
              "over_constant": 1.0, "correlation": 0.0},
             summary("the light's falloff: depth ∝ 1/√(grey level), blurred", light)]
     evaluations = [evaluate_model(resolve_model(path, "cpu"), bags, settings) for path in models]
-    rows += [summary(path, evaluation.rows) for path, evaluation in zip(models, evaluations)]
+    light_evaluation = Evaluation("the light's falloff", rows=light)
+    rows += [{**summary(path, evaluation.rows),
+              "p_against_light": paired_test(evaluation, light_evaluation)["abs_rel"]["p_value"]}
+             for path, evaluation in zip(models, evaluations)]
     return rows, evaluations
 
 
@@ -181,11 +184,14 @@ def write_pictures(bags: list[str], models: list[str], settings: EvalSettings, f
 
 def print_score_table(bags: list[str], rows: list[dict]) -> None:
     print(f"bags: {', '.join(bags)}")
-    print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation |")
-    print("|---|---|---|---|---|---|")
+    print("| depth | frames | points/frame | Abs Rel | ÷ constant depth | correlation | p against the falloff |")
+    print("|---|---|---|---|---|---|---|")
     for row in rows:
+        p = "" if "p_against_light" not in row else "–" if row["p_against_light"] is None else \
+            f"{row['p_against_light']:.2g}"
         print(f"| {row['name']} | {row['frames']} | {row['points']:.0f} | {row['abs_rel']:.3f} | "
-              f"{row['over_constant']:.2f} | {row['correlation']:+.2f} |", flush=True)
+              f"{row['over_constant']:.2f} | {row['correlation']:+.2f} | {p} |", flush=True)
+    print("(p: the paired t-test of the per-frame Abs Rel against the light's falloff's, over the same frames)")
 
 
 def adapt_rows(args, settings: EvalSettings) -> list[dict]:

@@ -215,6 +215,8 @@ def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
     assert model["correlation"] > 0.7 and model["over_constant"] < 0.8  # the renders are the model's own domain
     assert -1 <= light["correlation"] <= 1 and light["abs_rel"] > 0 and light["abs_rel"] != model["abs_rel"]
     assert "| the light's falloff: depth ∝ 1/√(grey level), blurred | 30 |" in score.stdout
+    assert model["p_against_light"] < 0.05  # on renders, the model's own domain, it beats the falloff
+    assert f"| {MODEL} | 30 |" in score.stdout and f"| {model['p_against_light']:.2g} |" in score.stdout
 
     adapted = benchmark("real_video", "adapt", str(sfm_bag), "--out", str(tmp_path / "adapt"), "--also", str(sfm_bag),
                         "--max-steps", "2", "--json", str(tmp_path / "adapt.json"))

@@ -317,7 +317,8 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
 
 
 def paired_test(a: Evaluation, b: Evaluation) -> dict:
-    """Per metric: means of both and the paired t-test p-value over the same frames (or snippets)."""
+    """Per metric: means of both and the paired t-test p-value over the same frames (or snippets; the pose
+    metrics only where both have them)."""
     from scipy.stats import ttest_rel
 
     keys_a = [(r["bag"], r["stamp_ns"]) for r in a.rows]
@@ -326,7 +327,7 @@ def paired_test(a: Evaluation, b: Evaluation) -> dict:
     out = {}
     pairs = [(name, [r[name] for r in a.rows], [r[name] for r in b.rows])
              for name in DEPTH_ERROR_NAMES + ("correlation",)]
-    pairs += [(name, a.snippets[name], b.snippets[name]) for name in POSE_METRICS if a.snippets[name]]
+    pairs += [(name, a.snippets[name], b.snippets[name]) for name in POSE_METRICS if a.snippets[name] and b.snippets[name]]
     for name, values_a, values_b in pairs:
         if not values_a:
             continue
