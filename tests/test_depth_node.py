@@ -505,11 +505,11 @@ def test_busy_node_exits_0_when_a_second_sigint_lands_while_it_stops(ros_domain,
             executor.spin_once(timeout_sec=0.05)
         assert len(arrivals) == 2, node.tail()
         # frames keep coming (30 Hz against a frame time of a few hundred ms): the worker took the next one
-        # as it published the second; a quarter of a frame time later it is surely in the middle of it
-        quarter = 0.25 * (arrivals[1] - arrivals[0])
-        time.sleep(quarter)
+        # as it published the second; a fifth of a frame time later it is surely in the middle of it
+        fifth = 0.2 * (arrivals[1] - arrivals[0])
+        time.sleep(fifth)
         node.popen.send_signal(signal.SIGINT)  # the terminal's
-        time.sleep(min(0.1, quarter))
+        time.sleep(min(0.1, fifth))
         assert node.running(), node.tail()  # still stopping: the frame in hand
         node.popen.send_signal(signal.SIGINT)  # launch's
         status = node.popen.wait(timeout=60.0)
