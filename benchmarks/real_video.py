@@ -16,8 +16,8 @@ frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, dept
 `score`: bags that `monopcc-sfm` made of real recordings (sparse depth at SfM's scale, scored median-scaled per
 frame inside the field of view). Rows: a constant depth (the median-scaled floor), the light's inverse-square
 falloff alone (`monopcc.method.light.irradiance_disparity`), then each model; per row the frames, the points per
-frame, Abs Rel, Abs Rel ÷ the constant's, and Pearson's r between predicted and SfM depth, means over frames.
-`--pictures` writes a PNG per bag into that folder: four frames, each beside the light's falloff and each model's
+frame, Abs Rel, Abs Rel ÷ the constant's, and Pearson's r between predicted and SfM depth, means over frames,
+and for a model the paired t-test of its per-frame Abs Rel against the falloff's. `--pictures` writes a PNG per bag into that folder: four frames, each beside the light's falloff and each model's
 depth, with the SfM points drawn over them in the colour of their depth. Real frames stay outside the repository:
 the bags and the pictures are paths.
 
