@@ -142,7 +142,7 @@ def test_training_s_batched_path_is_the_depth_net(kwargs):
 
 
 def test_falloff_prior_starts_the_disparity_at_the_light_s_falloff_and_learns_its_gain():
-    from monopcc.method.light import falloff_log_disparity
+    from monopcc.networks.efficientnet import falloff_log_disparity
     torch.manual_seed(0)
     net = build_depth_net("efficientnet_lite0", falloff_prior=True)
     for layer in net.decoder.dispconv:  # a decoder that adds nothing: the logits are the prior alone

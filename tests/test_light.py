@@ -6,7 +6,8 @@ import pytest
 
 from monopcc.data.synthetic import SyntheticConfig, make_scene, render_frame
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
-from monopcc.method.light import falloff_log_disparity, irradiance_disparity
+from monopcc.method.light import irradiance_disparity
+from monopcc.networks.efficientnet import falloff_log_disparity
 
 
 def depth_correlation(image: np.ndarray, depth: np.ndarray) -> float:

@@ -10,7 +10,8 @@ light (−X / d), S(α) the light's spot profile over the angle α off the optic
 One function per factor, on a depth map and the intrinsics: `surface_points`, `surface_normals`,
 `light_incidence`, `falloff`, `spot_profile`, and their product `predicted_shading`. `irradiance_disparity`
 inverts the falloff alone (1/d ∝ √I): the baseline a learnt depth must beat on real video;
-`falloff_log_disparity` is the same cue in log, which a DepthNet can predict a residual over.
+`monopcc.networks.efficientnet.falloff_log_disparity` is the same cue in log, which a DepthNet can predict a
+residual over.
 
 As self-supervision, `shading_loss` asks the depth for a shading that explains the image up to what one image
 cannot tell apart: the albedo's texture (cells averaged over), the light's power and the exposure (a gain), the
@@ -67,16 +68,6 @@ def predicted_shading(depth: torch.Tensor, inv_K: torch.Tensor, exponent: float 
     cos θ · S(α) / d^exponent (B,1,H,W)."""
     points = surface_points(depth, inv_K)
     return light_incidence(points, surface_normals(points)) * spot_profile(points, spread) * falloff(points, exponent)
-
-
-def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
-    """grey (B,1,H,W) in [0, 1], H and W multiples of `cell` → log of the falloff's disparity (B,1,H,W), up to a
-    constant: ½·log(Ī / mean Ī), Ī the grey level averaged over `cell`×`cell` pixels (against texture and noise)
-    and brought back to full size bilinearly, floored at 1e-3. `irradiance_disparity`'s cue in log, as an offset
-    that a DepthNet's disparity logits can start from."""
-    cells = F.avg_pool2d(grey, cell).clamp_min(1e-3)
-    centred = 0.5 * (cells.log() - cells.mean(dim=(2, 3), keepdim=True).log())
-    return F.interpolate(centred, grey.shape[-2:], mode="bilinear", align_corners=False)
 
 
 def irradiance_disparity(image: np.ndarray, blur_sigma: float = 4.0) -> np.ndarray:

@@ -12,7 +12,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from monopcc.method.light import falloff_log_disparity
 from monopcc.networks.lite import DepthDecoder
 
 
@@ -137,6 +136,16 @@ def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
     mean = grey.mean(dim=(2, 3), keepdim=True)
     std = (grey - mean).square().mean(dim=(2, 3), keepdim=True).sqrt()
     return (image - mean) / (std + 1e-4) * EXPOSURE_STD + EXPOSURE_MEAN
+
+
+def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
+    """grey (B,1,H,W) in [0, 1], H and W multiples of `cell` → log of the falloff's disparity (B,1,H,W), up to a
+    constant: ½·log(Ī / mean Ī), Ī the grey level averaged over `cell`×`cell` pixels (against texture and noise)
+    and brought back to full size bilinearly, floored at 1e-3: `monopcc.method.light.irradiance_disparity`'s cue in
+    log, as an offset that a DepthNet's disparity logits can start from."""
+    cells = F.avg_pool2d(grey, cell).clamp_min(1e-3)
+    centred = 0.5 * (cells.log() - cells.mean(dim=(2, 3), keepdim=True).log())
+    return F.interpolate(centred, grey.shape[-2:], mode="bilinear", align_corners=False)
 
 
 class EfficientNetEncoder(nn.Module):
