@@ -396,7 +396,7 @@ def first_warp_predictions(depth_net, pose_net, views: Views, config: LossConfig
     images = torch.cat(([views.target_aug] if with_target_features else []) + views.sources_aug)
     features = depth_net.encoder(images)
     sources_features = [feature[first_source:] for feature in features]
-    disparities = depth_net.decode(sources_features, torch.cat(views.sources_aug))
+    disparities = depth_net.decode(sources_features, images[first_source:])
     depths = warp_depth(disparities[0], config).split(batch)
     per_source = [[feature[i:i + batch] for feature in sources_features]
                   for i in range(0, len(views.sources) * batch, batch)]
