@@ -29,6 +29,7 @@ INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
 EXPOSURE_MEAN = 0.45   # `exposure_normalised`: each image's grey brought to ImageNet's mean and spread in [0, 1]
 EXPOSURE_STD = 0.225
+LIT_FRACTION = 0.1  # `lit_field`: a pixel is lit at this fraction of the brightest 8×8 cell and above
 LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
 
 _FILE_NAMES = ((r"^_conv_stem\.", "stem.conv."), (r"^_bn0\.", "stem.bn."),
@@ -127,14 +128,25 @@ def grey_level(image: torch.Tensor) -> torch.Tensor:
     return (image * image.new_tensor(LUMA)[None, :, None, None]).sum(dim=1, keepdim=True).expand_as(image)
 
 
-def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
-    """image (B,3,H,W) → the same with the mean and standard deviation of its grey level (over the whole frame)
-    brought to `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
+def lit_field(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
+    """grey (B,1,H,W), H and W multiples of `cell` → (B,1,H,W): 1 where the pixel has at least `LIT_FRACTION` of
+    the grey level of the frame's brightest `cell`×`cell` cell, 0 elsewhere (the endoscope's black frame, and
+    tissue too far for the light). A gain of the exposure leaves it unchanged."""
+    peak = F.avg_pool2d(grey, cell).amax(dim=(2, 3), keepdim=True)
+    return (grey >= LIT_FRACTION * peak).to(grey.dtype)
+
+
+def exposure_normalised(image: torch.Tensor, lit_only: bool = False) -> torch.Tensor:
+    """image (B,3,H,W) → the same with the mean and standard deviation of its grey level brought to
+    `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
     x ↦ a·x + b with a > 0, leaves it unchanged (up to clipping and quantisation), while the light's falloff
-    over the frame, a relative pattern, is kept."""
+    over the frame, a relative pattern, is kept. The statistics are over the whole frame, or with `lit_only`
+    over its `lit_field`, so that a black frame around the field of view does not weigh in."""
     grey = image.mean(dim=1, keepdim=True)
-    mean = grey.mean(dim=(2, 3), keepdim=True)
-    std = (grey - mean).square().mean(dim=(2, 3), keepdim=True).sqrt()
+    weight = lit_field(grey) if lit_only else torch.ones_like(grey)
+    count = weight.sum(dim=(2, 3), keepdim=True)
+    mean = (grey * weight).sum(dim=(2, 3), keepdim=True) / count
+    std = ((grey - mean).square() * weight).sum(dim=(2, 3), keepdim=True).div(count).sqrt()
     return (image - mean) / (std + 1e-4) * EXPOSURE_STD + EXPOSURE_MEAN
 
 
@@ -153,21 +165,25 @@ class EfficientNetEncoder(nn.Module):
 
     forward(x (B,3·n,H,W) in [0,1]) -> the 5 features of `EfficientNetLite0.features` (channels
     `num_ch_enc` = 16, 24, 40, 112, 320). The input goes through `grey_level` when `grey`, then
-    `exposure_normalised` when `exposure_norm` (one image only), then (x − 0.5)/0.5.
+    `exposure_normalised` when `exposure_norm` (one image only: True or "frame" for the whole frame's
+    statistics, "lit" for those of its `lit_field`), then (x − 0.5)/0.5.
     """
+    EXPOSURE_NORMS = (False, True, "frame", "lit")
 
-    def __init__(self, num_input_images: int = 1, exposure_norm: bool = False, grey: bool = False):
+    def __init__(self, num_input_images: int = 1, exposure_norm: bool | str = False, grey: bool = False):
         super().__init__()
+        if exposure_norm not in self.EXPOSURE_NORMS:
+            raise ValueError(f"exposure_norm must be one of {self.EXPOSURE_NORMS}, not {exposure_norm!r}")
         if num_input_images != 1 and (exposure_norm or grey):
             raise ValueError("grey and exposure_norm act on one image")
         self.num_ch_enc = NUM_CH_ENC
         self.num_input_images = num_input_images
-        self.exposure_norm, self.grey = bool(exposure_norm), bool(grey)
+        self.exposure_norm, self.grey = exposure_norm, bool(grey)
         self.net = EfficientNetLite0(3 * num_input_images, classifier=False)
 
     def forward(self, x: torch.Tensor) -> list:
         x = grey_level(x) if self.grey else x
-        x = exposure_normalised(x) if self.exposure_norm else x
+        x = exposure_normalised(x, lit_only=self.exposure_norm == "lit") if self.exposure_norm else x
         return self.net.features((x - INPUT_MEAN) / INPUT_STD)
 
 
@@ -176,14 +192,14 @@ class EfficientNetDepthNet(nn.Module):
 
     forward(image (B,3,H,W) in [0,1], H and W multiples of 32) -> 4 sigmoid disparities, index
     s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
-    `exposure_norm` each image goes through `exposure_normalised` first (the depth then ignores the exposure);
-    with `grey` through `grey_level` before that (the depth then ignores the colour). Both happen in the
-    encoder. With `falloff_prior` the disparities are a residual over the endoscope's light: their logits start
+    `exposure_norm` (True, "frame" or "lit") each image goes through `exposure_normalised` first (the depth then
+    ignores the exposure); with `grey` through `grey_level` before that (the depth then ignores the colour).
+    Both happen in the encoder. With `falloff_prior` the disparities are a residual over the endoscope's light: their logits start
     from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level, so that the
     untrained net's depth already follows 1/√I.
     """
 
-    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool = False, grey: bool = False,
+    def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool | str = False, grey: bool = False,
                  falloff_prior: bool = False):
         super().__init__()
         self.encoder = EfficientNetEncoder(exposure_norm=exposure_norm, grey=grey)
