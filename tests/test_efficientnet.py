@@ -106,23 +106,23 @@ def test_exposure_norm_makes_the_depth_blind_to_gain_offset_and_contrast():
     assert same < 1e-4 < moved / 10
 
 
-def test_lit_exposure_norm_leaves_the_black_frame_out_of_its_statistics():
-    from monopcc.networks.efficientnet import exposure_normalised, lit_field
+def test_gain_exposure_norm_keeps_the_light_s_ratios_and_ignores_the_black_frame():
+    from monopcc.networks.efficientnet import exposure_gain_normalised, lit_field
     torch.manual_seed(0)
     tissue = 0.2 + 0.5 * torch.rand(1, 3, 64, 96)
     y, x = torch.meshgrid(torch.arange(64.0), torch.arange(96.0), indexing="ij")
     wide, narrow = ((y - 32) ** 2 + (x - 48) ** 2 < r ** 2 for r in (40, 28))  # two fields of view
     framed = {name: tissue * field + 0.01 * (~field) for name, field in (("wide", wide), ("narrow", narrow))}
-    assert torch.equal(lit_field(framed["narrow"].mean(1, keepdim=True))[0, 0], narrow.float())
-    assert torch.equal(lit_field(0.4 * framed["narrow"].mean(1, keepdim=True))[0, 0], narrow.float())  # a gain
-    lit = {name: exposure_normalised(image, lit_only=True) for name, image in framed.items()}
-    whole = {name: exposure_normalised(image) for name, image in framed.items()}
+    grey = framed["narrow"].mean(1, keepdim=True)
+    assert torch.equal(lit_field(grey)[0, 0], narrow.float())
+    assert torch.equal(lit_field(0.4 * grey)[0, 0], narrow.float())  # a gain
+    normed = {name: exposure_gain_normalised(image) for name, image in framed.items()}
     inside = narrow.expand_as(tissue)
-    same = (lit["wide"] - lit["narrow"])[inside].abs().max().item()
-    moved = (whole["wide"] - whole["narrow"])[inside].abs().max().item()
-    assert same < 0.02 < moved / 5  # the tissue's input hardly depends on how much black frame is around it
-    darker = exposure_normalised(0.3 * framed["narrow"] + 0.003, lit_only=True)
-    assert (darker - lit["narrow"])[inside].abs().max() < 5e-3  # and not on the exposure (up to the 1e-4 of the std)
+    frame_size = (normed["wide"] - normed["narrow"])[inside].abs().max().item()
+    assert frame_size < 0.02 * normed["narrow"][inside].mean()  # little the black frame's size changes
+    assert torch.allclose(exposure_gain_normalised(0.3 * framed["narrow"]), normed["narrow"], atol=1e-5)  # a gain
+    ratio = normed["narrow"][inside] / framed["narrow"][inside]
+    assert torch.allclose(ratio, ratio[0].expand_as(ratio), rtol=1e-5)  # the grey levels' ratios are kept
     with pytest.raises(ValueError, match="exposure_norm"):
         build_depth_net("efficientnet_lite0", exposure_norm="sometimes")
 
@@ -147,7 +147,7 @@ def test_grey_makes_the_depth_blind_to_the_colour_and_not_to_the_grey_level():
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"grey": True}, {"exposure_norm": True}, {"grey": True, "exposure_norm": True},
-                                    {"grey": True, "exposure_norm": "lit"}, {"falloff_prior": True}])
+                                    {"grey": True, "exposure_norm": "gain"}, {"falloff_prior": True}])
 def test_training_s_batched_path_is_the_depth_net(kwargs):
     """Training calls `decode(encoder(images), images)` on batched views (the cycle's first warp, L_pcp's
     features): the input transforms and the prior must be in that path, as in `forward`."""

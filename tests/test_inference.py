@@ -121,11 +121,11 @@ def test_onnx_backend_runs_or_says_what_is_missing(nets):
 
 @pytest.mark.parametrize("backend", ["onnx", "openvino"])
 def test_the_light_s_prior_and_the_input_transforms_export_and_pass_parity(backend):
-    """The EfficientNet DepthNet with `grey`, the lit field's `exposure_norm` and `falloff_prior` (its residual
+    """The EfficientNet DepthNet with `grey`, `exposure_norm` by the gain and `falloff_prior` (its residual
     over the light's falloff) as the node runs it: exported to ONNX and OpenVINO, within the parity check of
     eager fp32."""
     torch.manual_seed(0)  # requirements.txt installs both
-    depth_net = build_depth_net("efficientnet_lite0", grey=True, exposure_norm="lit", falloff_prior=True).eval()
+    depth_net = build_depth_net("efficientnet_lite0", grey=True, exposure_norm="gain", falloff_prior=True).eval()
     with torch.no_grad():
         depth_net.falloff_gain.fill_(2.0)  # a gain the export must carry
     engine = _engine((depth_net, PoseNet(width=16).eval()), backend=backend)

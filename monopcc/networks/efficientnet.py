@@ -27,7 +27,7 @@ NUM_CH_ENC = tuple(BLOCKS[i][3] for i in FEATURE_BLOCKS)  # (16, 24, 40, 112, 32
 DECODER_CHANNELS = (16, 24, 48, 96, 160)  # chosen by measurement (benchmarks/RESULTS.md)
 INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
-EXPOSURE_MEAN = 0.45   # `exposure_normalised`: each image's grey brought to ImageNet's mean and spread in [0, 1]
+EXPOSURE_MEAN = 0.45   # the exposure's norms: each image's grey brought to ImageNet's mean (and spread) in [0, 1]
 EXPOSURE_STD = 0.225
 LIT_FRACTION = 0.1  # `lit_field`: a pixel is lit at this fraction of the brightest 8×8 cell and above
 LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
@@ -136,18 +136,26 @@ def lit_field(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
     return (grey >= LIT_FRACTION * peak).to(grey.dtype)
 
 
-def exposure_normalised(image: torch.Tensor, lit_only: bool = False) -> torch.Tensor:
-    """image (B,3,H,W) → the same with the mean and standard deviation of its grey level brought to
-    `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
+def exposure_normalised(image: torch.Tensor) -> torch.Tensor:
+    """image (B,3,H,W) → the same with the mean and standard deviation of its grey level (over the whole frame)
+    brought to `EXPOSURE_MEAN` and `EXPOSURE_STD`: a gain, an offset or a contrast of the endoscope's exposure,
     x ↦ a·x + b with a > 0, leaves it unchanged (up to clipping and quantisation), while the light's falloff
-    over the frame, a relative pattern, is kept. The statistics are over the whole frame, or with `lit_only`
-    over its `lit_field`, so that a black frame around the field of view does not weigh in."""
+    over the frame, a relative pattern, is kept."""
     grey = image.mean(dim=1, keepdim=True)
-    weight = lit_field(grey) if lit_only else torch.ones_like(grey)
-    count = weight.sum(dim=(2, 3), keepdim=True)
-    mean = (grey * weight).sum(dim=(2, 3), keepdim=True) / count
-    std = ((grey - mean).square() * weight).sum(dim=(2, 3), keepdim=True).div(count).sqrt()
+    mean = grey.mean(dim=(2, 3), keepdim=True)
+    std = (grey - mean).square().mean(dim=(2, 3), keepdim=True).sqrt()
     return (image - mean) / (std + 1e-4) * EXPOSURE_STD + EXPOSURE_MEAN
+
+
+def exposure_gain_normalised(image: torch.Tensor) -> torch.Tensor:
+    """image (B,3,H,W), H and W multiples of 8 → image × `EXPOSURE_MEAN` / (the mean grey level over its
+    `lit_field`): a gain of the exposure x ↦ a·x leaves it unchanged, and so does the size of the black frame
+    around the field of view; with no shift, the ratios of grey levels, in which the light's falloff puts the
+    depth (I ∝ 1/d², d₁/d₂ = √(I₂/I₁)), are kept."""
+    grey = image.mean(dim=1, keepdim=True)
+    lit = lit_field(grey)
+    mean = (grey * lit).sum(dim=(2, 3), keepdim=True) / lit.sum(dim=(2, 3), keepdim=True)
+    return image * (EXPOSURE_MEAN / mean.clamp_min(1e-3))
 
 
 def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
@@ -165,10 +173,10 @@ class EfficientNetEncoder(nn.Module):
 
     forward(x (B,3·n,H,W) in [0,1]) -> the 5 features of `EfficientNetLite0.features` (channels
     `num_ch_enc` = 16, 24, 40, 112, 320). The input goes through `grey_level` when `grey`, then
-    `exposure_normalised` when `exposure_norm` (one image only: True or "frame" for the whole frame's
-    statistics, "lit" for those of its `lit_field`), then (x − 0.5)/0.5.
+    the exposure's norm when `exposure_norm` (one image only): True or "frame" `exposure_normalised`, "gain"
+    `exposure_gain_normalised`; then (x − 0.5)/0.5.
     """
-    EXPOSURE_NORMS = (False, True, "frame", "lit")
+    EXPOSURE_NORMS = (False, True, "frame", "gain")
 
     def __init__(self, num_input_images: int = 1, exposure_norm: bool | str = False, grey: bool = False):
         super().__init__()
@@ -183,7 +191,8 @@ class EfficientNetEncoder(nn.Module):
 
     def forward(self, x: torch.Tensor) -> list:
         x = grey_level(x) if self.grey else x
-        x = exposure_normalised(x, lit_only=self.exposure_norm == "lit") if self.exposure_norm else x
+        if self.exposure_norm:
+            x = exposure_gain_normalised(x) if self.exposure_norm == "gain" else exposure_normalised(x)
         return self.net.features((x - INPUT_MEAN) / INPUT_STD)
 
 
@@ -192,11 +201,11 @@ class EfficientNetDepthNet(nn.Module):
 
     forward(image (B,3,H,W) in [0,1], H and W multiples of 32) -> 4 sigmoid disparities, index
     s = (B,1,H/2^s,W/2^s). `num_ch_dec` are the decoder's channels per level (finest first). With
-    `exposure_norm` (True, "frame" or "lit") each image goes through `exposure_normalised` first (the depth then
+    `exposure_norm` (True, "frame" or "gain") each image goes through the exposure's norm first (the depth then
     ignores the exposure); with `grey` through `grey_level` before that (the depth then ignores the colour).
-    Both happen in the encoder. With `falloff_prior` the disparities are a residual over the endoscope's light: their logits start
-    from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level, so that the
-    untrained net's depth already follows 1/√I.
+    Both happen in the encoder. With `falloff_prior` the disparities are a residual over the endoscope's light:
+    their logits start from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level,
+    so that the untrained net's depth already follows 1/√I.
     """
 
     def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool | str = False, grey: bool = False,
