@@ -137,13 +137,17 @@ class _SignalOnItem(torch.utils.data.Dataset):
         return self.dataset[index]
 
 
-def test_sigterm_checkpoints_and_stops_then_resume_finishes(tiny_bag, tmp_path):
+def test_sigterm_checkpoints_and_stops_then_resume_finishes(tiny_bag, tmp_path, capsys):
+    from training.evaluate import main as evaluate_main
     config = TrainConfig(warmup_steps=3, followup_steps=0, checkpoint_every=100, **TINY)
     dataset = _dataset(tiny_bag)
     K = dataset.bags[0].K_normalised[0]
     result = train(config, _SignalOnItem(dataset, n=3), tmp_path, K_normalised=K)  # during the 2nd batch
     assert result.interrupted == "SIGTERM" and result.step == 2 and result.model_path is None
     assert latest_checkpoint(tmp_path).name == "step_00000002.pt"
+    assert evaluate_main([str(tiny_bag), "--model", str(tmp_path), "--report", str(tmp_path / "eval")]) == 2
+    assert f"has not finished: its model.pt is written at its last step; continue it with `monopcc-train " \
+           f"--resume {tmp_path}`" in capsys.readouterr().err  # the unfinished run, said so; no traceback
     resumed = train(config, dataset, tmp_path, K_normalised=K, resume=True)
     assert resumed.step == 3 and resumed.model_path.is_file()
 

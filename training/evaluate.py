@@ -38,6 +38,7 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from monopcc.data.bag import BagError
 from monopcc.evaluation.corruption import CORRUPTION_LEVELS, corruption_list
 from monopcc.evaluation.metrics import DEPTH_ERROR_NAMES
 from monopcc.evaluation.scoring import (DIAGNOSTIC_NAMES, EvalSettings, Evaluation, aligned_trajectory, degradation_test,
@@ -46,7 +47,7 @@ from monopcc.evaluation.visualize import colorize_depth, colorize_error, sparse_
 
 SPARSE_SHARE = 0.05  # ground truth on fewer of a frame's pixels than this is drawn as points (structure from motion)
 from monopcc.inference.live import SCALE_WINDOWS
-from monopcc.inference.model_file import resolve_model
+from monopcc.inference.model_file import ModelFileError, resolve_model
 
 SETTLED_FRAMES = 30  # --scale-from-odometry: frames the live scale gets before it is scored on its own
 # Ground-truth caps (metres) of the public datasets; bags hold metres.
@@ -243,8 +244,12 @@ def main(argv: list[str] | None = None) -> int:
         corruptions = corruption_list(args.corruption) if args.corruption else []
     except ValueError as e:
         build_parser().error(str(e))
-    models = [resolve_model(p, args.device) for p in paths]
-    evaluations = [evaluate_model(m, args.bags, settings, name=str(p)) for m, p in zip(models, paths)]
+    try:
+        models = [resolve_model(p, args.device) for p in paths]
+        evaluations = [evaluate_model(m, args.bags, settings, name=str(p)) for m, p in zip(models, paths)]
+    except (ModelFileError, BagError) as e:  # a model or bag that cannot be read: the file and the problem
+        print(f"monopcc-evaluate: {e}", file=sys.stderr)
+        return 2
     comparison = paired_test(*evaluations) if len(evaluations) == 2 else None
     document = write_report(args.report, evaluations, settings, comparison)
     print(summary_markdown(document["models"], comparison, settings), end="")

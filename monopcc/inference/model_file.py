@@ -225,6 +225,9 @@ def resolve_model(path: str | os.PathLike, device: str | torch.device = "cpu") -
                            metric_scale=1.0, provenance={"source": "official MonoPCC weights folder",
                                                          "scale": "unknown (monocular)"})
     if path.is_dir():
+        if not (path / "model.pt").is_file() and (path / "checkpoints").is_dir():
+            raise ModelFileError(f"{path}: a training run that has not finished: its model.pt is written at its last "
+                                 f"step; continue it with `monopcc-train --resume {path}`")
         if not (path / "model.pt").is_file():
             raise ModelFileError(f"{path}: a folder, but neither a training run (no model.pt) nor an official "
                                  "MonoPCC weights folder (needs encoder.pth, depth.pth, pose_encoder.pth, pose.pth)")
