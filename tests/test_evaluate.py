@@ -95,6 +95,16 @@ def test_compare_reports_paired_t_test_p_values_per_metric(bag, models, tmp_path
     assert "p-value" in (tmp_path / "summary.md").read_text()
 
 
+def test_a_bag_or_model_it_cannot_read_is_one_line_naming_the_file(bag, models, tmp_path, capsys):
+    (tmp_path / "junk.pt").write_text("not a model")
+    assert main([str(tmp_path / "missing"), "--model", str(models[0]), "--report", str(tmp_path / "a")]) == 2
+    assert main([str(bag), "--model", str(tmp_path / "junk.pt"), "--report", str(tmp_path / "b")]) == 2
+    errors = capsys.readouterr().err.splitlines()
+    assert errors[0].startswith(f"monopcc-evaluate: cannot open bag {tmp_path / 'missing'}") and len(errors) == 2
+    assert errors[1] == f"monopcc-evaluate: {tmp_path / 'junk.pt'}: not a readable model file: it is text, not a " \
+                        "file written by torch.save"
+
+
 def test_paired_test_refuses_different_frames():
     row = dict.fromkeys(DEPTH_ERROR_NAMES, 0.1) | {"bag": "x", "ratio": 1.0}
     a = Evaluation("a", rows=[row | {"stamp_ns": 0}, row | {"stamp_ns": 1}])
