@@ -173,8 +173,8 @@ def test_training_tools_run_as_the_readme_says_under_colcon(colcon_workspace, tm
 
 
 def test_training_tools_are_on_path_after_pip_install():
-    assert ("After `pip install .` (and in the `.venv` that `make` creates) the `monopcc-*` commands are on PATH"
-            in guides_text())
+    assert ("After `pip install .` (and in the `.venv` that `make` creates, once `source .venv/bin/activate`) the "
+            "`monopcc-*` commands are on PATH" in guides_text())
     bin_dir = Path(sys.prefix) / "bin"
     scripts = re.findall(r'"(monopcc-[a-z-]+) = ', (REPO / "setup.py").read_text())
     assert {"monopcc-train", "monopcc-adapt", "monopcc-sfm"} <= set(scripts), scripts
