@@ -6,6 +6,7 @@ import importlib.util
 import json
 
 import numpy as np
+import openvino
 import pytest
 import torch
 from torch import nn
@@ -50,13 +51,19 @@ def test_openvino_matches_torch_fp32_on_the_bundled_model(tmp_path):
 
 
 def test_openvino_cache_is_reused_and_keyed_by_weights_and_size(nets, tmp_path):
-    """The second build loads the compiled model (the file is not written again); other weights or another
-    input size compile their own."""
-    _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    """The second build loads the compiled model (the file is not written again) and runs it as compiled, in
+    fp32 (a bf16 CPU runs an imported model in bf16 unless told again); other weights or another input size
+    compile their own."""
+    first = _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     compiled = {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")}
     assert len(compiled) == 2  # depth and pose
-    _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
+    second = _engine(nets, backend="openvino", cache_dir=tmp_path, check_parity=False)
     assert {p: p.stat().st_mtime_ns for p in tmp_path.glob("*.openvino")} == compiled
+    for runner in (second._depth, second._pose):
+        precision = runner.request.get_compiled_model().get_property("INFERENCE_PRECISION_HINT")
+        assert precision == openvino.Type.f32, precision
+    frame = first._frames_for_checks[0]
+    np.testing.assert_array_equal(second.infer(frame).depth, first.infer(frame).depth)
     other = copy.deepcopy(nets[0])
     with torch.no_grad():
         next(other.parameters()).mul_(1.5)

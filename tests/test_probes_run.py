@@ -157,7 +157,9 @@ def test_loss_probe_prefers_the_true_geometry_in_both_objectives():
     losses = {row[:2]: [float(v) for v in row[2:]] for row in rows}
     for truth, constant, half_translation, identity, signal in losses.values():
         assert 0 < truth < min(constant, half_translation, identity)
-        assert signal == pytest.approx(constant / truth, abs=0.006)
+        # the signal is printed to 0.01 and computed from the unrounded losses, printed to 0.0001
+        rounding = 0.005 + constant / truth * 0.00005 * (1 / truth + 1 / constant)
+        assert signal == pytest.approx(constant / truth, abs=rounding)
     assert losses["global", "forward"][0] > losses["none", "forward"][0]  # a brightness change the warp cannot undo
 
 

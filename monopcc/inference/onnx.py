@@ -177,7 +177,9 @@ def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, thr
     in int8 (`int8_decoder`; a few seconds at the first build), cached under a key of its own."""
     import openvino
     core = _openvino_core()
-    runtime = {"INFERENCE_NUM_THREADS": int(threads), "NUM_STREAMS": 1, "ENABLE_CPU_PINNING": pinned}
+    # the import takes the settings again: without the precision hint a bf16 CPU would run the compiled fp32 model
+    # in bf16
+    runtime = {**openvino_settings(threads), "ENABLE_CPU_PINNING": pinned}
     precision = ("int8-decoder", str(INT8_CALIBRATION_FRAMES), importlib.metadata.version("nncf")) if int8 else ()
     key = digest(onnx_cache_key(head, example), openvino.get_version(), cpu_fingerprint(), *precision)
     blob = Path(cache_dir) / f"{_ONNX_HEADS[type(head)][0]}-{key}.openvino"
@@ -187,6 +189,6 @@ def openvino_runner(head: nn.Module, example: torch.Tensor, cache_dir: Path, thr
     model.reshape(list(example.shape))
     if int8:
         model = int8_decoder(model, example)
-    compiled = core.compile_model(model, "CPU", {**openvino_settings(threads), "ENABLE_CPU_PINNING": pinned})
+    compiled = core.compile_model(model, "CPU", runtime)
     write_atomically(blob, lambda f: f.write(compiled.export_model().getvalue()))
     return _OpenVinoRunner(compiled)
