@@ -5,7 +5,8 @@
     python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt \
         [--pictures OUT_FOLDER]
     python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
-    python -m benchmarks.real_video adapt REAL_SFM_BAG --out out/adapt_real [--also OTHER_SFM_BAG ...] [--minutes 10]
+    python -m benchmarks.real_video adapt REAL_SFM_BAG --out out/adapt_real [--also OTHER_SFM_BAG ...] [--minutes 10] \
+        [--motion flow|sfm]
 
 `truth`: per bag with exact truth (synthetic held-out scenes), `monopcc.data.sfm.run_sfm` with the bag's
 intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
@@ -202,10 +203,11 @@ def adapt_rows(args, settings: EvalSettings) -> list[dict]:
     out = Path(args.out)
     adapted = adapt(args.bags[0], out / "model.pt", out / "run", start_model,
                     AdaptSettings(time_limit_s=args.minutes * 60, shading_weight=args.shading_weight,
-                                  max_steps=args.max_steps, validate_every=args.validate_every, progress=False))
+                                  max_steps=args.max_steps, validate_every=args.validate_every, progress=False,
+                                  motion=args.motion))
     best = "no validation" if adapted.best_score is None else \
         f"{adapted.best_score:.5f} (best step {adapted.best_step})"
-    print(f"adapted on {args.bags[0]}: {adapted.steps} steps in {adapted.seconds / 60:.1f} min "
+    print(f"adapted on {args.bags[0]} (motion {args.motion}): {adapted.steps} steps in {adapted.seconds / 60:.1f} min "
           f"({adapted.stopped or 'all steps'}), held-out two-view error {adapted.start_score:.5f} → {best}, "
           f"{adapted.train_triplets} training triplets")
     rows = []
@@ -247,6 +249,7 @@ def main(argv=None) -> int:
     adapting.add_argument("--model", help="the starting model (default: the bundled one)")
     adapting.add_argument("--minutes", type=float, default=10.0)
     adapting.add_argument("--shading-weight", type=float, default=0.0)
+    adapting.add_argument("--motion", choices=("flow", "sfm"), default="flow", help="as monopcc-adapt's")
     adapting.add_argument("--max-steps", type=int, default=400)
     adapting.add_argument("--validate-every", type=int, default=25)
     adapting.add_argument("--fov-mask", default="auto")

@@ -13,6 +13,8 @@ import cv2
 import pytest
 import torch
 
+from monopcc.inference.model_file import load_model
+
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "monopcc_efficientnet_synthetic.pt"
 
@@ -219,10 +221,12 @@ def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
     assert f"| {MODEL} | 30 |" in score.stdout and f"| {model['p_against_light']:.2g} |" in score.stdout
 
     adapted = benchmark("real_video", "adapt", str(sfm_bag), "--out", str(tmp_path / "adapt"), "--also", str(sfm_bag),
-                        "--max-steps", "2", "--json", str(tmp_path / "adapt.json"))
+                        "--max-steps", "2", "--motion", "sfm", "--json", str(tmp_path / "adapt.json"))
     first, again = json.loads((tmp_path / "adapt.json").read_text())
     assert first["steps"] == 2 and first["bag"] == again["bag"] == str(sfm_bag)
     assert first["p_abs_rel"] is None or 0 <= first["p_abs_rel"] <= 1
     start, adapted_row = first["rows"][2:]
     assert start["abs_rel"] == pytest.approx(model["abs_rel"]) and adapted_row["name"].endswith("model.pt")
-    assert "adapted on" in adapted.stdout and "paired t-test, starting against adapted" in adapted.stdout
+    assert f"adapted on {sfm_bag} (motion sfm)" in adapted.stdout
+    assert "paired t-test, starting against adapted" in adapted.stdout
+    assert load_model(tmp_path / "adapt" / "model.pt").provenance["motion"] == "sfm"
