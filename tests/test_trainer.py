@@ -28,7 +28,7 @@ from training.train import _config_from_args, build_parser
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64
 TINY = dict(height=H, width=W, batch_size=2, log_every=1, epoch_steps=2, ema_every=1, validate_every=0, progress=False,
-            validate_frames=4)
+            validate_frames=4, depth_net_kwargs={"width": 16}, pose_net_kwargs={"width": 16})  # small checkpoints
 
 
 @pytest.fixture(scope="module")
