@@ -54,6 +54,8 @@ from monopcc.evaluation.scoring import (EvalSettings, Evaluation, evaluate_model
 from monopcc.inference.model_file import bundled_model_path, resolve_model
 from monopcc.messages import K_pixels
 from monopcc.method.light import irradiance_disparity
+from monopcc.method.steps import TWO_VIEW_MOTIONS
+from monopcc.training.adapt import AdaptSettings, adapt
 
 
 def truth(bag: str, max_frames: int | None, settings: SfmSettings) -> dict:
@@ -197,8 +199,6 @@ def print_score_table(bags: list[str], rows: list[dict]) -> None:
 
 def adapt_rows(args, settings: EvalSettings) -> list[dict]:
     """Adapt on the first bag, then score the starting and the adapted model on it and on each `--also` bag."""
-    from monopcc.training.adapt import AdaptSettings, adapt
-
     start_model = str(args.model or bundled_model_path())
     out = Path(args.out)
     adapted = adapt(args.bags[0], out / "model.pt", out / "run", start_model,
@@ -249,7 +249,8 @@ def main(argv=None) -> int:
     adapting.add_argument("--model", help="the starting model (default: the bundled one)")
     adapting.add_argument("--minutes", type=float, default=10.0)
     adapting.add_argument("--shading-weight", type=float, default=0.0)
-    adapting.add_argument("--motion", choices=("flow", "sfm"), default="flow", help="as monopcc-adapt's")
+    adapting.add_argument("--motion", choices=TWO_VIEW_MOTIONS, default=AdaptSettings.motion,
+                          help="as monopcc-adapt's")
     adapting.add_argument("--max-steps", type=int, default=400)
     adapting.add_argument("--validate-every", type=int, default=25)
     adapting.add_argument("--fov-mask", default="auto")

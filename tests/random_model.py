@@ -8,6 +8,8 @@ from monopcc.inference.model_file import export_model
 from monopcc.networks import PoseNet, build_depth_net
 
 K_NORM = [list(row) for row in SCARED_K_NORMALISED]
+# TrainConfig settings of width-16 lite networks: tests that train for plumbing, with checkpoints of MBs, not 100s
+NARROW_NETS = {"depth_net_kwargs": {"width": 16}, "pose_net_kwargs": {"width": 16}}
 
 
 def random_model_file(path: Path, width: int = 64, input_height: int = 64, input_width: int = 96, seed: int = 0,

@@ -20,13 +20,14 @@ from monopcc.data.synthetic import SyntheticConfig, write_synthetic_bag
 from monopcc.training.checkpoint import checkpoint_path, latest_checkpoint, load_checkpoint
 from monopcc.training.trainer import WARMUP, ResumableSampler, SeededItems, build_nets, build_optimizer
 from monopcc.training.config import TrainConfig
+from random_model import NARROW_NETS
 
 REPO = Path(__file__).resolve().parents[1]
 SETTINGS = ["--height", "64", "--width", "64", "--warmup-steps", "2", "--followup-steps", "1", "--epoch-steps", "1",
             "--ema-every", "1", "--log-every", "1", "--checkpoint-every", "1", "--keep-checkpoints", "0",
             "--validate-every", "0", "--no-progress", "--threads", "1",
-            "--depth-net-kwargs", '{"width": 16}', "--pose-net-kwargs", '{"width": 16}']  # small checkpoints
-NARROW = dict(depth_net_kwargs={"width": 16}, pose_net_kwargs={"width": 16})
+            "--depth-net-kwargs", json.dumps(NARROW_NETS["depth_net_kwargs"]),
+            "--pose-net-kwargs", json.dumps(NARROW_NETS["pose_net_kwargs"])]
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +45,7 @@ def _reference_gradient(bag):
     """What DDP must compute at step 1: the mean over ranks of each rank's own batch-1 gradient (same seed,
     same first items of the split permutation, same seeded augmentation)."""
     torch.manual_seed(0)  # as monopcc-train seeds before building the networks
-    config = TrainConfig(height=64, width=64, batch_size=1, **NARROW)
+    config = TrainConfig(height=64, width=64, batch_size=1, **NARROW_NETS)
     nets = build_nets(config)
     items = SeededItems(BagTripletDataset([bag], height=64, width=64, augment=True), seed=0)
     gradients, losses = [], []

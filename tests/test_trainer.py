@@ -22,13 +22,14 @@ from monopcc.method.steps import LossConfig
 from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, bf16_autocast_warning, build_nets,
                                       build_optimizer, learning_rates, train)
 from monopcc.training.config import TrainConfig
+from random_model import NARROW_NETS
 from readme import readme_commands
 from training.train import _config_from_args, build_parser
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64
 TINY = dict(height=H, width=W, batch_size=2, log_every=1, epoch_steps=2, ema_every=1, validate_every=0, progress=False,
-            validate_frames=4, depth_net_kwargs={"width": 16}, pose_net_kwargs={"width": 16})  # small checkpoints
+            validate_frames=4, **NARROW_NETS)
 
 
 @pytest.fixture(scope="module")

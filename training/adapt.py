@@ -20,6 +20,7 @@ import torch
 
 from monopcc.data.bag import BagError
 from monopcc.inference.model_file import ModelFileError, bundled_model_path
+from monopcc.method.steps import TWO_VIEW_MOTIONS
 from monopcc.training.adapt import AdaptSettings, adapt
 from monopcc.training.checkpoint import CheckpointError
 
@@ -34,7 +35,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--model", type=Path, help="the model to start from (default: the bundled model)")
     parser.add_argument("--minutes", type=float, default=defaults.time_limit_s / 60,
                         help="wall-clock limit, reading the recording included (default: %(default)g)")
-    parser.add_argument("--motion", choices=("flow", "sfm"), default=defaults.motion,
+    parser.add_argument("--motion", choices=TWO_VIEW_MOTIONS, default=defaults.motion,
                         help="the warps' camera motion: two-view geometry of optical flow, or structure from "
                              "motion of the recording (pycolmap; slower to start) (default: %(default)s)")
     parser.add_argument("--max-steps", type=int, default=defaults.max_steps,
