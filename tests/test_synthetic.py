@@ -319,3 +319,25 @@ def test_make_synthetic_set_keeps_the_family_s_field_of_view_unless_told(tmp_pat
     assert {s["fov_shape"] for s in told.values()} == {"octagon"} and {s["fov_extent"] for s in told.values()} == {0.95}
     with pytest.raises(SystemExit):
         make_synthetic_set.main([str(tmp_path / "bad")] + argv + ["--fov-extent", "0.9"])
+
+
+def test_make_synthetic_set_draws_the_camera_response_and_keeps_the_scenes(tmp_path):
+    """--response-gamma draws each scene's response from its range; every other setting is the scene's own, and a
+    linear camera darkens the same frame's mid-tones without moving its depth."""
+    from training import make_synthetic_set
+    argv = ["--train", "3", "--val", "0", "--test", "0", "--frames", "2", "--image-size", "48", "40"]
+    assert make_synthetic_set.main([str(tmp_path / "default")] + argv) == 0
+    assert make_synthetic_set.main([str(tmp_path / "linear")] + argv + ["--response-gamma", "0.8", "1.25"]) == 0
+    default = json.loads((tmp_path / "default" / "scenes.json").read_text())
+    linear = json.loads((tmp_path / "linear" / "scenes.json").read_text())
+    gammas = [s["response_gamma"] for s in linear.values()]
+    assert all(0.8 <= g <= 1.25 for g in gammas) and len(set(gammas)) == 3
+    assert {s["response_gamma"] for s in default.values()} == {2.2}
+    for name in default:
+        assert {**default[name], "response_gamma": None} == {**linear[name], "response_gamma": None}
+    from monopcc.evaluation.scoring import EvalSettings, read_sequence
+    srgb, lin = [read_sequence(tmp_path / name / "train" / "seq_1000", EvalSettings())[0] for name in ("default", "linear")]
+    np.testing.assert_array_equal(srgb.depth, lin.depth)
+    assert lin.image.mean() < srgb.image.mean() - 20
+    with pytest.raises(SystemExit):
+        make_synthetic_set.main([str(tmp_path / "bad")] + argv + ["--response-gamma", "2", "1"])

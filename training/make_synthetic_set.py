@@ -23,7 +23,8 @@ from pathlib import Path
 from tqdm import tqdm
 
 from monopcc.data.fov import SHAPES as FIELD_OF_VIEW_SHAPES
-from monopcc.data.synthetic import PERTURBATIONS, SCENE_FAMILIES, random_config, write_synthetic_bag
+from monopcc.data.synthetic import (PERTURBATIONS, SCENE_FAMILIES, drawn_response_gamma, random_config,
+                                    write_synthetic_bag)
 
 SPLIT_SEEDS = {"train": 1000, "val": 2000, "test": 3000}
 
@@ -53,7 +54,12 @@ def parse_args(argv=None) -> argparse.Namespace:
                                                          "(above 1 the shape is cropped by the sensor; default 0.95)")
     parser.add_argument("--speed-scale", type=float, default=1.0,
                         help="× every sequence's drawn camera speed (e.g. 0.25: the slow motion of a hand-held scope)")
+    parser.add_argument("--response-gamma", type=float, nargs=2, metavar=("LOW", "HIGH"),
+                        help="draw every sequence's camera response (image = radiance^(1/gamma)) log-uniformly from "
+                             "this range instead of the family's (1 is a linear camera; the scenes stay the same)")
     args = parser.parse_args(argv)
+    if args.response_gamma and not 0 < args.response_gamma[0] <= args.response_gamma[1]:
+        parser.error("--response-gamma needs 0 < LOW ≤ HIGH")
     if args.fov_extent is not None and not args.fov_shape:
         parser.error("--fov-extent needs --fov-shape")
     return args
@@ -74,6 +80,8 @@ def main(argv=None) -> int:
                 config = dataclasses.replace(config, fov_shape=args.fov_shape,
                                              fov_extent=0.95 if args.fov_extent is None else args.fov_extent)
             config = dataclasses.replace(config, speed=config.speed * args.speed_scale)
+            if args.response_gamma:
+                config = dataclasses.replace(config, response_gamma=drawn_response_gamma(seed, *args.response_gamma))
             plan.append((split, args.output / split / f"seq_{seed:04d}", config))
     args.output.mkdir(parents=True, exist_ok=True)
     scenes = {str(path.relative_to(args.output)): dataclasses.asdict(config) for _, path, config in plan}

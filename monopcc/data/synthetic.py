@@ -771,6 +771,12 @@ def random_config(seed: int, frames: int = 150, perturbation: str = "none", fps:
                            **random_appearance(rng, scenes.appearance))
 
 
+def drawn_response_gamma(seed: int, low: float, high: float) -> float:
+    """A camera response exponent (`SyntheticConfig.response_gamma`) drawn log-uniformly from [low, high] for scene
+    `seed`, from a stream of its own: the scene's other draws do not change."""
+    return float(np.exp(np.random.default_rng([seed, 11]).uniform(np.log(low), np.log(high))))
+
+
 def random_appearance(rng: np.random.Generator, ranges: dict) -> dict:
     """The `SyntheticConfig` settings of the camera and the wet tissue drawn uniformly from `ranges`
     (`APPEARANCE_RANGES` layout: the white balance's two ranges are the red and blue gains against green; JPEG in
