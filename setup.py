@@ -43,6 +43,7 @@ setup(
             "monopcc-convert = training.convert:main",
             "monopcc-sfm = training.sfm:main",
             "monopcc-adapt = training.adapt:main",
+            "monopcc-light-blend = training.light_blend:main",
         ],
     },
 )

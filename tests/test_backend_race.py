@@ -50,6 +50,20 @@ def test_openvino_matches_torch_fp32_on_the_bundled_model(tmp_path):
     np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-5)
 
 
+def test_the_bundled_light_model_compiles_its_own_and_matches_fp32_beside_the_default_model(tmp_path):
+    """The two bundled models share their weights; the light one's blend is another network, so a cache that
+    holds the default model's compiled DepthNet must not serve it (it would fail the parity check)."""
+    default, light = (resolve_model(bundled_model_path(name)) for name in
+                      ("monopcc_efficientnet_synthetic.pt", "monopcc_efficientnet_light.pt"))
+    Engine.from_model(default, backend="openvino", cache_dir=tmp_path)
+    engine = Engine.from_model(light, backend="openvino", cache_dir=tmp_path)
+    assert engine.backend == "openvino" and engine.parity.accepted and engine.parity.abs_rel < 1e-5, engine.parity
+    assert len(list(tmp_path.glob("depth-*.openvino"))) == 2 and len(list(tmp_path.glob("pose-*.openvino"))) == 1
+    reference = Engine.from_model(light, backend="fp32")
+    for frame in sample_frames(SAMPLE_BAG, 2):
+        assert abs_rel(engine.infer(frame).depth, reference.infer(frame).depth) < 1e-5
+
+
 def test_openvino_cache_is_reused_and_keyed_by_weights_and_size(nets, tmp_path):
     """The second build loads the compiled model (the file is not written again) and runs it as compiled, in
     fp32 (a bf16 CPU runs an imported model in bf16 unless told again); other weights or another input size

@@ -147,7 +147,8 @@ def test_grey_makes_the_depth_blind_to_the_colour_and_not_to_the_grey_level():
 
 
 @pytest.mark.parametrize("kwargs", [{}, {"grey": True}, {"exposure_norm": True}, {"grey": True, "exposure_norm": True},
-                                    {"grey": True, "exposure_norm": "gain"}, {"falloff_prior": True}])
+                                    {"grey": True, "exposure_norm": "gain"}, {"falloff_prior": True},
+                                    {"light_blend": 0.75, "depth_range": (0.004355, 1.3066)}])
 def test_training_s_batched_path_is_the_depth_net(kwargs):
     """Training calls `decode(encoder(images), images)` on batched views (the cycle's first warp, L_pcp's
     features): the input transforms and the prior must be in that path, as in `forward`."""
@@ -175,3 +176,36 @@ def test_falloff_prior_starts_the_disparity_at_the_light_s_falloff_and_learns_it
     assert torch.allclose(torch.logit(disparities[0]), falloff_log_disparity(grey), atol=1e-5)
     disparities[0].sum().backward()
     assert net.falloff_gain.grad is not None and net.falloff_gain.grad.abs() > 0
+
+
+def test_light_blend_moves_the_shape_to_the_falloff_and_keeps_the_scale():
+    """`light_blended_disparity` at weight w: log inverse depth (1 − w)·the network's + w·½·log Ī, its mean over the
+    lit field the network's; a gain of the image changes nothing; the DepthNet refuses a weight outside [0, 1) and a
+    blend without its depth range."""
+    from monopcc.geometry import disp_to_depth
+    from monopcc.networks.efficientnet import light_blended_disparity, lit_field
+    torch.manual_seed(0)
+    depth_range = (0.01, 2.0)
+    disparity = 0.02 + 0.3 * torch.rand(2, 1, 32, 48)
+    grey = 0.05 + 0.9 * torch.rand(2, 1, 32, 48)
+    grey[..., :4] = 0.0  # a black frame: not lit, so it does not move the scale
+    lit = lit_field(grey).bool()
+    blended = light_blended_disparity(disparity, grey, 0.75, depth_range, cell=2)
+    log_d, log_b = (disp_to_depth(d, *depth_range)[0].log() for d in (disparity, blended))
+    for b in range(2):
+        assert torch.allclose(log_b[b][lit[b]].mean(), log_d[b][lit[b]].mean(), atol=1e-4)
+    cells = torch.nn.functional.avg_pool2d(grey, 2).clamp_min(1e-3)
+    light = 0.5 * torch.nn.functional.interpolate(cells, (32, 48), mode="bilinear", align_corners=False).log()
+    residual = log_b - 0.25 * log_d - 0.75 * light  # a constant per image
+    for b in range(2):
+        assert residual[b][lit[b]].std() < 1e-4
+    darker = light_blended_disparity(disparity, 0.5 * grey, 0.75, depth_range, cell=2)
+    inner = lit.clone()
+    inner[..., :6] = False  # in and next to the black frame the floor of Ī holds
+    assert torch.allclose(darker[inner], blended[inner], rtol=1e-4)
+    assert torch.equal(light_blended_disparity(disparity, grey, 0.0, depth_range, cell=2).clamp(0, 1),
+                       light_blended_disparity(disparity, grey, 0.0, depth_range, cell=2))
+    for bad in ({"light_blend": 1.0, "depth_range": depth_range}, {"light_blend": -0.1, "depth_range": depth_range},
+                {"light_blend": 0.5}, {"light_blend": 0.5, "depth_range": (2.0, 1.0)}):
+        with pytest.raises(ValueError, match="light_blend"):
+            build_depth_net("efficientnet_lite0", **bad)

@@ -132,6 +132,16 @@ def test_the_light_s_prior_and_the_input_transforms_export_and_pass_parity(backe
     assert engine.backend == backend and engine.parity.accepted, engine.parity
 
 
+@pytest.mark.parametrize("backend", ["onnx", "openvino"])
+def test_the_light_s_blend_exports_and_passes_parity(backend):
+    """`light_blend` (the bundled light model's setting) as the node runs it: exported to ONNX and OpenVINO, within
+    the parity check of eager fp32."""
+    torch.manual_seed(0)
+    depth_net = build_depth_net("efficientnet_lite0", light_blend=0.75, depth_range=(0.004355, 1.3066)).eval()
+    engine = _engine((depth_net, PoseNet(width=16).eval()), backend=backend)
+    assert engine.backend == backend and engine.parity.accepted, engine.parity
+
+
 def test_monovit_exports_to_onnx_with_dynamic_size(tmp_path):
     """MonoViT's merged relative-position kernels must keep static shapes, or the exporter refuses the graph."""
     import onnxruntime

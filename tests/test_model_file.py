@@ -160,3 +160,37 @@ def test_init_pose_from_takes_the_pose_net_alone(tmp_path):
     stored = torch.load(source, weights_only=True)
     assert all(torch.equal(v, stored["pose_state_dict"][k]) for k, v in pose_net.state_dict().items())
     assert all(torch.equal(v, depth_before[k]) for k, v in depth_net.state_dict().items())
+
+
+def test_light_blend_writes_the_bundled_light_model_and_bare_names_find_the_bundled_models(model_path, tmp_path, capsys):
+    """models/monopcc_efficientnet_light.pt is what `monopcc-light-blend` writes from the default model (models/
+    README.md's command): the same weights, the blend and the depth range set; a bare bundled name resolves to
+    the shipped file, and the default stays the synthetic model whatever the names sort to."""
+    from pathlib import Path
+
+    from monopcc.inference.model_file import BUNDLED_MODEL, bundled_model_path, resolve_model
+    from training import light_blend
+    default = bundled_model_path()
+    assert default.name == BUNDLED_MODEL == "monopcc_efficientnet_synthetic.pt"
+    assert light_blend.main([str(default), str(tmp_path / "light.pt")]) == 0
+    written, shipped = read_model_file(tmp_path / "light.pt"), read_model_file(bundled_model_path(
+        "monopcc_efficientnet_light.pt"))
+    source = read_model_file(default)
+    assert written["depth_net_kwargs"] == {**source["depth_net_kwargs"], "light_blend": 0.75,
+                                           "depth_range": [0.004355, 1.3066]}
+    for payload in (written, shipped):
+        assert payload["depth_net_kwargs"] == written["depth_net_kwargs"]
+        assert payload["provenance"] == written["provenance"] and "light_blend" in payload["provenance"]
+        for name in ("depth_state_dict", "pose_state_dict"):
+            assert payload[name].keys() == source[name].keys()
+            assert all(torch.equal(payload[name][k], source[name][k]) for k in source[name])
+    light = resolve_model("monopcc_efficientnet_light.pt")
+    assert light.path == bundled_model_path("monopcc_efficientnet_light.pt") and light.depth_net.light_blend == 0.75
+    with pytest.raises(ModelFileError, match="missing.pt: model file not found"):
+        resolve_model(str(tmp_path / "missing.pt"))
+    with pytest.raises(FileNotFoundError, match="no bundled model nosuch.pt"):
+        resolve_model("nosuch.pt")
+    assert light_blend.main([str(model_path), str(tmp_path / "lite.pt")]) == 2  # a ResNet18 "lite" DepthNet
+    assert "efficientnet_lite0" in capsys.readouterr().err and not (tmp_path / "lite.pt").exists()
+    assert light_blend.main([str(default), str(tmp_path / "bad.pt"), "--weight", "1.0"]) == 2
+    assert "light_blend must be in [0, 1)" in capsys.readouterr().err and not Path(tmp_path / "bad.pt").exists()

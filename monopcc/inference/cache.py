@@ -29,10 +29,11 @@ def digest(*parts: str) -> str:
 
 
 def weights_digest(*modules: nn.Module) -> str:
-    """16 hex digits over the classes, parameter names, dtypes, shapes and values of `modules`."""
+    """16 hex digits over the classes and settings (`repr`, with each module's `extra_repr`), parameter names,
+    dtypes, shapes and values of `modules`: the same weights under other settings are another network."""
     sha = hashlib.sha256()
     for module in modules:
-        sha.update(type(module).__name__.encode())
+        sha.update(repr(module).encode())
         for name, value in module.state_dict().items():
             sha.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
             sha.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())

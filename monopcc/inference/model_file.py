@@ -36,6 +36,7 @@ _REQUIRED = {
     "input_width": int, "K_normalised": list, "depth_unit": str,
     "metric_scale": float, "depth_state_dict": dict, "pose_state_dict": dict, "provenance": dict,
 }
+BUNDLED_MODEL = "monopcc_efficientnet_synthetic.pt"  # the default of every tool and of depth_node
 # The depth limits' keys by version: model units in version 1, metres since version 2.
 _LIMIT_KEYS = {1: ("min_depth", "max_depth"), 2: ("min_depth_m", "max_depth_m")}
 
@@ -128,6 +129,24 @@ def export_model(path: str | os.PathLike, depth_net: nn.Module, pose_net: nn.Mod
     return path
 
 
+def with_depth_net_kwargs(source: str | os.PathLike, out: str | os.PathLike, kwargs: dict,
+                          provenance: dict) -> Path:
+    """Write the model file `source` to `out` (atomically) with the same weights, its DepthNet built with
+    `kwargs` over its own and `provenance` added to its own; refused (ModelFileError) where the weights do not
+    fit the network those kwargs build."""
+    payload = read_model_file(source)
+    payload = {**payload, "depth_net_kwargs": {**payload["depth_net_kwargs"], **kwargs},
+               "provenance": {**payload["provenance"], **{str(k): str(v) for k, v in provenance.items()}}}
+    try:
+        depth_net = build_depth_net(payload["depth_net"], **payload["depth_net_kwargs"])
+    except (TypeError, ValueError) as e:
+        raise ModelFileError(f"{source}: cannot build depth network {payload['depth_net']!r} with "
+                             f"{payload['depth_net_kwargs']}: {e}") from e
+    _load_weights(depth_net, payload["depth_state_dict"], "depth", Path(source))
+    atomic_torch_save(payload, out)
+    return Path(out)
+
+
 def read_model_file(path: str | os.PathLike) -> dict:
     """Load and validate the raw dictionary of a model file (no networks built)."""
     path = Path(path)
@@ -212,9 +231,12 @@ def load_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> L
 
 def resolve_model(path: str | os.PathLike, device: str | torch.device = "cpu") -> LoadedModel:
     """A model from an exported model file, a training run directory (its model.pt) or an official
-    MonoPCC weights folder (SCARED intrinsics and depth range, unit mm, unknown scale: metric_scale 1)."""
+    MonoPCC weights folder (SCARED intrinsics and depth range, unit mm, unknown scale: metric_scale 1). A bare
+    file name that is not a file here but a bundled model's (models/README.md) is that bundled model."""
     from monopcc.networks.official import is_official_folder, load_official_folder
     path = Path(path)
+    if not path.exists() and path.name == str(path) and path.suffix == ".pt":
+        path = bundled_model_path(path.name)
     if is_official_folder(path):
         official = load_official_folder(path)
         return LoadedModel(path=path, depth_net=official.depth_net.to(device).eval(),
@@ -235,8 +257,9 @@ def resolve_model(path: str | os.PathLike, device: str | torch.device = "cpu") -
     return load_model(path, device)
 
 
-def bundled_model_path() -> Path:
-    """The default model shipped with the package, `share/monopcc_ros/models/*.pt`, looked up in order in:
+def bundled_model_path(name: str = BUNDLED_MODEL) -> Path:
+    """A model shipped with the package (default: the default model), `share/monopcc_ros/models/NAME`, looked up
+    in order in:
     the package's share directory from the ament index (a colcon workspace, or any prefix on
     AMENT_PREFIX_PATH), the install prefix this module was installed under, the interpreter's prefix (a pip
     install), and `models/` in the source tree."""
@@ -253,11 +276,10 @@ def bundled_model_path() -> Path:
     site = here.parents[1]  # …/lib/pythonX.Y/site-packages when installed
     if site.name in ("site-packages", "dist-packages") and site.parent.parent.name == "lib":
         candidates.append(site.parents[2] / "share" / "monopcc_ros" / "models")
-    candidates += [Path(sys.prefix) / "share" / "monopcc_ros" / "models", here.parents[1] / "models"]
+    candidates += [Path(sys.prefix) / "share" / "monopcc_ros" / "models", here.parents[2] / "models"]
     candidates = list(dict.fromkeys(candidates))
     for folder in candidates:
-        found = sorted(folder.glob("*.pt"))
-        if found:
-            return found[0]
-    raise FileNotFoundError("no bundled model found in " + " or ".join(str(c) for c in candidates)
+        if (folder / name).is_file():
+            return folder / name
+    raise FileNotFoundError(f"no bundled model {name} found in " + " or ".join(str(c) for c in candidates)
                             + "; give a model file or an official weights folder")

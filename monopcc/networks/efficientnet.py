@@ -12,6 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from monopcc.geometry import disp_to_depth
 from monopcc.networks.lite import DepthDecoder
 
 
@@ -29,6 +30,7 @@ INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
 EXPOSURE_MEAN = 0.45   # the exposure's norms: each image's grey brought to ImageNet's mean (and spread) in [0, 1]
 EXPOSURE_STD = 0.225
+LIGHT_BLEND_CELL = 2  # `light_blended_disparity`: the grey level averaged over 2×2 pixels (chosen on a validation clip)
 LIT_FRACTION = 0.1  # `lit_field`: a pixel is lit at this fraction of the brightest 8×8 cell and above
 LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
 
@@ -168,6 +170,30 @@ def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
     return F.interpolate(centred, grey.shape[-2:], mode="bilinear", align_corners=False)
 
 
+def light_blended_disparity(disparity: torch.Tensor, grey: torch.Tensor, weight: float, depth_range: tuple,
+                            cell: int = LIGHT_BLEND_CELL) -> torch.Tensor:
+    """disparity (B,1,h,w) in [0, 1] (a DepthNet's sigmoid output, `disp_to_depth` over `depth_range` (min, max)),
+    grey (B,1,H,W) the image's grey level, H and W multiples of 8 and of `cell` → the same with its inverse depth
+    D blended in log with the light's falloff (1/d ∝ √I):
+
+        log D' = (1 − w)·log D + w·½·log Ī + c
+
+    Ī the grey level averaged over `cell`×`cell` pixels, brought to the disparity's size bilinearly and floored at
+    1e-3; c such that the mean of log D' over the `lit_field` equals that of log D (the depth's scale stays the
+    network's, the shape moves towards the light's); back to a sigmoid disparity, clamped to [0, 1]."""
+    size = disparity.shape[-2:]
+    cells = F.avg_pool2d(grey, cell).clamp_min(1e-3)
+    light = 0.5 * F.interpolate(cells, size, mode="bilinear", align_corners=False).log()
+    lit = F.interpolate(lit_field(grey), size, mode="nearest")
+    inverse_depth, _ = disp_to_depth(disparity, *depth_range)
+    log_inverse_depth = inverse_depth.log()
+    blended = (1.0 - weight) * log_inverse_depth + weight * light
+    shift = (((log_inverse_depth - blended) * lit).sum(dim=(2, 3), keepdim=True)
+             / lit.sum(dim=(2, 3), keepdim=True).clamp_min(1.0))
+    min_disp, max_disp = 1.0 / depth_range[1], 1.0 / depth_range[0]
+    return (((blended + shift).exp() - min_disp) / (max_disp - min_disp)).clamp(0.0, 1.0)
+
+
 class EfficientNetEncoder(nn.Module):
     """Multi-scale EfficientNet-Lite0 features of one image (or `num_input_images` stacked images).
 
@@ -189,6 +215,9 @@ class EfficientNetEncoder(nn.Module):
         self.exposure_norm, self.grey = exposure_norm, bool(grey)
         self.net = EfficientNetLite0(3 * num_input_images, classifier=False)
 
+    def extra_repr(self) -> str:
+        return f"grey={self.grey}, exposure_norm={self.exposure_norm!r}"
+
     def forward(self, x: torch.Tensor) -> list:
         x = grey_level(x) if self.grey else x
         if self.exposure_norm:
@@ -205,21 +234,36 @@ class EfficientNetDepthNet(nn.Module):
     ignores the exposure); with `grey` through `grey_level` before that (the depth then ignores the colour).
     Both happen in the encoder. With `falloff_prior` the disparities are a residual over the endoscope's light:
     their logits start from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level,
-    so that the untrained net's depth already follows 1/√I.
+    so that the untrained net's depth already follows 1/√I. With `light_blend` w in (0, 1) every disparity is
+    `light_blended_disparity` with weight w over the model's `depth_range` (min, max in model units), after the
+    decoder and with no weight of its own: the learnt depth's shape moves towards the light's falloff by w (a
+    fixed setting of a trained model, `monopcc-light-blend`, not something trained).
     """
 
     def __init__(self, num_ch_dec: tuple = DECODER_CHANNELS, exposure_norm: bool | str = False, grey: bool = False,
-                 falloff_prior: bool = False):
+                 falloff_prior: bool = False, light_blend: float = 0.0, depth_range: tuple | None = None):
         super().__init__()
+        if not 0.0 <= light_blend < 1.0:
+            raise ValueError(f"light_blend must be in [0, 1), not {light_blend!r}")
+        if light_blend and not (depth_range and len(depth_range) == 2 and 0 < depth_range[0] < depth_range[1]):
+            raise ValueError(f"light_blend needs the model's depth_range (min, max), 0 < min < max; got {depth_range!r}")
+        self.light_blend = float(light_blend)
+        self.depth_range = tuple(float(d) for d in depth_range) if light_blend else None
         self.encoder = EfficientNetEncoder(exposure_norm=exposure_norm, grey=grey)
         self.decoder = DepthDecoder(self.encoder.num_ch_enc, tuple(num_ch_dec))
         self.falloff_gain = nn.Parameter(torch.ones(())) if falloff_prior else None
 
+    def extra_repr(self) -> str:
+        return f"light_blend={self.light_blend}, depth_range={self.depth_range}"
+
     def decode(self, features: list, image: torch.Tensor) -> list:
         """The disparities from `encoder(image)`'s features: training's batched path to `forward`."""
-        if self.falloff_gain is None:
-            return self.decoder(features)
-        return self.decoder(features, self.falloff_gain * falloff_log_disparity(grey_level(image)[:, :1]))
+        grey = grey_level(image)[:, :1] if self.falloff_gain is not None or self.light_blend else None
+        offset = None if self.falloff_gain is None else self.falloff_gain * falloff_log_disparity(grey)
+        disparities = self.decoder(features, offset)
+        if self.light_blend:
+            disparities = [light_blended_disparity(d, grey, self.light_blend, self.depth_range) for d in disparities]
+        return disparities
 
     def forward(self, image: torch.Tensor) -> list:
         return self.decode(self.encoder(image), image)
