@@ -27,7 +27,7 @@ def _int_range(low, high, step=1):
 SATURATION_FRAMES = 30  # frames over which /diagnostics reports the depth's share at the model's limits
 # name → (default, description, descriptor extras). The user's parameters; config/depth_node.yaml lists each.
 PARAMETERS = {
-    "model": ("", "exported model file (.pt) or official MonoPCC weights folder; empty = the bundled model", {}),
+    "model": ("", "exported model file (.pt), a bundled model's name or an official MonoPCC weights folder; empty = the bundled model", {}),
     "device": ("auto", "auto | cpu | cuda | cuda:N", {}),
     "backend": ("auto", "inference backend: " + " | ".join(BACKENDS), {}),
     "input_width": (0, "network input width, multiple of 32; 0 = the model's", _int_range(0, 2048, 32)),

@@ -286,3 +286,16 @@ def test_synthetic_speed_renders_and_writes_a_bag():
     seconds = float(rendered[2])
     assert float(rendered[3]) == pytest.approx(2 / seconds, abs=0.006 + 0.11 / seconds ** 2)  # printed rounded
     assert re.search(r"^compressed mcap bag with workers=1: [\d.]+ s, CPU [\d.]+ s, [\d.]+ MB", run.stdout, re.M)
+
+
+def test_light_response_finds_the_renders_falloff_and_the_model_s_answer_to_it():
+    """On the sample bag (a render through a response of γ 2.2: I ∝ d^(−2/2.2)), the grey level's best exponent is
+    near γ/2, not the linear camera's ½, and the bundled model, trained on such renders, is best on its own input."""
+    from benchmarks.common import SAMPLE_BAG
+    run = probe("light_response", str(SAMPLE_BAG), "--exponents", "0.35", "1.0", "--model", str(MODEL),
+                "--input-powers", "1", "3")
+    rows = {cells[1]: float(cells[2]) for cells in (line.split(" | ") for line in run.stdout.splitlines()
+                                                   if line.startswith(f"| {SAMPLE_BAG.name} "))}
+    assert len(rows) == 4, run.stdout
+    assert rows["grey^(−1)"] < rows["grey^(−0.35)"], rows
+    assert rows[f"{MODEL.name}, input^1"] < rows[f"{MODEL.name}, input^3"] < 1, rows

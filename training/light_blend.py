@@ -16,7 +16,8 @@ from pathlib import Path
 from monopcc.inference.model_file import (ModelFileError, bundled_model_path, depth_limits, read_model_file,
                                           with_depth_net_kwargs)
 
-DEFAULT_WEIGHT = 0.75  # chosen on a real validation clip (benchmarks/RESULTS.md, "The light's falloff blended in")
+# chosen on a real validation clip: benchmarks/RESULTS.md, "The light's falloff blended into the bundled model"
+DEFAULT_WEIGHT = 0.75
 
 
 def main(argv=None) -> int:
