@@ -248,8 +248,8 @@ class DepthNodeCore:
             settings["depth_unit"] = values["depth_unit"]
         self.engine = Engine.from_model(model, **settings)
         self.model = model
-        self._model_path = path
-        self._log.info(f"model {path}: {diagnostics.engine_summary(self.engine, model.depth_net_name)}")
+        self._model_path = str(model.path)  # a bundled model's bare name, resolved
+        self._log.info(f"model {model.path}: {diagnostics.engine_summary(self.engine, model.depth_net_name)}")
 
     def _report_engine(self) -> None:
         """Set the REPORTED parameters to what the engine runs."""
