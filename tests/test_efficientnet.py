@@ -179,11 +179,14 @@ def test_falloff_prior_starts_the_disparity_at_the_light_s_falloff_and_learns_it
 
 
 def test_light_blend_moves_the_shape_to_the_falloff_and_keeps_the_scale():
-    """`light_blended_disparity` at weight w: log inverse depth (1 − w)·the network's + w·½·log Ī, its mean over the
+    """`light_blended_disparities` at weight w: log inverse depth (1 − w)·the network's + w·½·log Ī, its mean over the
     lit field the network's; a gain of the image changes nothing; the DepthNet refuses a weight outside [0, 1) and a
     blend without its depth range."""
     from monopcc.geometry import disp_to_depth
-    from monopcc.networks.efficientnet import light_blended_disparity, lit_field
+    from monopcc.networks.efficientnet import light_blended_disparities, lit_field
+    def light_blended_disparity(disparity, grey, weight, depth_range, cell):  # one map
+        return light_blended_disparities([disparity], grey, weight, depth_range, cell)[0]
+
     torch.manual_seed(0)
     depth_range = (0.01, 2.0)
     disparity = 0.02 + 0.3 * torch.rand(2, 1, 32, 48)

@@ -3,7 +3,7 @@
     monopcc-light-blend MODEL OUT [--weight 0.75]
 
 OUT is MODEL with every DepthNet output blended in log inverse depth with the light's falloff, 1/d ∝ √(grey level)
-(`monopcc.networks.efficientnet.light_blended_disparity`; weight 0 is MODEL's own depth, 1 the falloff's alone),
+(`monopcc.networks.efficientnet.light_blended_disparities`; weight 0 is MODEL's own depth, 1 the falloff's alone),
 its scale still MODEL's. On real endoscope video, where the renders' cues transfer less than the light does, it is
 the better depth; on renders it is the worse one (models/README.md has both figures). No training: seconds.
 """
@@ -35,8 +35,8 @@ def main(argv=None) -> int:
         if payload["depth_net"] != "efficientnet_lite0":
             raise ModelFileError(f"{model}: a {payload['depth_net']!r} DepthNet; the light's blend is an option of "
                                  "efficientnet_lite0 models")
-        out = with_depth_net_kwargs(model, args.out, {"light_blend": args.weight,
-                                                      "depth_range": list(depth_limits(payload))},
+        out = with_depth_net_kwargs(payload, model, args.out, {"light_blend": args.weight,
+                                                               "depth_range": list(depth_limits(payload))},
                                     {"light_blend": f"{args.weight:g} (monopcc-light-blend of {Path(model).name})"})
     except (ModelFileError, FileNotFoundError, ValueError) as e:
         print(f"monopcc-light-blend: {e}", file=sys.stderr)

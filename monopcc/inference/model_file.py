@@ -129,12 +129,11 @@ def export_model(path: str | os.PathLike, depth_net: nn.Module, pose_net: nn.Mod
     return path
 
 
-def with_depth_net_kwargs(source: str | os.PathLike, out: str | os.PathLike, kwargs: dict,
+def with_depth_net_kwargs(payload: dict, source: str | os.PathLike, out: str | os.PathLike, kwargs: dict,
                           provenance: dict) -> Path:
-    """Write the model file `source` to `out` (atomically) with the same weights, its DepthNet built with
-    `kwargs` over its own and `provenance` added to its own; refused (ModelFileError) where the weights do not
-    fit the network those kwargs build."""
-    payload = read_model_file(source)
+    """Write `payload`, the model file `source` as `read_model_file` gave it, to `out` (atomically) with the same
+    weights, its DepthNet built with `kwargs` over its own and `provenance` added to its own; refused
+    (ModelFileError) where the weights do not fit the network those kwargs build."""
     payload = {**payload, "depth_net_kwargs": {**payload["depth_net_kwargs"], **kwargs},
                "provenance": {**payload["provenance"], **{str(k): str(v) for k, v in provenance.items()}}}
     try:

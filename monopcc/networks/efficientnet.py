@@ -30,7 +30,7 @@ INPUT_MEAN = 0.5  # the TF-Lite preprocessing: (x − 0.5) / 0.5 for x in [0, 1]
 INPUT_STD = 0.5
 EXPOSURE_MEAN = 0.45   # the exposure's norms: each image's grey brought to ImageNet's mean (and spread) in [0, 1]
 EXPOSURE_STD = 0.225
-LIGHT_BLEND_CELL = 2  # `light_blended_disparity`: the grey level averaged over 2×2 pixels (chosen on a validation clip)
+LIGHT_BLEND_CELL = 2  # `light_blended_disparities`: the grey level averaged over 2×2 pixels (chosen on a validation clip)
 LIT_FRACTION = 0.1  # `lit_field`: a pixel is lit at this fraction of the brightest 8×8 cell and above
 LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
 
@@ -170,28 +170,31 @@ def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
     return F.interpolate(centred, grey.shape[-2:], mode="bilinear", align_corners=False)
 
 
-def light_blended_disparity(disparity: torch.Tensor, grey: torch.Tensor, weight: float, depth_range: tuple,
-                            cell: int = LIGHT_BLEND_CELL) -> torch.Tensor:
-    """disparity (B,1,h,w) in [0, 1] (a DepthNet's sigmoid output, `disp_to_depth` over `depth_range` (min, max)),
-    grey (B,1,H,W) the image's grey level, H and W multiples of 8 and of `cell` → the same with its inverse depth
-    D blended in log with the light's falloff (1/d ∝ √I):
+def light_blended_disparities(disparities: list, grey: torch.Tensor, weight: float, depth_range: tuple,
+                              cell: int = LIGHT_BLEND_CELL) -> list:
+    """disparities: (B,1,h,w) maps in [0, 1] (a DepthNet's sigmoid outputs, `disp_to_depth` over `depth_range`
+    (min, max)), grey (B,1,H,W) the image's grey level, H and W multiples of 8 and of `cell` → each with its inverse
+    depth D blended in log with the light's falloff (1/d ∝ √I):
 
         log D' = (1 − w)·log D + w·½·log Ī + c
 
-    Ī the grey level averaged over `cell`×`cell` pixels, brought to the disparity's size bilinearly and floored at
-    1e-3; c such that the mean of log D' over the `lit_field` equals that of log D (the depth's scale stays the
-    network's, the shape moves towards the light's); back to a sigmoid disparity, clamped to [0, 1]."""
-    size = disparity.shape[-2:]
-    cells = F.avg_pool2d(grey, cell).clamp_min(1e-3)
-    light = 0.5 * F.interpolate(cells, size, mode="bilinear", align_corners=False).log()
-    lit = F.interpolate(lit_field(grey), size, mode="nearest")
-    inverse_depth, _ = disp_to_depth(disparity, *depth_range)
-    log_inverse_depth = inverse_depth.log()
-    blended = (1.0 - weight) * log_inverse_depth + weight * light
-    shift = (((log_inverse_depth - blended) * lit).sum(dim=(2, 3), keepdim=True)
-             / lit.sum(dim=(2, 3), keepdim=True).clamp_min(1.0))
+    Ī the grey level averaged over `cell`×`cell` pixels (once per image), brought to each disparity's size
+    bilinearly and floored at 1e-3; c such that the mean of log D' over the `lit_field` equals that of log D (the
+    depth's scale stays the network's, the shape moves towards the light's); back to sigmoid disparities, clamped
+    to [0, 1]."""
+    cells, lit_full = F.avg_pool2d(grey, cell).clamp_min(1e-3), lit_field(grey)
     min_disp, max_disp = 1.0 / depth_range[1], 1.0 / depth_range[0]
-    return (((blended + shift).exp() - min_disp) / (max_disp - min_disp)).clamp(0.0, 1.0)
+    blended_disparities = []
+    for disparity in disparities:
+        size = disparity.shape[-2:]
+        light = 0.5 * F.interpolate(cells, size, mode="bilinear", align_corners=False).log()
+        lit = F.interpolate(lit_full, size, mode="nearest")
+        log_inverse_depth = disp_to_depth(disparity, *depth_range)[0].log()
+        blended = (1.0 - weight) * log_inverse_depth + weight * light
+        shift = (((log_inverse_depth - blended) * lit).sum(dim=(2, 3), keepdim=True)
+                 / lit.sum(dim=(2, 3), keepdim=True).clamp_min(1.0))
+        blended_disparities.append((((blended + shift).exp() - min_disp) / (max_disp - min_disp)).clamp(0.0, 1.0))
+    return blended_disparities
 
 
 class EfficientNetEncoder(nn.Module):
@@ -234,9 +237,9 @@ class EfficientNetDepthNet(nn.Module):
     ignores the exposure); with `grey` through `grey_level` before that (the depth then ignores the colour).
     Both happen in the encoder. With `falloff_prior` the disparities are a residual over the endoscope's light:
     their logits start from `falloff_gain` (learnt, from 1) × `falloff_log_disparity` of the image's grey level,
-    so that the untrained net's depth already follows 1/√I. With `light_blend` w in (0, 1) every disparity is
-    `light_blended_disparity` with weight w over the model's `depth_range` (min, max in model units), after the
-    decoder and with no weight of its own: the learnt depth's shape moves towards the light's falloff by w (a
+    so that the untrained net's depth already follows 1/√I. With `light_blend` w in (0, 1) the disparities go
+    through `light_blended_disparities` with weight w over the model's `depth_range` (min, max in model units),
+    after the decoder and with no weight of its own: the learnt depth's shape moves towards the light's falloff by w (a
     fixed setting of a trained model, `monopcc-light-blend`, not something trained).
     """
 
@@ -262,7 +265,7 @@ class EfficientNetDepthNet(nn.Module):
         offset = None if self.falloff_gain is None else self.falloff_gain * falloff_log_disparity(grey)
         disparities = self.decoder(features, offset)
         if self.light_blend:
-            disparities = [light_blended_disparity(d, grey, self.light_blend, self.depth_range) for d in disparities]
+            disparities = light_blended_disparities(disparities, grey, self.light_blend, self.depth_range)
         return disparities
 
     def forward(self, image: torch.Tensor) -> list:
