@@ -94,9 +94,10 @@ def test_short_run_trains_both_phases_and_exports_a_loadable_model(tiny_bag, tmp
     torch.set_num_threads(2)
     config = TrainConfig(warmup_steps=2, followup_steps=2, checkpoint_every=100, **(TINY | {"epoch_steps": 1}))
     val = _dataset(tiny_bag, depth_topic=DEPTH_GT_TOPIC)
-    initial = {k: v.clone() for k, v in build_nets(config).state_dict().items()}
+    nets = build_nets(config)
+    initial = {k: v.clone() for k, v in nets.state_dict().items()}
     result = train(config, _dataset(tiny_bag, augment=True), tmp_path, K_normalised=val.bags[0].K_normalised[0],
-                   val_set=val, provenance={"command": "test"})
+                   val_set=val, provenance={"command": "test"}, nets=nets)
     assert result.step == 4 and result.interrupted is None
     rows = [json.loads(line) for line in (tmp_path / "log.jsonl").read_text().splitlines()]
     steps = [r for r in rows if r["phase"] in (WARMUP, FOLLOWUP)]
@@ -120,6 +121,28 @@ def test_short_run_trains_both_phases_and_exports_a_loadable_model(tiny_bag, tmp
         assert torch.equal(model.depth_net(image)[0], result.nets.depth.eval()(image)[0])
     config_json = json.loads((tmp_path / "config.json").read_text())
     assert config_json["resolved"]["world_size"] == 1 and config_json["train"]["batch_size"] == 2
+
+
+@pytest.mark.parametrize("hold", [False, True])
+def test_a_held_pose_net_keeps_its_weights_and_batch_norm_statistics_while_the_depth_trains(tiny_bag, tmp_path, hold):
+    """--hold-pose-net over both phases, against the same run without it: the PoseNet's whole state (weights,
+    running means and variances) comes out bit for bit as it went in, the DepthNet's does not."""
+    torch.set_num_threads(2)
+    config = TrainConfig(warmup_steps=2, followup_steps=1, checkpoint_every=100, hold_pose_net=hold,
+                         **(TINY | {"epoch_steps": 1}))
+    nets = build_nets(config)
+    initial = {k: v.clone() for k, v in nets.state_dict().items()}
+    val = _dataset(tiny_bag, depth_topic=DEPTH_GT_TOPIC)
+    result = train(config, _dataset(tiny_bag, augment=True), tmp_path, K_normalised=val.bags[0].K_normalised[0],
+                   nets=nets)
+    trained = result.nets.state_dict()
+    pose_moved = [k for k in initial if k.startswith("pose.") and not torch.equal(initial[k], trained[k])]
+    assert bool(pose_moved) is not hold, pose_moved
+    if not hold:
+        assert any("running_mean" in k for k in pose_moved)  # batch norm moves the PoseNet's translations too
+    assert any(not torch.equal(initial[k], trained[k]) for k in initial if k.startswith("depth.encoder"))
+    assert result.nets.training and result.nets.depth.training and result.nets.pose.training is not hold
+    assert load_model(result.model_path).pose_net is not None
 
 
 class _SignalOnItem(torch.utils.data.Dataset):

@@ -65,6 +65,8 @@ HELP = {
                    "real endoscope's black border is no dark lumen (0: none)",
     "initial_depth": "depth (model units) the DepthNet predicts before training (default: about 2 × min depth)",
     "lr_pose": "warm-up learning rate of the PoseNet (None: --lr-rest)",
+    "hold_pose_net": "hold the PoseNet as it came (from --init-from): no updates, its batch-norm statistics kept, "
+                     "so a fine-tune of the depth leaves the odometry's metric scale where it was",
     "lr_cooldown_steps": "scale every rate down linearly over the run's last N steps (0: none)",
     "ema_refresh": "every (Eq. 9 every --ema-every steps) or validation (after a validation that improves)",
     "cycle": "follow-up: compare I_t with the cycle-warped I_t⇄s",

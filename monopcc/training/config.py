@@ -59,6 +59,9 @@ class TrainConfig:
     lr_depth_encoder: float = 1e-4
     lr_rest: float = 5e-5
     lr_pose: float | None = None  # the PoseNet's warm-up rate; None: lr_rest (the paper's two groups)
+    # Hold the PoseNet as it came (e.g. from --init-from): no updates, and its batch-norm statistics kept (eval
+    # mode); a fine-tune of the depth alone that leaves the odometry's metric scale where it was.
+    hold_pose_net: bool = False
     lr_followup: float = 5e-5
     lr_decay: float = 0.9
     # The run's last lr_cooldown_steps steps scale every rate down linearly, to 1/lr_cooldown_steps at the

@@ -91,17 +91,28 @@ def learning_rates(config: TrainConfig, schedule: Schedule, step: int) -> tuple[
 
 
 class TrainNets(nn.Module):
-    """The live DepthNet and PoseNet; `forward` is one phase's loss so DistributedDataParallel can wrap it."""
+    """The live DepthNet and PoseNet; `forward` is one phase's loss so DistributedDataParallel can wrap it.
 
-    def __init__(self, depth: nn.Module, pose: nn.Module, loss_config: LossConfig):
+    With `hold_pose` the PoseNet is held whole: no gradients (so no optimizer group moves it) and eval mode
+    always, so that its batch-norm statistics stay those it came with.
+    """
+
+    def __init__(self, depth: nn.Module, pose: nn.Module, loss_config: LossConfig, hold_pose: bool = False):
         super().__init__()
         self.depth = depth
-        self.pose = pose
+        self.pose = pose.requires_grad_(False).eval() if hold_pose else pose
         self.loss_config = loss_config
+        self.hold_pose = hold_pose
         # the frozen ImageNet encoder of pcp_features "imagenet": rebuilt from the package, so kept out of
         # the state dict (checkpoints, DDP) by not registering it as a submodule
         self.__dict__["perceptual_net"] = (frozen_imagenet_encoder() if loss_config.pcp
                                            and loss_config.pcp_features == "imagenet" else None)
+
+    def train(self, mode: bool = True) -> "TrainNets":
+        super().train(mode)
+        if self.hold_pose:
+            self.pose.eval()
+        return self
 
     def _apply(self, fn, *args, **kwargs):
         if self.perceptual_net is not None:
@@ -164,7 +175,7 @@ def build_nets(config: TrainConfig) -> TrainNets:
     depth_net = build_depth_net(config.depth_net, **config.depth_net_kwargs)
     if config.initial_depth is not None:
         set_initial_depth(depth_net, config.initial_depth, config.loss.min_depth, config.loss.max_depth)
-    return TrainNets(depth_net, PoseNet(**config.pose_net_kwargs), config.loss)
+    return TrainNets(depth_net, PoseNet(**config.pose_net_kwargs), config.loss, hold_pose=config.hold_pose_net)
 
 
 def _disparity_layers(depth_net: nn.Module, what: str) -> list:
