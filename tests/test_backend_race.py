@@ -50,16 +50,18 @@ def test_openvino_matches_torch_fp32_on_the_bundled_model(tmp_path):
     np.testing.assert_allclose(got.T_prev_to_curr, want.T_prev_to_curr, atol=1e-5)
 
 
-def test_the_bundled_light_model_compiles_its_own_and_matches_fp32_beside_the_default_model(tmp_path):
-    """The two bundled models share their weights; the light one's blend is another network, so a cache that
-    holds the default model's compiled DepthNet must not serve it (it would fail the parity check)."""
-    default, light = (resolve_model(bundled_model_path(name)) for name in
-                      ("monopcc_efficientnet_synthetic.pt", "monopcc_efficientnet_light.pt"))
+@pytest.mark.parametrize("name", ["monopcc_efficientnet_light.pt", "monopcc_efficientnet_exposure.pt"])
+def test_each_further_bundled_model_compiles_its_own_depth_net_and_matches_fp32_beside_the_default(tmp_path, name):
+    """The light model shares the default's weights and the exposure model its PoseNet; each one's DepthNet is
+    another network (the light's blend, the exposure's norm), so a cache that holds the default's compiled
+    DepthNet must not serve it (it would fail the parity check), while the PoseNet both share with it compiles once."""
+    default, other = resolve_model(bundled_model_path()), resolve_model(bundled_model_path(name))
     Engine.from_model(default, backend="openvino", cache_dir=tmp_path)
-    engine = Engine.from_model(light, backend="openvino", cache_dir=tmp_path)
+    engine = Engine.from_model(other, backend="openvino", cache_dir=tmp_path)
     assert engine.backend == "openvino" and engine.parity.accepted and engine.parity.abs_rel < 1e-5, engine.parity
-    assert len(list(tmp_path.glob("depth-*.openvino"))) == 2 and len(list(tmp_path.glob("pose-*.openvino"))) == 1
-    reference = Engine.from_model(light, backend="fp32")
+    assert len(list(tmp_path.glob("depth-*.openvino"))) == 2
+    assert len(list(tmp_path.glob("pose-*.openvino"))) == 1
+    reference = Engine.from_model(other, backend="fp32")
     for frame in sample_frames(SAMPLE_BAG, 2):
         assert abs_rel(engine.infer(frame).depth, reference.infer(frame).depth) < 1e-5
 

@@ -194,3 +194,29 @@ def test_light_blend_writes_the_bundled_light_model_and_bare_names_find_the_bund
     assert "efficientnet_lite0" in capsys.readouterr().err and not (tmp_path / "lite.pt").exists()
     assert light_blend.main([str(default), str(tmp_path / "bad.pt"), "--weight", "1.0"]) == 2
     assert "light_blend must be in [0, 1)" in capsys.readouterr().err and not Path(tmp_path / "bad.pt").exists()
+
+
+def test_the_bundled_exposure_model_keeps_the_default_s_pose_net_and_ignores_the_exposure():
+    """models/monopcc_efficientnet_exposure.pt (models/README.md): the default model's PoseNet bit for bit (held
+    whole while its depth was fine-tuned, so the odometry's metres are the default's) and the same limits and
+    scale; its depth on the sample bag's frames barely moves under an exposure change x ↦ 0.6·x + 12 or a halving,
+    which moves the default model's depth several times as much."""
+    from benchmarks.common import SAMPLE_BAG, sample_frames
+    from monopcc.inference.engine import Engine, abs_rel
+    from monopcc.inference.model_file import resolve_model
+    default, exposure = resolve_model("monopcc_efficientnet_synthetic.pt"), resolve_model("monopcc_efficientnet_exposure.pt")
+    assert exposure.depth_net_kwargs == {**default.depth_net_kwargs, "exposure_norm": True}
+    assert (exposure.min_depth, exposure.max_depth, exposure.metric_scale) == (default.min_depth, default.max_depth,
+                                                                               default.metric_scale)
+    held, original = exposure.pose_net.state_dict(), default.pose_net.state_dict()
+    assert held.keys() == original.keys() and all(torch.equal(held[k], original[k]) for k in original)
+
+    def moved(model, frame, gain, offset):
+        engine = Engine.from_model(model, backend="fp32")
+        changed = np.clip(frame.astype(np.float32) * gain + offset, 0, 255).astype(np.uint8)
+        depth, other = engine.infer(frame).depth, engine.infer(changed).depth
+        return abs_rel(other * np.median(depth) / np.median(other), depth)
+
+    for frame in sample_frames(SAMPLE_BAG, 2):
+        for gain, offset in ((0.6, 12.0), (0.5, 0.0)):
+            assert moved(exposure, frame, gain, offset) < 0.02 < 0.04 < moved(default, frame, gain, offset)
