@@ -142,7 +142,8 @@ def test_a_held_pose_net_keeps_its_weights_and_batch_norm_statistics_while_the_d
         assert any("running_mean" in k for k in pose_moved)  # batch norm moves the PoseNet's translations too
     assert any(not torch.equal(initial[k], trained[k]) for k in initial if k.startswith("depth.encoder"))
     assert result.nets.training and result.nets.depth.training and result.nets.pose.training is not hold
-    assert load_model(result.model_path).pose_net is not None
+    exported = load_model(result.model_path).pose_net.state_dict()
+    assert all(torch.equal(exported[k], initial["pose." + k]) for k in exported) is hold
 
 
 class _SignalOnItem(torch.utils.data.Dataset):
