@@ -1,7 +1,7 @@
 """Depth on real endoscope video, scored against its structure from motion, and that truth itself checked.
 
     python -m benchmarks.real_video truth out/sfm_scenes/test/seq_3000 out/sfm_scenes/test/seq_3001 [--max-frames 60] \
-        [--mapper global incremental] [--max-point-error PX] [--colmap STAGE.NAME=VALUE ...]
+        [--mapper global incremental] [--max-point-error PX] [--colmap STAGE.NAME=VALUE ...] [--camera known SIMPLE_RADIAL]
     python -m benchmarks.real_video score REAL_SFM_BAG [...] --models models/monopcc_efficientnet_synthetic.pt RUN/model.pt \
         [--pictures OUT_FOLDER]
     python -m benchmarks.real_video pairs out/slow_circle/test/seq_3000 [...] --max-gap 1 4
@@ -12,7 +12,9 @@
 intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
 frames registered, median relative rotation error against the true rotation per frame, translation direction
 error, and the sparse depth's Abs Rel against the dense truth after one scale per sequence, with the points per
-frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, depth Abs Rel ≤ 0.02.
+frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, depth Abs Rel ≤ 0.02. `--camera` with a
+COLMAP camera model runs it as monopcc-sfm runs a folder without intrinsics (COLMAP finds the camera) and scores
+that camera through the true one: how far truth made without a calibration can be trusted.
 
 `score`: bags that `monopcc-sfm` made of real recordings (sparse depth at SfM's scale, scored median-scaled per
 frame inside the field of view). Rows: a constant depth (the median-scaled floor), the light's inverse-square
@@ -45,7 +47,7 @@ import numpy as np
 
 from benchmarks.common import machine
 from monopcc.data.fov import detect_mask, recording_mask, resized_mask
-from monopcc.data.sfm import MAPPERS, SfmSettings, colmap_option_pairs, run_sfm
+from monopcc.data.sfm import FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.visualize import sparse_truth_panel
@@ -58,17 +60,21 @@ from monopcc.method.steps import TWO_VIEW_MOTIONS
 from monopcc.training.adapt import AdaptSettings, adapt
 
 
-def truth(bag: str, max_frames: int | None, settings: SfmSettings) -> dict:
+def truth(bag: str, max_frames: int | None, settings: SfmSettings, found: bool = False) -> dict:
+    """SfM of a bag's frames against its exact truth; `found`: COLMAP finds the camera (`settings.camera_model`)
+    instead of reading the bag's CameraInfo, and is scored through the true one."""
     frames = read_sequence(bag, EvalSettings(max_frames=max_frames))
     height, width = frames[0].image.shape[:2]
     images = [f.image for f in frames]
     mask = detect_mask(images)
+    K = K_pixels(frames[0].K_normalised, height, width)
     start = time.perf_counter()
-    model = run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
-                    settings)
+    model = run_sfm(images, None if found else K, None if mask.all() else mask, settings)
     seconds = time.perf_counter() - start
-    return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames]),
-            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper}
+    return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames],
+                                        K if found else None),
+            "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper,
+            "camera": model.stats["camera_model"] if found else "known"}
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -234,6 +240,9 @@ def main(argv=None) -> int:
     check.add_argument("--mapper", nargs="+", choices=MAPPERS, default=[SfmSettings.mapper])
     check.add_argument("--max-point-error", type=float, default=SfmSettings.max_point_error)
     check.add_argument("--colmap", nargs="+", default=[], metavar="STAGE.NAME=VALUE", help="as monopcc-sfm's")
+    check.add_argument("--camera", nargs="+", choices=("known",) + FOUND_CAMERA_MODELS, default=["known"],
+                       help="known: the bag's CameraInfo; a COLMAP camera model: found by COLMAP, as monopcc-sfm "
+                            "finds it without intrinsics")
     score = sub.add_parser("score", help="models against the SfM truth of real recordings")
     score.add_argument("bags", nargs="+")
     score.add_argument("--models", nargs="*", default=[])
@@ -260,14 +269,21 @@ def main(argv=None) -> int:
     print(machine())
     rows = []
     if args.mode == "truth":
-        print("| bag | mapper | size | field of view | frames | registered | rotation error ° (true per frame) | "
-              "direction error ° | depth Abs Rel (one scale) | points/frame | s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|")
-        for bag, mapper in ((bag, mapper) for bag in args.bags for mapper in args.mapper):
-            row = truth(bag, args.max_frames, SfmSettings(mapper=mapper, max_point_error=args.max_point_error,
-                                                          colmap=colmap_option_pairs(args.colmap)))
+        print("| bag | mapper | camera (found ÷ true focal) | size | field of view | frames | registered | "
+              "rotation error ° (true per frame) | direction error ° | depth Abs Rel (one scale) | points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        for bag, mapper, camera in ((b, m, c) for b in args.bags for m in args.mapper for c in args.camera):
+            try:
+                row = truth(bag, args.max_frames, SfmSettings(
+                    mapper=mapper, max_point_error=args.max_point_error, colmap=colmap_option_pairs(args.colmap),
+                    camera_model=SfmSettings.camera_model if camera == "known" else camera), found=camera != "known")
+            except SfmError as error:  # one failed reconstruction is a row of the table, not the end of it
+                rows.append({"bag": bag, "mapper": mapper, "camera": camera, "error": str(error)})
+                print(f"| {bag} | {mapper} | {camera} | failed: {error} |", flush=True)
+                continue
             rows.append(row)
-            print(f"| {bag} | {mapper} | {row['size']} | {row['fov']:.0%} | {row['frames']} | "
+            focal = "" if row["focal_ratio"] is None else f" ({row['focal_ratio']:.3f})"
+            print(f"| {bag} | {mapper} | {row['camera']}{focal} | {row['size']} | {row['fov']:.0%} | {row['frames']} | "
                   f"{row['registered']:.0%} | "
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
                   f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "

@@ -5,6 +5,7 @@ tested in tests/test_probes_run.py."""
 import json
 import math
 import re
+import shlex
 import subprocess
 import sys
 from pathlib import Path
@@ -14,6 +15,7 @@ import pytest
 import torch
 
 from monopcc.inference.model_file import load_model
+from readme import readme_commands
 
 REPO = Path(__file__).resolve().parents[1]
 MODEL = REPO / "models" / "monopcc_efficientnet_synthetic.pt"
@@ -189,15 +191,28 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
 
 
 def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
-    truth = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--mapper", "global",
-                      "incremental", "--json", str(tmp_path / "truth.json"))
+    line = shlex.split(readme_commands(".venv/bin/python -m benchmarks.real_video truth ")[0])  # docs/data.md's
+    assert line[4:] == ["bags/synthetic_colon", "--max-frames", "30", "--camera", "known", "SIMPLE_RADIAL"]
+    truth = benchmark("real_video", *line[3:], "--mapper", "global", "incremental", "--json",
+                      str(tmp_path / "truth.json"))
     rows = json.loads((tmp_path / "truth.json").read_text())
-    assert [row["mapper"] for row in rows] == ["global", "incremental"]
+    assert [(row["mapper"], row["camera"]) for row in rows] == [("global", "known"), ("global", "SIMPLE_RADIAL"),
+                                                                ("incremental", "known"),
+                                                                ("incremental", "SIMPLE_RADIAL")]
     for row in rows:
-        assert row["frames"] == 12 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
+        assert row["frames"] == 30 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
         assert row["depth_abs_rel"] < 0.08
-        assert f"| bags/synthetic_colon | {row['mapper']} | 320x256 | 100% | 12 | 100% |" in truth.stdout
-    benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--max-point-error", "0.5",
+        focal = "" if row["camera"] == "known" else f" ({row['focal_ratio']:.3f})"
+        assert (f"| bags/synthetic_colon | {row['mapper']} | {row['camera']}{focal} | 320x256 | 100% | 30 | 100% |"
+                in truth.stdout)
+    assert rows[0]["focal_ratio"] is None and abs(rows[1]["focal_ratio"] - 1) < 0.05  # found near the true focal
+    failed = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--camera", "known",
+                       "SIMPLE_RADIAL", "--colmap", "extraction.sift.max_num_features=4", "--json",
+                       str(tmp_path / "failed.json"))
+    assert [row["error"][:22] for row in json.loads((tmp_path / "failed.json").read_text())] == \
+        ["COLMAP registered no p"] * 2  # each failure a row; the run goes on to the next
+    assert "| bags/synthetic_colon | global | SIMPLE_RADIAL | failed: COLMAP registered no pair" in failed.stdout
+    benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "30", "--max-point-error", "0.5",
               "--colmap", "mapping.mapper.bundle_adjustment.ceres.loss_function_type=HUBER", "--json",
               str(tmp_path / "strict.json"))
     strict = json.loads((tmp_path / "strict.json").read_text())[0]

@@ -181,6 +181,27 @@ def test_colmap_options_reach_colmap_and_wrong_ones_are_refused_before_the_work(
     assert "no option 'mapping.nothing'" in capsys.readouterr().err and not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("camera_model", ["SIMPLE_RADIAL", "RADIAL"])
+def test_a_camera_colmap_finds_gives_the_truth_the_known_one_gives(sample, camera_model):
+    """Without intrinsics (a real clip with no calibration) COLMAP finds the camera: on the sample frames its focal
+    length within 5 % of the true one, and the sparse depth, looked up through the true camera, as close to the
+    dense truth as with the intrinsics given. Looked up through a camera 20 % off, the same points score far
+    worse: the lookup follows each point's ray."""
+    truth, _ = sample
+    frames, poses, depths = [f.image for f in truth], [f.odom_T_cam for f in truth], [f.depth for f in truth]
+    K = K_pixels(truth[0].K_normalised, *frames[0].shape[:2])
+    known = sfm_agreement(run_sfm(frames, K), poses, depths)
+    model = run_sfm(frames, settings=SfmSettings(camera_model=camera_model))
+    assert model.stats["camera_model"] == camera_model and model.stats["registered"] == len(frames)
+    found = sfm_agreement(model, poses, depths, K)
+    assert abs(found["focal_ratio"] - 1.0) < 0.05, found
+    assert found["depth_abs_rel"] < 1.2 * known["depth_abs_rel"] + 0.005, (found, known)
+    assert found["rotation_error_deg"] < 0.1, found
+    off = K.copy()
+    off[:2, :2] *= 0.8
+    assert sfm_agreement(model, poses, depths, off)["depth_abs_rel"] > 3 * found["depth_abs_rel"]
+
+
 def test_undistortion_maps_invert_the_camera_model():
     camera = pycolmap.Camera.create_from_model_name(1, "OPENCV", 200.0, 160, 128)
     camera.params = [200.0, 205.0, 80.5, 64.5, -0.25, 0.05, 0.001, -0.002]
@@ -213,6 +234,8 @@ def test_input_structure_from_motion_cannot_use_is_a_clear_error(tmp_path, sampl
         run_sfm(frames[:4], mask=np.ones((10, 10), bool))
     with pytest.raises(SfmError, match="mapper must be one of global, incremental"):
         run_sfm(frames[:4], settings=SfmSettings(mapper="hierarchical"))
+    with pytest.raises(SfmError, match="camera model must be one of SIMPLE_RADIAL, RADIAL, OPENCV"):
+        run_sfm(frames[:4], settings=SfmSettings(camera_model="PINHOLE"))
     assert sfm.main([str(tmp_path / "missing"), str(tmp_path / "out")]) == 2
     assert "missing" in capsys.readouterr().err
     assert convert.main(["colmap", str(tmp_path), str(tmp_path), str(tmp_path / "bag")]) == 2

@@ -21,7 +21,7 @@ from tqdm import tqdm
 from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
-from monopcc.data.sfm import MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm, write_sfm_bag
+from monopcc.data.sfm import FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm, write_sfm_bag
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 
@@ -68,6 +68,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--colmap", nargs="+", default=[], metavar="STAGE.NAME=VALUE",
                         help="further COLMAP options, STAGE one of extraction, matching, verification, mapping "
                              "(e.g. mapping.mapper.bundle_adjustment.ceres.loss_function_type=CAUCHY)")
+    parser.add_argument("--camera-model", choices=FOUND_CAMERA_MODELS, default=SfmSettings.camera_model,
+                        help="without known intrinsics: the COLMAP camera model to find (focal length, principal "
+                             "point and 1, 2 or 4 distortion terms)")
     parser.add_argument("--refine-intrinsics", action="store_true", help="let bundle adjustment refine known "
                                                                           "intrinsics")
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
@@ -90,7 +93,8 @@ def main(argv=None) -> int:
         mask = None if args.mask == "none" else detect_mask(frames) if args.mask == "auto" else \
             read_mask(args.mask, (width, height))
         settings = SfmSettings(overlap=args.overlap, max_features=args.max_features,
-                               refine_intrinsics=args.refine_intrinsics, mapper=args.mapper,
+                               refine_intrinsics=args.refine_intrinsics, camera_model=args.camera_model,
+                               mapper=args.mapper,
                                max_point_error=args.max_point_error, colmap=colmap_option_pairs(args.colmap))
         bars = {}
 

@@ -35,6 +35,8 @@ MAPPERS = ("global", "incremental")  # `SfmSettings.mapper`: COLMAP's global (GL
 COLMAP_STAGES = ("extraction", "matching", "verification", "mapping")  # `SfmSettings.colmap`: which options object
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
+FOUND_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")  # `SfmSettings.camera_model`: what COLMAP finds when
+#                          K is not known (its fisheye models registered no pair of a real colonoscopy clip)
 
 
 class SfmError(ValueError):
@@ -57,6 +59,8 @@ class SfmSettings:
     min_frames: int = 3
     seed: int = 0                    # COLMAP's random seed; with one thread a run repeats exactly
     refine_intrinsics: bool = False  # with known intrinsics: keep them fixed (True: let bundle adjustment refine them)
+    camera_model: str = "SIMPLE_RADIAL"  # without known intrinsics: the COLMAP camera model found (focal length,
+    #                                      principal point, distortion), one of FOUND_CAMERA_MODELS
     max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
     #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
     min_point_angle: float = 4.0     # degrees: points seen under a smaller triangulation angle are not kept as truth
@@ -377,8 +381,8 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
     (`settings.mapper`), the model with the most registered frames.
 
     frames: F (H, W, 3) uint8 RGB frames of one size, in recording order; K: pixel intrinsics (3, 3) at that
-    size (fixed unless `settings.refine_intrinsics`), or None to let COLMAP find a SIMPLE_RADIAL camera (frames
-    then come back undistorted through `SfmModel.undistort`); mask: (H, W) bool, True where the frames see tissue
+    size (fixed unless `settings.refine_intrinsics`), or None to let COLMAP find a camera of
+    `settings.camera_model` (frames then come back undistorted through `SfmModel.undistort`); mask: (H, W) bool, True where the frames see tissue
     (features only there). `progress(stage, done, total)` is called per frame of each stage ("features",
     "matching", "mapping"). The database and images are written to `workdir` (a temporary folder by default).
     """
@@ -386,6 +390,9 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
 
     if settings.mapper not in MAPPERS:
         raise SfmError(f"the mapper must be one of {', '.join(MAPPERS)}, got {settings.mapper!r}")
+    if settings.camera_model not in FOUND_CAMERA_MODELS:
+        raise SfmError(f"the camera model must be one of {', '.join(FOUND_CAMERA_MODELS)}, got "
+                       f"{settings.camera_model!r}")
     if len(frames) < settings.min_frames:
         raise SfmError(f"structure from motion needs at least {settings.min_frames} frames, got {len(frames)}")
     shapes = {frame.shape for frame in frames}
@@ -413,6 +420,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         database = root / "database.db"
         database.unlink(missing_ok=True)
         reader = pycolmap.ImageReaderOptions()
+        reader.camera_model = settings.camera_model
         if K is not None:
             reader.camera_model = "PINHOLE"
             reader.camera_params = ",".join(str(float(v)) for v in (K[0, 0], K[1, 1], K[0, 2] + _COLMAP_PIXEL,

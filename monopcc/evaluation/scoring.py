@@ -24,6 +24,7 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMP
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
 from monopcc.data.fov import recording_mask, resized_mask
+from monopcc.data.sfm import sparse_depth_map
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, PairTracks
@@ -392,9 +393,12 @@ def rotation_angle_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
 
 
-def sfm_agreement(model, odom_T_cam: list, depths: list) -> dict:
+def sfm_agreement(model, odom_T_cam: list, depths: list, K: np.ndarray | None = None) -> dict:
     """How an `monopcc.data.sfm.SfmModel` agrees with a recording's truth: per frame the true pose (4, 4) in
-    `odom` and the true depth (H, W) metres (NaN invalid) at the model's size, in the model's frame order.
+    `odom` and the true depth (H, W) metres (NaN invalid) at the model's size, in the model's frame order. K: the
+    true pixel intrinsics (3, 3) where the model found its own camera: each point is then looked up where its ray
+    through the found camera meets the true image (a wrong camera scores as wrong), and focal_ratio is the found
+    focal length ÷ the true one.
 
     registered: the share of frames registered; rotation_error_deg: median over consecutive registered pairs of
     the angle between their SfM and true relative rotations (true_rotation_deg: the true one's median);
@@ -415,10 +419,14 @@ def sfm_agreement(model, odom_T_cam: list, depths: list) -> dict:
             cosine = t_e @ t_t / np.linalg.norm(t_e) / np.linalg.norm(t_t)
             direction.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
     estimated_depth, true_depth, counts = [], [], []
+    to_true = np.eye(3) if K is None else K @ np.linalg.inv(model.K)
     for index, depth in enumerate(depths):
-        sparse = model.sparse_depth(index)
-        if sparse is None:
+        view = model.views[index]
+        if not view.registered:
             continue
+        uv = np.column_stack([view.points[:, :2], np.ones(len(view.points))]) @ to_true.T
+        sparse = sparse_depth_map(np.column_stack([uv[:, :2] / uv[:, 2:], view.points[:, 2]]), model.height,
+                                  model.width)
         with np.errstate(invalid="ignore"):
             both = (sparse > 0) & np.isfinite(depth) & (depth > 0)
         estimated_depth.append(sparse[both])
@@ -432,4 +440,5 @@ def sfm_agreement(model, odom_T_cam: list, depths: list) -> dict:
             "direction_error_deg": float(np.median(direction)) if direction else None,
             "depth_abs_rel": float(np.mean(np.abs(estimated_depth * scale - true_depth) / true_depth))
             if true_depth.size else None,
-            "points_per_frame": float(np.mean(counts)) if counts else 0.0}
+            "points_per_frame": float(np.mean(counts)) if counts else 0.0,
+            "focal_ratio": None if K is None else float(model.K[0, 0] / K[0, 0])}
