@@ -179,21 +179,24 @@ def test_falloff_prior_starts_the_disparity_at_the_light_s_falloff_and_learns_it
 
 
 def test_light_blend_moves_the_shape_to_the_falloff_and_keeps_the_scale():
-    """`light_blended_disparities` at weight w: log inverse depth (1 − w)·the network's + w·½·log Ī, its mean over the
-    lit field the network's; a gain of the image changes nothing; the DepthNet refuses a weight outside [0, 1) and a
-    blend without its depth range."""
+    """`light_blended_disparities` at weight w: log inverse depth (1 − w)·the network's + w·½·log(Ī − black level),
+    its mean over the lit field the network's; a gain or an offset of the image changes nothing; a clipped pixel
+    keeps the network's depth; the DepthNet refuses a weight outside [0, 1) and a blend without its depth range."""
     from monopcc.geometry import disp_to_depth
-    from monopcc.networks.efficientnet import light_blended_disparities, lit_field
-    def light_blended_disparity(disparity, grey, weight, depth_range, cell):  # one map
-        return light_blended_disparities([disparity], grey, weight, depth_range, cell)[0]
+    from monopcc.networks.efficientnet import black_level, light_blended_disparities, lit_field
+    def light_blended_disparity(disparity, image, weight):  # one map
+        return light_blended_disparities([disparity], image, weight, depth_range, cell=2)[0]
 
     torch.manual_seed(0)
     depth_range = (0.01, 2.0)
     disparity = 0.02 + 0.3 * torch.rand(2, 1, 32, 48)
-    grey = 0.05 + 0.9 * torch.rand(2, 1, 32, 48)
-    grey[..., :4] = 0.0  # a black frame: not lit, so it does not move the scale
+    image = (0.05 + 0.85 * torch.rand(2, 1, 32, 48)).repeat(1, 3, 1, 1)  # grey: its luma is its value
+    image[..., :8] = 0.0  # a black frame: not lit, so it does not move the scale, and the black level
+    grey = image[:, :1]
+    assert torch.equal(black_level(grey), torch.zeros(2, 1, 1, 1))
+    assert torch.allclose(black_level(0.5 * grey + 0.2), torch.full((2, 1, 1, 1), 0.2))
     lit = lit_field(grey).bool()
-    blended = light_blended_disparity(disparity, grey, 0.75, depth_range, cell=2)
+    blended = light_blended_disparity(disparity, image, 0.75)
     log_d, log_b = (disp_to_depth(d, *depth_range)[0].log() for d in (disparity, blended))
     for b in range(2):
         assert torch.allclose(log_b[b][lit[b]].mean(), log_d[b][lit[b]].mean(), atol=1e-4)
@@ -202,12 +205,17 @@ def test_light_blend_moves_the_shape_to_the_falloff_and_keeps_the_scale():
     residual = log_b - 0.25 * log_d - 0.75 * light  # a constant per image
     for b in range(2):
         assert residual[b][lit[b]].std() < 1e-4
-    darker = light_blended_disparity(disparity, 0.5 * grey, 0.75, depth_range, cell=2)
     inner = lit.clone()
-    inner[..., :6] = False  # in and next to the black frame the floor of Ī holds
-    assert torch.allclose(darker[inner], blended[inner], rtol=1e-4)
-    assert torch.equal(light_blended_disparity(disparity, grey, 0.0, depth_range, cell=2).clamp(0, 1),
-                       light_blended_disparity(disparity, grey, 0.0, depth_range, cell=2))
+    inner[..., :10] = False  # in and next to the black frame the floor of Ī holds
+    for exposure in (0.5 * image, 0.5 * image + 0.2, 0.8 * image + 0.1):  # gains, offsets (a contrast, a brightness)
+        assert torch.allclose(light_blended_disparity(disparity, exposure, 0.75)[inner], blended[inner], rtol=1e-4)
+    clipped = image.clone()
+    clipped[0, 0, 10:20, 20:30] = 1.0  # one channel at the top of the range
+    kept = light_blended_disparity(disparity, clipped, 0.75)
+    assert torch.allclose(kept[0, :, 10:20, 20:30], disparity[0, :, 10:20, 20:30], atol=1e-5)  # the network's
+    assert not torch.allclose(blended[0, :, 10:20, 20:30], disparity[0, :, 10:20, 20:30], atol=1e-3)
+    assert torch.equal(light_blended_disparity(disparity, image, 0.0).clamp(0, 1),
+                       light_blended_disparity(disparity, image, 0.0))
     for bad in ({"light_blend": 1.0, "depth_range": depth_range}, {"light_blend": -0.1, "depth_range": depth_range},
                 {"light_blend": 0.5}, {"light_blend": 0.5, "depth_range": (2.0, 1.0)}):
         with pytest.raises(ValueError, match="light_blend"):

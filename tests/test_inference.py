@@ -1,6 +1,7 @@
 """monopcc.inference.engine.Engine on the real lite networks, at a small size."""
 import copy
 import importlib.util
+import sys
 
 import cv2
 import numpy as np
@@ -278,6 +279,28 @@ def test_engine_resolves_device_auto(nets):
 
 
 @pytest.mark.skipif(importlib.util.find_spec("onnxruntime") is None, reason="onnxruntime not installed")
+def test_the_cache_key_follows_the_code_of_the_network(tmp_path, monkeypatch):
+    """Two networks of one repr and one set of weights whose classes compute otherwise (another source file) get
+    different keys: a compiled model made before a change to the code is not read after it."""
+    from monopcc.inference.cache import weights_digest
+
+    def network(name: str, forward: str) -> torch.nn.Module:
+        path = tmp_path / f"{name}.py"
+        path.write_text("import torch\n\nclass Net(torch.nn.Module):\n    def __init__(self):\n        super().__init__()\n"
+                        f"        self.fc = torch.nn.Linear(2, 2)\n\n    def forward(self, x):\n        return {forward}\n")
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        monkeypatch.setitem(sys.modules, name, module)  # as an imported module is
+        spec.loader.exec_module(module)
+        torch.manual_seed(0)
+        return module.Net()
+
+    a, b, again = network("a", "self.fc(x)"), network("b", "self.fc(x).clamp(0, 1)"), network("again", "self.fc(x)")
+    assert repr(a) == repr(b) and all(torch.equal(p, q) for p, q in zip(a.parameters(), b.parameters()))
+    assert weights_digest(a) != weights_digest(b)
+    assert weights_digest(a) == weights_digest(again)  # the same code in another file: the same key
+
+
 def test_onnx_cache_is_keyed_by_model_and_size(nets, tmp_path):
     """Another model or input size in the same cache folder gets its own export; scratch files are removed."""
     depth_net, pose_net = nets

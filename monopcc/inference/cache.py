@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import glob
 import hashlib
+import inspect
 import os
 import platform
 import tempfile
@@ -29,15 +30,26 @@ def digest(*parts: str) -> str:
 
 
 def weights_digest(*modules: nn.Module) -> str:
-    """16 hex digits over the classes and settings (`repr`, with each module's `extra_repr`), parameter names,
-    dtypes, shapes and values of `modules`: the same weights under other settings are another network."""
+    """16 hex digits over the classes and settings (`repr`, with each module's `extra_repr`), the source files
+    that define those classes, and the parameter names, dtypes, shapes and values of `modules`: the same weights
+    under other settings, or under code that computes otherwise, are another network."""
     sha = hashlib.sha256()
+    for source in sorted({_source_file(type(sub)) for module in modules for sub in module.modules()}):
+        sha.update(Path(source).read_bytes() if source else b"")
     for module in modules:
         sha.update(repr(module).encode())
         for name, value in module.state_dict().items():
             sha.update(f"{name} {value.dtype} {tuple(value.shape)}".encode())
             sha.update(value.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
     return sha.hexdigest()[:16]
+
+
+def _source_file(cls: type) -> str:
+    """The path of the file that defines `cls`, "" where there is none (a class built into the interpreter)."""
+    try:
+        return inspect.getsourcefile(cls) or ""
+    except TypeError:
+        return ""
 
 
 def cpu_fingerprint() -> str:

@@ -31,6 +31,8 @@ INPUT_STD = 0.5
 EXPOSURE_MEAN = 0.45   # the exposure's norms: each image's grey brought to ImageNet's mean (and spread) in [0, 1]
 EXPOSURE_STD = 0.225
 LIGHT_BLEND_CELL = 2  # `light_blended_disparities`: the grey level averaged over 2×2 pixels (chosen on a validation clip)
+SATURATED = 250 / 255  # `light_blended_disparities`: a pixel with a channel at this level or above is clipped
+BLACK_LEVEL_CELL = 8  # `black_level`: the mean grey level of the frame's darkest 8×8 cell
 LIT_FRACTION = 0.1  # `lit_field`: a pixel is lit at this fraction of the brightest 8×8 cell and above
 LUMA = (0.299, 0.587, 0.114)  # `grey_level`: ITU-R BT.601's weights of R, G and B
 
@@ -170,30 +172,44 @@ def falloff_log_disparity(grey: torch.Tensor, cell: int = 8) -> torch.Tensor:
     return F.interpolate(centred, grey.shape[-2:], mode="bilinear", align_corners=False)
 
 
-def light_blended_disparities(disparities: list, grey: torch.Tensor, weight: float, depth_range: tuple,
+def black_level(grey: torch.Tensor, cell: int = BLACK_LEVEL_CELL) -> torch.Tensor:
+    """grey (B,1,H,W), H and W multiples of `cell` → (B,1,1,1): the mean grey level of the frame's darkest
+    `cell`×`cell` cell, the level of no light (the endoscope's black frame, else the farthest tissue). An offset of
+    the exposure (x ↦ a·x + b: a contrast or a brightness change) moves it as it moves every pixel, so
+    grey − black level is the light up to a gain."""
+    return F.avg_pool2d(grey, cell).amin(dim=(2, 3), keepdim=True)
+
+
+def light_blended_disparities(disparities: list, image: torch.Tensor, weight: float, depth_range: tuple,
                               cell: int = LIGHT_BLEND_CELL) -> list:
     """disparities: (B,1,h,w) maps in [0, 1] (a DepthNet's sigmoid outputs, `disp_to_depth` over `depth_range`
-    (min, max)), grey (B,1,H,W) the image's grey level, H and W multiples of 8 and of `cell` → each with its inverse
-    depth D blended in log with the light's falloff (1/d ∝ √I):
+    (min, max)), image (B,3,H,W) in [0, 1], H and W multiples of 8 and of `cell`, each h a divisor of H → each with
+    its inverse depth D blended in log with the light's falloff (1/d ∝ √I):
 
-        log D' = (1 − w)·log D + w·½·log Ī + c
+        log D' = log D + w·m·(½·log(Ī − b) + c − log D)
 
-    Ī the grey level averaged over `cell`×`cell` pixels (once per image), brought to each disparity's size
-    bilinearly and floored at 1e-3; c such that the mean of log D' over the `lit_field` equals that of log D (the
-    depth's scale stays the network's, the shape moves towards the light's); back to sigmoid disparities, clamped
-    to [0, 1]."""
+    Ī the grey level (`grey_level`) averaged over `cell`×`cell` pixels, b its `black_level`, Ī − b floored at 1e-3
+    and brought to each disparity's size bilinearly; m 0 where a pixel is clipped (a channel at `SATURATED` or
+    above, max-pooled to the disparity's size: its light is unknown, so the network's depth stays), 1 elsewhere;
+    c such that the falloff's mean over the lit (`lit_field` of Ī − b) unclipped field equals log D's (the
+    depth's scale stays the network's, its shape moves towards the light's); back to sigmoid disparities, clamped
+    to [0, 1]. A gain or an offset of the exposure changes nothing where no pixel clips."""
+    grey = grey_level(image)[:, :1]
+    grey = (grey - black_level(grey)).clamp_min(0.0)
     cells, lit_full = F.avg_pool2d(grey, cell).clamp_min(1e-3), lit_field(grey)
+    clipped = (image.amax(dim=1, keepdim=True) >= SATURATED).to(grey.dtype)
     min_disp, max_disp = 1.0 / depth_range[1], 1.0 / depth_range[0]
     blended_disparities = []
     for disparity in disparities:
         size = disparity.shape[-2:]
         light = 0.5 * F.interpolate(cells, size, mode="bilinear", align_corners=False).log()
-        lit = F.interpolate(lit_full, size, mode="nearest")
+        unclipped = 1.0 - F.max_pool2d(clipped, image.shape[-1] // size[-1])
+        field = F.interpolate(lit_full, size, mode="nearest") * unclipped
         log_inverse_depth = disp_to_depth(disparity, *depth_range)[0].log()
-        blended = (1.0 - weight) * log_inverse_depth + weight * light
-        shift = (((log_inverse_depth - blended) * lit).sum(dim=(2, 3), keepdim=True)
-                 / lit.sum(dim=(2, 3), keepdim=True).clamp_min(1.0))
-        blended_disparities.append((((blended + shift).exp() - min_disp) / (max_disp - min_disp)).clamp(0.0, 1.0))
+        offset = (((log_inverse_depth - light) * field).sum(dim=(2, 3), keepdim=True)
+                  / field.sum(dim=(2, 3), keepdim=True).clamp_min(1.0))
+        blended = log_inverse_depth + weight * unclipped * (light + offset - log_inverse_depth)
+        blended_disparities.append(((blended.exp() - min_disp) / (max_disp - min_disp)).clamp(0.0, 1.0))
     return blended_disparities
 
 
@@ -261,11 +277,11 @@ class EfficientNetDepthNet(nn.Module):
 
     def decode(self, features: list, image: torch.Tensor) -> list:
         """The disparities from `encoder(image)`'s features: training's batched path to `forward`."""
-        grey = grey_level(image)[:, :1] if self.falloff_gain is not None or self.light_blend else None
-        offset = None if self.falloff_gain is None else self.falloff_gain * falloff_log_disparity(grey)
+        offset = None if self.falloff_gain is None else \
+            self.falloff_gain * falloff_log_disparity(grey_level(image)[:, :1])
         disparities = self.decoder(features, offset)
         if self.light_blend:
-            disparities = light_blended_disparities(disparities, grey, self.light_blend, self.depth_range)
+            disparities = light_blended_disparities(disparities, image, self.light_blend, self.depth_range)
         return disparities
 
     def forward(self, image: torch.Tensor) -> list:
