@@ -2,8 +2,9 @@
 
     monopcc-light-blend MODEL OUT [--weight 0.75]
 
-OUT is MODEL with every DepthNet output blended in log inverse depth with the light's falloff, 1/d ∝ √(grey level)
-(`monopcc.networks.efficientnet.light_blended_disparities`; weight 0 is MODEL's own depth, 1 the falloff's alone),
+OUT is MODEL with every DepthNet output blended in log inverse depth with the light's falloff, 1/d ∝ √(grey level
+above the frame's black level), clipped pixels left to MODEL (`monopcc.networks.efficientnet.light_blended_disparities`;
+weight 0 is MODEL's own depth, 1 the falloff's alone),
 its scale still MODEL's. On real endoscope video, where the renders' cues transfer less than the light does, it is
 the better depth; on renders it is the worse one (models/README.md has both figures). No training: seconds.
 """
