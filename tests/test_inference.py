@@ -286,8 +286,9 @@ def test_the_cache_key_follows_the_code_of_the_network(tmp_path, monkeypatch):
 
     def network(name: str, forward: str) -> torch.nn.Module:
         path = tmp_path / f"{name}.py"
-        path.write_text("import torch\n\nclass Net(torch.nn.Module):\n    def __init__(self):\n        super().__init__()\n"
-                        f"        self.fc = torch.nn.Linear(2, 2)\n\n    def forward(self, x):\n        return {forward}\n")
+        path.write_text("import torch\n\nclass Net(torch.nn.Module):\n    def __init__(self):\n"
+                        "        super().__init__()\n        self.fc = torch.nn.Linear(2, 2)\n\n"
+                        f"    def forward(self, x):\n        return {forward}\n")
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)
         monkeypatch.setitem(sys.modules, name, module)  # as an imported module is

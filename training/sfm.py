@@ -3,8 +3,8 @@
     monopcc-sfm RECORDING OUT [--mask auto] [--intrinsics FX FY CX CY] [--frame-step N] [--max-frames N]
 
 RECORDING is a bag (its frames and, unless --intrinsics is given, the intrinsics of its CameraInfo) or a folder of
-images (the intrinsics then from --intrinsics, else found by COLMAP with a radial distortion, and the frames
-undistorted). pycolmap runs SIFT features, sequential matching and global mapping (or --mapper incremental); the
+images (the intrinsics then from --intrinsics, else found by COLMAP with a lens distortion, --camera-model, and the
+frames undistorted). pycolmap runs SIFT features, sequential matching and global mapping (or --mapper incremental); the
 bag OUT holds every frame, sparse depth (each point a frame observes, at its observed pixel, 0 elsewhere) and the
 camera poses, at SfM's own scale: `monopcc-evaluate` scores such a bag median-scaled only. Frames keep the
 recording's stamps (a folder's get --fps).
@@ -21,7 +21,8 @@ from tqdm import tqdm
 from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
-from monopcc.data.sfm import FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm, write_sfm_bag
+from monopcc.data.sfm import (FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm,
+                              write_sfm_bag)
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 

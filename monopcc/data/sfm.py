@@ -382,8 +382,8 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
 
     frames: F (H, W, 3) uint8 RGB frames of one size, in recording order; K: pixel intrinsics (3, 3) at that
     size (fixed unless `settings.refine_intrinsics`), or None to let COLMAP find a camera of
-    `settings.camera_model` (frames then come back undistorted through `SfmModel.undistort`); mask: (H, W) bool, True where the frames see tissue
-    (features only there). `progress(stage, done, total)` is called per frame of each stage ("features",
+    `settings.camera_model` (frames then come back undistorted through `SfmModel.undistort`); mask: (H, W) bool,
+    True where the frames see tissue (features only there). `progress(stage, done, total)` is called per frame of each stage ("features",
     "matching", "mapping"). The database and images are written to `workdir` (a temporary folder by default).
     """
     import pycolmap
