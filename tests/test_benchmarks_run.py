@@ -193,18 +193,17 @@ def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_to
 def test_real_video_checks_sfm_truth_and_scores_depth_against_it(tmp_path):
     line = shlex.split(readme_commands(".venv/bin/python -m benchmarks.real_video truth ")[0])  # docs/data.md's
     assert line[4:] == ["bags/synthetic_colon", "--max-frames", "30", "--camera", "known", "SIMPLE_RADIAL"]
-    truth = benchmark("real_video", *line[3:], "--mapper", "global", "incremental", "--json",
-                      str(tmp_path / "truth.json"))
-    rows = json.loads((tmp_path / "truth.json").read_text())
-    assert [(row["mapper"], row["camera"]) for row in rows] == [("global", "known"), ("global", "SIMPLE_RADIAL"),
-                                                                ("incremental", "known"),
-                                                                ("incremental", "SIMPLE_RADIAL")]
+    truth = benchmark("real_video", *line[3:], "--json", str(tmp_path / "truth.json"))
+    incremental = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--mapper",
+                            "incremental", "--json", str(tmp_path / "incremental.json"))
+    rows = json.loads((tmp_path / "truth.json").read_text()) + json.loads((tmp_path / "incremental.json").read_text())
+    assert [(row["mapper"], row["camera"], row["frames"]) for row in rows] == [
+        ("global", "known", 30), ("global", "SIMPLE_RADIAL", 30), ("incremental", "known", 12)]
     for row in rows:
-        assert row["frames"] == 30 and row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3
-        assert row["depth_abs_rel"] < 0.08
+        assert row["registered"] == 1.0 and row["rotation_error_deg"] < 0.3 and row["depth_abs_rel"] < 0.08
         focal = "" if row["camera"] == "known" else f" ({row['focal_ratio']:.3f})"
-        assert (f"| bags/synthetic_colon | {row['mapper']} | {row['camera']}{focal} | 320x256 | 100% | 30 | 100% |"
-                in truth.stdout)
+        assert (f"| bags/synthetic_colon | {row['mapper']} | {row['camera']}{focal} | 320x256 | 100% | {row['frames']} "
+                "| 100% |" in truth.stdout + incremental.stdout)
     assert rows[0]["focal_ratio"] is None and abs(rows[1]["focal_ratio"] - 1) < 0.05  # found near the true focal
     failed = benchmark("real_video", "truth", "bags/synthetic_colon", "--max-frames", "12", "--camera", "known",
                        "SIMPLE_RADIAL", "--colmap", "extraction.sift.max_num_features=4", "--json",

@@ -181,7 +181,7 @@ def test_colmap_options_reach_colmap_and_wrong_ones_are_refused_before_the_work(
     assert "no option 'mapping.nothing'" in capsys.readouterr().err and not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("camera_model", ["SIMPLE_RADIAL", "RADIAL"])
+@pytest.mark.parametrize("camera_model", ["RADIAL"])  # SIMPLE_RADIAL, the default: tests/test_benchmarks_run.py
 def test_a_camera_colmap_finds_gives_the_truth_the_known_one_gives(sample, camera_model):
     """Without intrinsics (a real clip with no calibration) COLMAP finds the camera: on the sample frames its focal
     length within 5 % of the true one, and the sparse depth, looked up through the true camera, as close to the
