@@ -24,7 +24,7 @@ from monopcc.training.trainer import (FOLLOWUP, WARMUP, Schedule, bf16_autocast_
 from monopcc.training.config import TrainConfig
 from random_model import NARROW_NETS
 from readme import readme_commands
-from training.train import _config_from_args, build_parser
+from training.train import _config_from_args, build_parser, main as train_main
 
 REPO = Path(__file__).resolve().parents[1]
 H, W = 64, 64
@@ -144,6 +144,14 @@ def test_a_held_pose_net_keeps_its_weights_and_batch_norm_statistics_while_the_d
     assert result.nets.training and result.nets.depth.training and result.nets.pose.training is not hold
     exported = load_model(result.model_path).pose_net.state_dict()
     assert all(torch.equal(exported[k], initial["pose." + k]) for k in exported) is hold
+
+
+def test_a_held_pose_net_must_come_from_a_model_file(tiny_bag, tmp_path, capsys):
+    """--hold-pose-net without --init-from or --init-pose-from would hold a random PoseNet: refused before any work."""
+    with pytest.raises(SystemExit):
+        train_main([str(tiny_bag), "--run-dir", str(tmp_path / "run"), "--hold-pose-net", "--max-steps", "1"])
+    assert "--hold-pose-net holds the PoseNet that --init-from or --init-pose-from gives" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
 
 
 class _SignalOnItem(torch.utils.data.Dataset):

@@ -273,6 +273,9 @@ def main(argv: list[str] | None = None) -> int:
             spec = DataSpec.from_args(args)
         except ValueError as e:
             parser.error(str(e))
+        if config.hold_pose_net and not (args.init_from or args.init_pose_from):
+            parser.error("--hold-pose-net holds the PoseNet that --init-from or --init-pose-from gives; without one "
+                         "it would stay at its random start")
         run_dir = args.run_dir or Path("runs") / time.strftime("%Y%m%d-%H%M%S")
         if (run_dir / "checkpoints").is_dir() and any((run_dir / "checkpoints").iterdir()):
             parser.error(f"{run_dir} already holds checkpoints: use --resume {run_dir} or another --run-dir")
