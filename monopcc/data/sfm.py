@@ -155,13 +155,18 @@ class SfmModel:
                 count_flag(None, target, source)
         return T, usable, points, flags, sources
 
-    def sparse_depth(self, index: int) -> np.ndarray | None:
+    def sparse_depth(self, index: int, K: np.ndarray | None = None) -> np.ndarray | None:
         """`(H, W)` float32 depth of frame `index` at the pixels its points fall on (the nearest where several
-        do), 0 elsewhere; None where the frame was not registered."""
+        do), 0 elsewhere; None where the frame was not registered. K: another pinhole camera's pixel intrinsics
+        (3, 3) to put the points in, each where its ray meets that camera's image (default: the model's own)."""
         view = self.views[index]
         if not view.registered:
             return None
-        return sparse_depth_map(view.points, self.height, self.width)
+        if K is None:
+            return sparse_depth_map(view.points, self.height, self.width)
+        rays = np.column_stack([view.points[:, :2], np.ones(len(view.points))]) @ (K @ np.linalg.inv(self.K)).T
+        return sparse_depth_map(np.column_stack([rays[:, :2] / rays[:, 2:], view.points[:, 2]]), self.height,
+                                self.width)
 
 
 def sparse_depth_map(points: np.ndarray, height: int, width: int) -> np.ndarray:

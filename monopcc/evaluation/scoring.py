@@ -24,7 +24,6 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMP
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
 from monopcc.data.fov import recording_mask, resized_mask
-from monopcc.data.sfm import sparse_depth_map
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, PairTracks
@@ -419,14 +418,10 @@ def sfm_agreement(model, odom_T_cam: list, depths: list, K: np.ndarray | None = 
             cosine = t_e @ t_t / np.linalg.norm(t_e) / np.linalg.norm(t_t)
             direction.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
     estimated_depth, true_depth, counts = [], [], []
-    to_true = np.eye(3) if K is None else K @ np.linalg.inv(model.K)
     for index, depth in enumerate(depths):
-        view = model.views[index]
-        if not view.registered:
+        sparse = model.sparse_depth(index, K)
+        if sparse is None:
             continue
-        uv = np.column_stack([view.points[:, :2], np.ones(len(view.points))]) @ to_true.T
-        sparse = sparse_depth_map(np.column_stack([uv[:, :2] / uv[:, 2:], view.points[:, 2]]), model.height,
-                                  model.width)
         with np.errstate(invalid="ignore"):
             both = (sparse > 0) & np.isfinite(depth) & (depth > 0)
         estimated_depth.append(sparse[both])
