@@ -12,9 +12,11 @@
 intrinsics and its field of view found as monopcc-sfm finds it, then `monopcc.evaluation.scoring.sfm_agreement`:
 frames registered, median relative rotation error against the true rotation per frame, translation direction
 error, and the sparse depth's Abs Rel against the dense truth after one scale per sequence, with the points per
-frame and the time. Targets: ≥ 95 % registered, rotation error ≤ 0.1°, depth Abs Rel ≤ 0.02. `--camera` with a
-COLMAP camera model runs it as monopcc-sfm runs a folder without intrinsics (COLMAP finds the camera) and scores
-that camera through the true one: how far truth made without a calibration can be trusted.
+frame, the time, and beside the rotation error the reconstruction's own 1σ of it, which reads no truth
+(`monopcc.data.sfm.relative_rotation_sd_deg`, what monopcc-sfm warns on). Targets: ≥ 95 % registered, rotation
+error ≤ 0.1°, depth Abs Rel ≤ 0.02. `--camera` with a COLMAP camera model runs it as monopcc-sfm runs a folder
+without intrinsics (COLMAP finds the camera) and scores that camera through the true one: how far truth made
+without a calibration can be trusted.
 
 `score`: bags that `monopcc-sfm` made of real recordings (sparse depth at SfM's scale, scored median-scaled per
 frame inside the field of view). Rows: a constant depth (the median-scaled floor), the light's inverse-square
@@ -74,7 +76,8 @@ def truth(bag: str, max_frames: int | None, settings: SfmSettings, found: bool =
     return {"bag": bag, **sfm_agreement(model, [f.odom_T_cam for f in frames], [f.depth for f in frames],
                                         K if found else None),
             "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper,
-            "camera": model.stats["camera_model"] if found else "known"}
+            "camera": model.stats["camera_model"] if found else "known",
+            "rotation_sd_deg": model.stats["rotation_sd_deg"]}
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -270,8 +273,9 @@ def main(argv=None) -> int:
     rows = []
     if args.mode == "truth":
         print("| bag | mapper | camera (found ÷ true focal) | size | field of view | frames | registered | "
-              "rotation error ° (true per frame) | direction error ° | depth Abs Rel (one scale) | points/frame | s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "rotation error ° (true per frame) | its 1σ ° | direction error ° | depth Abs Rel (one scale) | "
+              "points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for bag, mapper, camera in ((b, m, c) for b in args.bags for m in args.mapper for c in args.camera):
             try:
                 row = truth(bag, args.max_frames, SfmSettings(
@@ -286,6 +290,7 @@ def main(argv=None) -> int:
             print(f"| {bag} | {mapper} | {row['camera']}{focal} | {row['size']} | {row['fov']:.0%} | {row['frames']} | "
                   f"{row['registered']:.0%} | "
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
+                  f"{'–' if row['rotation_sd_deg'] is None else format(row['rotation_sd_deg'], '.4f')} | "
                   f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)
     elif args.mode == "pairs":

@@ -13,8 +13,9 @@ import torch
 
 from monopcc.data.bag import BagReader, RecordingWriter
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
-                              run_sfm, sfm_model, undistortion_maps, write_sfm_bag)
+from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings,
+                              colmap_option_pairs, read_colmap, run_sfm, sfm_model, uncertainty_warning,
+                              undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -54,6 +55,7 @@ def test_monopcc_sfm_agrees_with_the_bags_truth(sample):
         assert reader.depth_scale == SCALE_NOTE
     stats = sfm_stats(out)
     assert stats["registered"] == FRAMES and stats["camera_model"] == "PINHOLE"
+    assert 0 < stats["rotation_sd_deg"] < UNCERTAIN_ROTATION_DEG / 2 and uncertainty_warning(stats) is None
     frames = read_sequence(out, EvalSettings())
     assert [f.stamp_ns for f in frames] == [f.stamp_ns for f in truth]  # the recording's own stamps
     assert all(np.array_equal(a.image, b.image) for a, b in zip(frames, truth))
@@ -137,6 +139,33 @@ def test_convert_colmap_reads_binary_and_text_models(tmp_path, sample):
         for g, w in zip(got, want):
             np.testing.assert_allclose(np.nan_to_num(g.depth), np.nan_to_num(w.depth), rtol=1e-5)
             np.testing.assert_allclose(g.odom_T_cam, w.odom_T_cam, atol=1e-9)
+        assert sfm_stats(out)["rotation_sd_deg"] == pytest.approx(model.stats["rotation_sd_deg"], rel=1e-3)
+
+
+def test_the_rotations_own_uncertainty_warns_where_the_truth_fails(sample, tmp_path, capsys):
+    """Seen through a circular stop of radius 0.45 H, 12 sample frames reconstruct with the rotation a degree off
+    per frame (0.04° with the whole view): the 1σ the reconstruction gives itself, which reads no truth, grows with
+    it past `UNCERTAIN_ROTATION_DEG`, and monopcc-sfm warns of that bag and not of the whole view's."""
+    truth, _ = sample
+    frames, poses, depths = ([f.image for f in truth[:12]], [f.odom_T_cam for f in truth[:12]],
+                             [f.depth for f in truth[:12]])
+    height, width = frames[0].shape[:2]
+    K = K_pixels(truth[0].K_normalised, height, width)
+    v, u = np.mgrid[0:height, 0:width]
+    circle = (u - width / 2) ** 2 + (v - height / 2) ** 2 < (0.45 * height) ** 2
+    whole, stopped = run_sfm(frames, K), run_sfm(frames, K, circle)
+    errors = [sfm_agreement(m, poses, depths)["rotation_error_deg"] for m in (whole, stopped)]
+    assert errors[0] < 0.1 < 5 * errors[0] < errors[1], errors
+    sd = [m.stats["rotation_sd_deg"] for m in (whole, stopped)]
+    assert sd[0] < UNCERTAIN_ROTATION_DEG < sd[1] and sd[1] > 2 * sd[0], sd
+    assert uncertainty_warning(whole.stats) is None
+    cv2.imwrite(str(tmp_path / "stop.png"), circle.astype(np.uint8) * 255)
+    assert sfm.main([str(ROOT / SAMPLE), str(tmp_path / "bag"), "--max-frames", "12", "--mask",
+                     str(tmp_path / "stop.png")]) == 0
+    printed = capsys.readouterr()
+    assert f"rotation 1σ {sd[1]:.3f}° per frame" in printed.out
+    assert "warning: its rotations between neighbouring frames are uncertain" in printed.err
+    assert sfm_stats(tmp_path / "bag")["rotation_sd_deg"] == sd[1]  # the same frames, mask and reconstruction
 
 
 @pytest.mark.parametrize("mapper", ["global", "incremental"])

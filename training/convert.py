@@ -43,7 +43,7 @@ from tqdm import tqdm
 
 from monopcc.data.bag import RecordingWriter
 from monopcc.data.images import IMAGE_SUFFIXES, image_files, read_rgb
-from monopcc.data.sfm import read_colmap, sfm_model, write_sfm_bag
+from monopcc.data.sfm import read_colmap, sfm_model, uncertainty_warning, write_sfm_bag
 
 
 class Sequence:
@@ -303,6 +303,9 @@ def main(argv=None) -> int:
               f"{stats['observations_per_frame']:.0f} points per frame, camera {stats['camera_model']}"
               + (" (frames undistorted to a pinhole camera)" if stats["camera_model"] not in ("PINHOLE", "SIMPLE_PINHOLE")
                  else "") + "; scale: SfM's own (scored median-scaled only)")
+        warning = uncertainty_warning(stats)
+        if warning:
+            print(f"convert colmap: warning: {warning}", file=sys.stderr)
         return 0
     try:
         sequence = sequence_from_args(args)

@@ -7,7 +7,8 @@ images (the intrinsics then from --intrinsics, else found by COLMAP with a lens 
 frames undistorted). pycolmap runs SIFT features, sequential matching and global mapping (or --mapper incremental); the
 bag OUT holds every frame, sparse depth (each point a frame observes, at its observed pixel, 0 elsewhere) and the
 camera poses, at SfM's own scale: `monopcc-evaluate` scores such a bag median-scaled only. Frames keep the
-recording's stamps (a folder's get --fps).
+recording's stamps (a folder's get --fps). It prints the reconstruction's own uncertainty of the rotation between
+neighbouring frames, and warns where that is too large for the bag to be truth.
 """
 from __future__ import annotations
 
@@ -22,7 +23,7 @@ from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
 from monopcc.data.sfm import (FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm,
-                              write_sfm_bag)
+                              uncertainty_warning, write_sfm_bag)
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 
@@ -119,7 +120,11 @@ def main(argv=None) -> int:
           f"({s['observations_per_frame']:.0f} per frame), mean track length {s['mean_track_length']:.1f}, "
           f"reprojection error {s['reprojection_error_px']:.2f} px, camera {s['camera_model']}"
           + ("" if K is not None else " (found by COLMAP; frames undistorted)")
-          + (f"; field of view {mask.mean():.0%} of the frame" if mask is not None and not mask.all() else ""))
+          + (f"; field of view {mask.mean():.0%} of the frame" if mask is not None and not mask.all() else "")
+          + ("" if s["rotation_sd_deg"] is None else f"; rotation 1σ {s['rotation_sd_deg']:.3f}° per frame"))
+    warning = uncertainty_warning(s)
+    if warning:
+        print(f"monopcc-sfm: warning: {warning}", file=sys.stderr)
     return 0
 
 

@@ -35,6 +35,9 @@ MAPPERS = ("global", "incremental")  # `SfmSettings.mapper`: COLMAP's global (GL
 COLMAP_STAGES = ("extraction", "matching", "verification", "mapping")  # `SfmSettings.colmap`: which options object
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
+UNCERTAIN_ROTATION_DEG = 0.024  # `relative_rotation_sd_deg`'s median above which a model is not truth: under
+#                                 the lowest of the 8 renders of 26 whose rotation error was over 0.1° (2 of the
+#                                 18 under it are above too); checked on 18 others (benchmarks/RESULTS.md)
 FOUND_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")  # `SfmSettings.camera_model`: what COLMAP finds when
 #                          K is not known (its fisheye models registered no pair of a real colonoscopy clip)
 
@@ -85,7 +88,8 @@ class SparseView:
 class SfmModel:
     """A reconstruction in frame order: pinhole `K (3, 3)` at (`width`, `height`) px, one `SparseView` per frame,
     the undistortion of the frames (`undistort`: (H, W, C) → (H, W, C), None for a pinhole camera), and
-    `stats` (frames, registered, points, mean track length, mean reprojection error in px, camera model)."""
+    `stats` (frames, registered, points, mean track length, mean reprojection error in px, camera model, and
+    rotation_sd_deg: the median `relative_rotation_sd_deg`)."""
 
     K: np.ndarray
     width: int
@@ -246,6 +250,60 @@ def trusted_points(reconstruction, max_error: float, min_angle: float) -> set:
     return kept
 
 
+def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
+    """(F − 1,) the standard deviation in degrees of the relative rotation of each frame `names[i]` to the next,
+    along its least certain axis: bundle adjustment's covariance at the model's solution (the camera held, the
+    points marginalised), the keypoints' noise per axis taken from the mean reprojection error ê as ê / √(π/2).
+    NaN where either frame is not registered or the covariance is not finite; all NaN where it cannot be
+    estimated. Where the reprojection error has a flat valley (forward motion through a narrow view: a translation
+    that looks like a rotation) it is large, and so is the rotation error (benchmarks/RESULTS.md)."""
+    import pycolmap
+
+    sd = np.full(max(len(names) - 1, 0), np.nan)
+    by_name = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    config = pycolmap.BundleAdjustmentConfig()
+    for image in by_name.values():
+        config.add_image(image.image_id)
+    for camera_id in reconstruction.cameras:
+        config.set_constant_cam_intrinsics(camera_id)
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.ceres.solver_options.num_threads = 1
+    covariance_options = pycolmap.BACovarianceOptions()
+    covariance_options.params = pycolmap.BACovarianceOptionsParams.POSES
+    try:
+        config.fix_gauge(pycolmap.BundleAdjustmentGauge.THREE_POINTS)
+        adjuster = pycolmap.create_default_ceres_bundle_adjuster(options, config, reconstruction)
+        covariance = pycolmap.estimate_ba_covariance(covariance_options, reconstruction, adjuster)
+    except (RuntimeError, ValueError):  # too few points or images for a gauge or a covariance
+        covariance = None
+    if covariance is None:
+        return sd
+    noise = reconstruction.compute_mean_reprojection_error() ** 2 / (np.pi / 2)
+    for index, (a, b) in enumerate(zip(names, names[1:])):
+        first, second = by_name.get(a), by_name.get(b)
+        if first is None or second is None:
+            continue
+        pair = covariance.get_cam2_cov_from_cam1(first.image_id, first.cam_from_world(), second.image_id,
+                                                 second.cam_from_world())
+        if pair is not None and np.isfinite(pair[:3, :3]).all():  # [rotation, translation] per px² of noise
+            sd[index] = np.degrees(np.sqrt(noise * max(np.linalg.eigvalsh(pair[:3, :3]).max(), 0.0)))
+    return sd
+
+
+def uncertainty_warning(stats: dict) -> str | None:
+    """What to say of a model whose rotations are too uncertain to be truth (its stats' rotation_sd_deg above
+    `UNCERTAIN_ROTATION_DEG`, or not estimated), None where they are not."""
+    sd = stats.get("rotation_sd_deg")
+    if sd is None:
+        return "the uncertainty of its rotations could not be estimated; check its truth against another source"
+    if sd <= UNCERTAIN_ROTATION_DEG:
+        return None
+    return (f"its rotations between neighbouring frames are uncertain (1σ {sd:.3f}° median, above "
+            f"{UNCERTAIN_ROTATION_DEG}°): on renders every such reconstruction was more than 0.1° off per frame "
+            "and its depth often far more; more parallax, a wider view or more texture makes truth that holds")
+
+
 def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.ndarray, trusted: set
                   ) -> np.ndarray:
     """(N, 3) (u, v, z) of the `trusted` points `image` observes: the observed pixel, undistorted, and the point's
@@ -300,7 +358,9 @@ def sfm_model(reconstruction, names: list[str], settings: SfmSettings = SfmSetti
     undistort = None if maps is None else \
         (lambda frame: cv2.remap(frame, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
     registered = [v for v in views if v.registered]
+    rotation_sd = relative_rotation_sd_deg(reconstruction, names)
     stats = {"frames": len(views), "registered": len(registered), "points": len(trusted),
+             "rotation_sd_deg": float(np.nanmedian(rotation_sd)) if np.isfinite(rotation_sd).any() else None,
              "observations_per_frame": float(np.mean([len(v.points) for v in registered])),
              "mean_track_length": float(reconstruction.compute_mean_track_length()),
              "reprojection_error_px": float(reconstruction.compute_mean_reprojection_error()),
