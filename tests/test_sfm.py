@@ -3,6 +3,7 @@ truth, `convert colmap` on COLMAP's own model files, undistortion, and the error
 import json
 import re
 import shlex
+import warnings
 from pathlib import Path
 
 import cv2
@@ -14,8 +15,8 @@ import torch
 from monopcc.data.bag import BagReader, RecordingWriter
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings,
-                              colmap_option_pairs, read_colmap, run_sfm, sfm_model, uncertainty_warning,
-                              undistortion_maps, write_sfm_bag)
+                              colmap_option_pairs, read_colmap, recorded_stats, relative_rotation_sd_deg, run_sfm,
+                              sfm_model, uncertainty_warning, undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -34,7 +35,8 @@ FRAMES = int(SFM_LINE[SFM_LINE.index("--max-frames") + 1])
 def sfm_stats(bag) -> dict:
     """The stats monopcc-sfm wrote into an SfM bag's metadata."""
     with BagReader(bag) as reader:
-        return json.loads(reader.custom_data[SFM_STATS_KEY])
+        assert SFM_STATS_KEY in reader.custom_data
+        return recorded_stats(reader)
 
 
 @pytest.fixture(scope="module")
@@ -80,7 +82,9 @@ def test_sparse_truth_scores_the_bundled_model_as_the_dense_truth_does(sample, r
     model = resolve_model(bundled_model_path(), "cpu")
     settings = EvalSettings(pictures=0)
     dense = evaluate_model(model, [request.config.rootpath / SAMPLE], EvalSettings(pictures=0, max_frames=FRAMES))
-    sparse = evaluate_model(model, [out], settings)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", ".*structure-from-motion truth")  # truth that holds is not warned of
+        sparse = evaluate_model(model, [out], settings)
     a, b = dense.summary(), sparse.summary()
     assert a["frames"] == b["frames"] == FRAMES
     assert b["points_per_frame"] > 50 and a["points_per_frame"] > 50_000
@@ -142,10 +146,11 @@ def test_convert_colmap_reads_binary_and_text_models(tmp_path, sample):
         assert sfm_stats(out)["rotation_sd_deg"] == pytest.approx(model.stats["rotation_sd_deg"], rel=1e-3)
 
 
-def test_the_rotations_own_uncertainty_warns_where_the_truth_fails(sample, tmp_path, capsys):
+def test_the_rotations_own_uncertainty_warns_where_the_truth_fails(sample, tmp_path, capsys, monkeypatch):
     """Seen through a circular stop of radius 0.45 H, 12 sample frames reconstruct with the rotation a degree off
     per frame (0.04° with the whole view): the 1σ the reconstruction gives itself, which reads no truth, grows with
-    it past `UNCERTAIN_ROTATION_DEG`, and monopcc-sfm warns of that bag and not of the whole view's."""
+    it past `UNCERTAIN_ROTATION_DEG`; monopcc-sfm warns of that bag and not of the whole view's, and so do the
+    evaluation that scores against it and the training that takes its motion."""
     truth, _ = sample
     frames, poses, depths = ([f.image for f in truth[:12]], [f.odom_T_cam for f in truth[:12]],
                              [f.depth for f in truth[:12]])
@@ -166,6 +171,33 @@ def test_the_rotations_own_uncertainty_warns_where_the_truth_fails(sample, tmp_p
     assert f"rotation 1σ {sd[1]:.3f}° per frame" in printed.out
     assert "warning: its rotations between neighbouring frames are uncertain" in printed.err
     assert sfm_stats(tmp_path / "bag")["rotation_sd_deg"] == sd[1]  # the same frames, mask and reconstruction
+    model = resolve_model(bundled_model_path(), "cpu")
+    with pytest.warns(UserWarning, match="its structure-from-motion truth: its rotations between neighbouring"):
+        evaluate_model(model, [tmp_path / "bag"], EvalSettings(pictures=0))
+    monkeypatch.setenv("MONOPCC_CACHE_DIR", str(tmp_path / "cache"))
+    with pytest.warns(UserWarning, match="structure from motion: its rotations .* its motion may be wrong"):
+        BagTripletDataset(tmp_path / "bag", (-1, 1), 256, 320, two_view=SfmSettings(), fov_mask="auto",
+                          progress=False)
+
+
+def test_a_frame_held_by_fewer_than_three_points_is_uncertain_and_the_rest_still_measured(sample, tmp_path):
+    """A registered frame whose pose its points leave free (one point left, as a real sinus clip's first frame had)
+    made bundle adjustment's covariance rank-deficient and the whole figure unknown: its pairs are now infinitely
+    uncertain and the others keep their 1σ."""
+    truth, _ = sample
+    frames = [f.image for f in truth[:12]]
+    run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), workdir=tmp_path)
+    reconstruction = max((read_colmap(p) for p in (tmp_path / "sparse").iterdir()), key=lambda r: r.num_reg_images())
+    names = [f"{i:06d}.png" for i in range(12)]
+    before = relative_rotation_sd_deg(reconstruction, names)
+    assert np.isfinite(before).all()
+    image = next(i for i in reconstruction.images.values() if i.name == names[5])
+    observed = [index for index, point in enumerate(image.points2D) if point.has_point3D()]
+    for index in observed[1:]:
+        reconstruction.delete_observation(image.image_id, index)
+    after = relative_rotation_sd_deg(reconstruction, names)
+    assert np.isinf(after[[4, 5]]).all() and np.isfinite(np.delete(after, [4, 5])).all()
+    assert sfm_model(reconstruction, names).stats["rotation_sd_deg"] == pytest.approx(np.median(after), rel=1e-9)
 
 
 @pytest.mark.parametrize("mapper", ["global", "incremental"])

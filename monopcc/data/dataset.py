@@ -26,7 +26,7 @@ from ..messages import intrinsics_from_camera_info, pose_matrix
 from .bag import (CAMERA_INFO_TOPIC, COMPRESSED_IMAGE_TOPIC, IMAGE_TOPIC, BagError, BagReader, MissingTopicError,
                   bag_digest, depth_from_msg, deserialize, header_stamp_ns, image_from_msg)
 from .fov import recording_mask, resized_mask
-from .sfm import SfmSettings, run_sfm
+from .sfm import SfmSettings, run_sfm, uncertainty_warning
 from .two_view import TwoViewSettings, cached_sequence_motions, default_cache_dir, motion_cache_key, sequence_motions
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -303,6 +303,9 @@ class BagTripletDataset(Dataset):
                                 else None)
             except ValueError as error:  # SfmError, FieldOfViewError
                 raise BagError(f"bag {index.path}: structure from motion: {error}") from error
+            warning = uncertainty_warning(model.stats)
+            if warning:
+                warnings.warn(f"bag {index.path}: structure from motion: {warning}; its motion may be wrong")
             return model.pair_motions(self.frame_offsets)
         return sequence_motions(images, K, self.frame_offsets, settings, progress, index.fov)
 

@@ -254,16 +254,18 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
     """(F − 1,) the standard deviation in degrees of the relative rotation of each frame `names[i]` to the next,
     along its least certain axis: bundle adjustment's covariance at the model's solution (the camera held, the
     points marginalised), the keypoints' noise per axis taken from the mean reprojection error ê as ê / √(π/2).
-    NaN where either frame is not registered or the covariance is not finite; all NaN where it cannot be
-    estimated. Where the reprojection error has a flat valley (forward motion through a narrow view: a translation
-    that looks like a rotation) it is large, and so is the rotation error (benchmarks/RESULTS.md)."""
+    NaN where either frame is not registered or the covariance is not finite; +inf where either observes fewer
+    than 3 points, which leave its pose free (it is then left out of the problem); all NaN where the covariance
+    cannot be estimated. Where the reprojection error has a flat valley (forward motion through a narrow view: a
+    translation that looks like a rotation) it is large, and so is the rotation error (benchmarks/RESULTS.md)."""
     import pycolmap
 
     sd = np.full(max(len(names) - 1, 0), np.nan)
     by_name = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    constrained = {name for name, image in by_name.items() if image.num_points3D >= 3}
     config = pycolmap.BundleAdjustmentConfig()
-    for image in by_name.values():
-        config.add_image(image.image_id)
+    for name in constrained:
+        config.add_image(by_name[name].image_id)
     for camera_id in reconstruction.cameras:
         config.set_constant_cam_intrinsics(camera_id)
     options = pycolmap.BundleAdjustmentOptions()
@@ -284,6 +286,9 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
         first, second = by_name.get(a), by_name.get(b)
         if first is None or second is None:
             continue
+        if not {a, b} <= constrained:
+            sd[index] = np.inf
+            continue
         pair = covariance.get_cam2_cov_from_cam1(first.image_id, first.cam_from_world(), second.image_id,
                                                  second.cam_from_world())
         if pair is not None and np.isfinite(pair[:3, :3]).all():  # [rotation, translation] per px² of noise
@@ -293,15 +298,26 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
 
 def uncertainty_warning(stats: dict) -> str | None:
     """What to say of a model whose rotations are too uncertain to be truth (its stats' rotation_sd_deg above
-    `UNCERTAIN_ROTATION_DEG`, or not estimated), None where they are not."""
-    sd = stats.get("rotation_sd_deg")
+    `UNCERTAIN_ROTATION_DEG`, or not estimated), None where they are not (or where the stats do not say: a bag
+    made before they did)."""
+    if "rotation_sd_deg" not in stats:
+        return None
+    sd = stats["rotation_sd_deg"]
     if sd is None:
         return "the uncertainty of its rotations could not be estimated; check its truth against another source"
     if sd <= UNCERTAIN_ROTATION_DEG:
         return None
     return (f"its rotations between neighbouring frames are uncertain (1σ {sd:.3f}° median, above "
-            f"{UNCERTAIN_ROTATION_DEG}°): on renders every such reconstruction was more than 0.1° off per frame "
-            "and its depth often far more; more parallax, a wider view or more texture makes truth that holds")
+            f"{UNCERTAIN_ROTATION_DEG}°; on held-out renders every reconstruction above it was more than 0.1° off per "
+            "frame): its poses and depth are not truth to score or train on; more parallax, a wider view or more "
+            "texture may give truth that holds")
+
+
+def recorded_stats(reader) -> dict:
+    """The stats (`SfmModel.stats`) in the metadata of an SfM bag open in `reader` (a `monopcc.data.bag.BagReader`),
+    {} for a bag without them."""
+    text = reader.custom_data.get(SFM_STATS_KEY)
+    return json.loads(text) if text else {}
 
 
 def _observations(reconstruction, image, camera, K: np.ndarray, cam_T_world: np.ndarray, trusted: set

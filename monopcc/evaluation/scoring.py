@@ -12,6 +12,7 @@ at the model's stored metric scale ÷ the true one (1 for metric odometry; ATE i
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,6 +25,7 @@ from monopcc.data.bag import (CAMERA_INFO_TOPIC, COMPRESSED_DEPTH_GT_TOPIC, COMP
                               IMAGE_TOPIC, ODOM_GT_TOPIC, BagReader, deserialize, depth_from_msg, header_stamp_ns,
                               image_from_msg)
 from monopcc.data.fov import recording_mask, resized_mask
+from monopcc.data.sfm import recorded_stats, uncertainty_warning
 from monopcc.evaluation.corruption import corrupt
 from monopcc.geometry import disp_to_depth
 from monopcc.inference.live import SCALE_WINDOWS, OdometryScale, PairTracks
@@ -255,6 +257,9 @@ def evaluate_model(model, bags: list, settings: EvalSettings, name: str | None =
         frames = read_sequence(bag, settings)
         with BagReader(bag) as reader:
             metric_poses = reader.depth_scale is None
+            truth_warning = uncertainty_warning(recorded_stats(reader))
+        if truth_warning:
+            warnings.warn(f"bag {bag}: its structure-from-motion truth: {truth_warning}")
         mask = recording_mask(bag, [f.image for f in frames], settings.fov_mask) if frames else None
         if mask is not None:
             for frame in frames:
