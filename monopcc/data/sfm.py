@@ -7,7 +7,8 @@ bundle adjustment), or incrementally from an initial pair. The global mapper hol
 through a narrow view, which the incremental one confuses with rotation (benchmarks/RESULTS.md). Every stage runs
 on one thread, so that a run repeats exactly. What comes out is, per registered frame, the camera pose and the
 sparse points it observes, all at one scale of its own: SfM has no metres, so depth from it is scored
-median-scaled only.
+median-scaled only. The model also says how far to trust it without any truth: the 1σ of the rotation between
+neighbouring frames from bundle adjustment's covariance (`relative_rotation_sd_deg`, `uncertainty_warning`).
 
 Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
 COLMAP's put it at (0.5, 0.5), and `_COLMAP_PIXEL` converts. Poses `cam_T_world` map world points into the camera
@@ -36,8 +37,8 @@ COLMAP_STAGES = ("extraction", "matching", "verification", "mapping")  # `SfmSet
 DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL_OPENCV", "SIMPLE_RADIAL_FISHEYE",
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
 UNCERTAIN_ROTATION_DEG = 0.024  # `relative_rotation_sd_deg`'s median above which a model is not truth: under
-#                                 the lowest of the 8 renders of 26 whose rotation error was over 0.1° (2 of the
-#                                 18 under it are above too); checked on 18 others (benchmarks/RESULTS.md)
+#                                 the lowest of the 8 renders (of 26, validation and held-out) whose rotation error
+#                                 was over 0.1°, above 16 of the other 18; checked on 18 fresh renders (RESULTS.md)
 FOUND_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")  # `SfmSettings.camera_model`: what COLMAP finds when
 #                          K is not known (its fisheye models registered no pair of a real colonoscopy clip)
 
