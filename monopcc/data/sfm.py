@@ -265,7 +265,7 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
     by_name = {image.name: image for image in reconstruction.images.values() if image.has_pose}
     constrained = {name for name, image in by_name.items() if image.num_points3D >= 3}
     config = pycolmap.BundleAdjustmentConfig()
-    for name in constrained:
+    for name in sorted(constrained):  # in one order: the gauge's points, and so the last digits, follow it
         config.add_image(by_name[name].image_id)
     for camera_id in reconstruction.cameras:
         config.set_constant_cam_intrinsics(camera_id)
