@@ -38,7 +38,7 @@ DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL
                     "RADIAL_FISHEYE", "THIN_PRISM_FISHEYE", "FOV")
 UNCERTAIN_ROTATION_DEG = 0.024  # `relative_rotation_sd_deg`'s median above which a model is not truth: under
 #                                 the lowest of the 8 renders (of 26, validation and held-out) whose rotation error
-#                                 was over 0.1°, above 16 of the other 18; checked on 18 fresh renders (RESULTS.md)
+#                                 was over 0.1°, above 16 of the other 18; checked on fresh renders (RESULTS.md)
 FOUND_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")  # `SfmSettings.camera_model`: what COLMAP finds when
 #                          K is not known (its fisheye models registered no pair of a real colonoscopy clip)
 
@@ -309,9 +309,10 @@ def uncertainty_warning(stats: dict) -> str | None:
     if sd <= UNCERTAIN_ROTATION_DEG:
         return None
     return (f"its rotations between neighbouring frames are uncertain (1σ {sd:.3f}° median, above "
-            f"{UNCERTAIN_ROTATION_DEG}°; on held-out renders every reconstruction above it was more than 0.1° off per "
-            "frame): its poses and depth are not truth to score or train on; more parallax, a wider view or more "
-            "texture may give truth that holds")
+            f"{UNCERTAIN_ROTATION_DEG}°; on held-out renders all but one of the reconstructions above it were more "
+            "than 0.1° off per frame): its poses and depth are not truth to score or train on; more pixels (the "
+            "recording at its full resolution, not a downscaled copy), more parallax, a wider view or more texture "
+            "may give truth that holds")
 
 
 def recorded_stats(reader) -> dict:
