@@ -77,7 +77,8 @@ def truth(bag: str, max_frames: int | None, settings: SfmSettings, found: bool =
                                         K if found else None),
             "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper,
             "camera": model.stats["camera_model"] if found else "known",
-            "rotation_sd_deg": model.stats["rotation_sd_deg"]}
+            "rotation_sd_deg": model.stats["rotation_sd_deg"],
+            "two_view_direction_deg": model.stats["two_view_direction_deg"]}
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -273,9 +274,9 @@ def main(argv=None) -> int:
     rows = []
     if args.mode == "truth":
         print("| bag | mapper | camera (found ÷ true focal) | size | field of view | frames | registered | "
-              "rotation error ° (true per frame) | its 1σ ° | direction error ° | depth Abs Rel (one scale) | "
-              "points/frame | s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "rotation error ° (true per frame) | its 1σ ° | direction error ° | against the two views ° | "
+              "depth Abs Rel (one scale) | points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for bag, mapper, camera in ((b, m, c) for b in args.bags for m in args.mapper for c in args.camera):
             try:
                 row = truth(bag, args.max_frames, SfmSettings(
@@ -291,7 +292,9 @@ def main(argv=None) -> int:
                   f"{row['registered']:.0%} | "
                   f"{row['rotation_error_deg']:.3f} ({row['true_rotation_deg']:.2f}) | "
                   f"{'–' if row['rotation_sd_deg'] is None else format(row['rotation_sd_deg'], '.4f')} | "
-                  f"{row['direction_error_deg']:.2f} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
+                  f"{row['direction_error_deg']:.2f} | "
+                  f"{'–' if row['two_view_direction_deg'] is None else format(row['two_view_direction_deg'], '.1f')} | "
+                  f"{row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)
     elif args.mode == "pairs":
         print("| bag | max gap | pairs | usable | median gap of the usable | rotation error ° | direction error ° | s |")

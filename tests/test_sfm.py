@@ -14,9 +14,10 @@ import torch
 
 from monopcc.data.bag import BagReader, RecordingWriter
 from monopcc.data.dataset import BagTripletDataset
-from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings,
-                              colmap_option_pairs, read_colmap, recorded_stats, relative_rotation_sd_deg, run_sfm,
-                              sfm_model, uncertainty_warning, undistortion_maps, write_sfm_bag)
+from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, TWO_VIEW_DISAGREEMENT_DEG, TWO_VIEW_MIN_GAP,
+                              UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
+                              recorded_stats, relative_rotation_sd_deg, run_sfm, sfm_model, two_view_direction_deg,
+                              uncertainty_warning, undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -58,6 +59,7 @@ def test_monopcc_sfm_agrees_with_the_bags_truth(sample):
     stats = sfm_stats(out)
     assert stats["registered"] == FRAMES and stats["camera_model"] == "PINHOLE"
     assert 0 < stats["rotation_sd_deg"] < UNCERTAIN_ROTATION_DEG / 2 and uncertainty_warning(stats) is None
+    assert 0 <= stats["two_view_direction_deg"] < TWO_VIEW_DISAGREEMENT_DEG / 2
     frames = read_sequence(out, EvalSettings())
     assert [f.stamp_ns for f in frames] == [f.stamp_ns for f in truth]  # the recording's own stamps
     assert all(np.array_equal(a.image, b.image) for a, b in zip(frames, truth))
@@ -198,6 +200,39 @@ def test_a_frame_held_by_fewer_than_three_points_is_uncertain_and_the_rest_still
     after = relative_rotation_sd_deg(reconstruction, names)
     assert np.isinf(after[[4, 5]]).all() and np.isfinite(np.delete(after, [4, 5])).all()
     assert sfm_model(reconstruction, names).stats["rotation_sd_deg"] == pytest.approx(np.median(after), rel=1e-9)
+
+
+def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample, tmp_path):
+    """The sample's reconstruction travels the way each pair's own essential matrix says; the same rotations with
+    the camera centres turned to travel sideways (a solution bundle adjustment can settle in and be sure of, as a
+    slow circular render's did) are contradicted by those pairs, and warned of, whatever the 1σ."""
+    truth, _ = sample
+    frames = [f.image for f in truth[:12]]
+    model = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), workdir=tmp_path)
+    reconstruction = max((read_colmap(p) for p in (tmp_path / "sparse").iterdir()), key=lambda r: r.num_reg_images())
+    names = [f"{i:06d}.png" for i in range(12)]
+    database = tmp_path / "database.db"
+    agreed = two_view_direction_deg(database, reconstruction, names)
+    assert agreed == pytest.approx(model.stats["two_view_direction_deg"]) and agreed < TWO_VIEW_DISAGREEMENT_DEG / 2
+    assert two_view_direction_deg(database, reconstruction, names, min_gap=12) is None  # no pair that far apart
+    images = [next(i for i in reconstruction.images.values() if i.name == name) for name in names]
+    centres = np.array([image.projection_center() for image in images])
+    travel = (centres[-1] - centres[0]) / np.linalg.norm(centres[-1] - centres[0])
+    sideways = np.cross(travel, images[0].viewing_direction())
+    sideways /= np.linalg.norm(sideways)
+    for image, centre in zip(images, centres):
+        rotation = image.cam_from_world().rotation.matrix()
+        moved = centres[0] + np.linalg.norm(centre - centres[0]) * sideways
+        reconstruction.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation),
+                                                                                -rotation @ moved)
+    contradicted = two_view_direction_deg(database, reconstruction, names)
+    assert contradicted > 6 * TWO_VIEW_DISAGREEMENT_DEG, contradicted
+    stats = dict(model.stats, two_view_direction_deg=contradicted)
+    assert stats["rotation_sd_deg"] < UNCERTAIN_ROTATION_DEG
+    warning = uncertainty_warning(stats)
+    assert warning.startswith("its direction of travel disagrees with its frames' own two-view geometry")
+    assert f"between frames {TWO_VIEW_MIN_GAP} or more apart" in warning and "not truth" in warning
+    assert uncertainty_warning(dict(stats, two_view_direction_deg=None)) is None  # a bag from `convert colmap`
 
 
 @pytest.mark.parametrize("mapper", ["global", "incremental"])

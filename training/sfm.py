@@ -121,7 +121,9 @@ def main(argv=None) -> int:
           f"reprojection error {s['reprojection_error_px']:.2f} px, camera {s['camera_model']}"
           + ("" if K is not None else " (found by COLMAP; frames undistorted)")
           + (f"; field of view {mask.mean():.0%} of the frame" if mask is not None and not mask.all() else "")
-          + ("" if s["rotation_sd_deg"] is None else f"; rotation 1σ {s['rotation_sd_deg']:.3f}° per frame"))
+          + ("" if s["rotation_sd_deg"] is None else f"; rotation 1σ {s['rotation_sd_deg']:.3f}° per frame")
+          + ("" if s["two_view_direction_deg"] is None
+             else f"; direction of travel {s['two_view_direction_deg']:.1f}° from the two views'"))
     warning = uncertainty_warning(s)
     if warning:
         print(f"monopcc-sfm: warning: {warning}", file=sys.stderr)

@@ -8,7 +8,9 @@ through a narrow view, which the incremental one confuses with rotation (benchma
 on one thread, so that a run repeats exactly. What comes out is, per registered frame, the camera pose and the
 sparse points it observes, all at one scale of its own: SfM has no metres, so depth from it is scored
 median-scaled only. The model also says how far to trust it without any truth: the 1σ of the rotation between
-neighbouring frames from bundle adjustment's covariance (`relative_rotation_sd_deg`, `uncertainty_warning`).
+neighbouring frames from bundle adjustment's covariance (`relative_rotation_sd_deg`), and its direction of travel
+against the two-view geometry of frames far apart (`two_view_direction_deg`), which catches a wrong solution that
+the covariance is sure of (`uncertainty_warning`).
 
 Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
 COLMAP's put it at (0.5, 0.5), and `_COLMAP_PIXEL` converts. Poses `cam_T_world` map world points into the camera
@@ -39,6 +41,11 @@ DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL
 UNCERTAIN_ROTATION_DEG = 0.024  # `relative_rotation_sd_deg`'s median above which a model is not truth: under
 #                                 the lowest of the 8 renders (of 26, validation and held-out) whose rotation error
 #                                 was over 0.1°, above 16 of the other 18; checked on fresh renders (RESULTS.md)
+TWO_VIEW_MIN_GAP = 8  # `two_view_direction_deg`: frames between the two of a pair at the least
+TWO_VIEW_DISAGREEMENT_DEG = 10.0  # `two_view_direction_deg` above which a model is not truth: above all 12 validation
+#                                   renders that met the truth target (the highest 9.4°), below 6 of the 7 whose
+#                                   rotation error was over 0.1° (the 7th warned by its 1σ); checked on held-out
+#                                   renders (RESULTS.md)
 FOUND_CAMERA_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV")  # `SfmSettings.camera_model`: what COLMAP finds when
 #                          K is not known (its fisheye models registered no pair of a real colonoscopy clip)
 
@@ -297,22 +304,65 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
     return sd
 
 
+def two_view_direction_deg(database_path: str | Path, reconstruction, names: list[str],
+                           min_gap: int = TWO_VIEW_MIN_GAP) -> float | None:
+    """The median angle in degrees between the model's direction of travel from a frame to another `min_gap` or
+    more frames later and the direction their own two-view geometry gives (the essential matrix COLMAP verified
+    their matches with, decomposed at those matches by cheirality), over the pairs in the database at
+    `database_path` whose frames are both registered; None where there is no such pair. The two views of a pair
+    read nothing of the other frames: where bundle adjustment settles in a wrong solution that a long baseline
+    contradicts, this is large while the covariance of that solution is small (benchmarks/RESULTS.md)."""
+    import pycolmap
+
+    order = {name: index for index, name in enumerate(names)}
+    posed = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    angles, keypoints = [], {}
+    with pycolmap.Database.open(str(database_path)) as database:
+        by_id = {image.image_id: image.name for image in database.read_all_images()}
+
+        def normalised(image_id: int, indices: np.ndarray) -> np.ndarray:
+            if image_id not in keypoints:
+                keypoints[image_id] = database.read_keypoints(image_id)[:, :2].astype(np.float64)
+            return posed[by_id[image_id]].camera.cam_from_img(keypoints[image_id][indices])
+
+        for pair_id, geometry in zip(*database.read_two_view_geometries()):
+            first, second = pycolmap.pair_id_to_image_pair(pair_id)
+            a, b = by_id.get(first), by_id.get(second)
+            matches = geometry.inlier_matches
+            if a not in posed or b not in posed or abs(order.get(a, 0) - order.get(b, 0)) < min_gap \
+                    or len(matches) < 8 or geometry.E is None:
+                continue
+            _, _, t, _ = cv2.recoverPose(np.asarray(geometry.E, np.float64), normalised(first, matches[:, 0]),
+                                         normalised(second, matches[:, 1]))
+            travel = (posed[b].cam_from_world() * posed[a].cam_from_world().inverse()).translation
+            if np.linalg.norm(travel) > 0:
+                cosine = t[:, 0] @ travel / np.linalg.norm(t) / np.linalg.norm(travel)
+                angles.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
+    return float(np.median(angles)) if angles else None
+
+
 def uncertainty_warning(stats: dict) -> str | None:
-    """What to say of a model whose rotations are too uncertain to be truth (its stats' rotation_sd_deg above
-    `UNCERTAIN_ROTATION_DEG`, or not estimated), None where they are not (or where the stats do not say: a bag
-    made before they did)."""
+    """What to say of a model that its own figures, which read no truth, show is not truth: its rotations' 1σ
+    (rotation_sd_deg) above `UNCERTAIN_ROTATION_DEG` or not estimated, or its direction of travel against its
+    frames' two-view geometry (two_view_direction_deg) above `TWO_VIEW_DISAGREEMENT_DEG`; None where neither (or
+    where the stats do not say: a bag made before they did)."""
     if "rotation_sd_deg" not in stats:
         return None
-    sd = stats["rotation_sd_deg"]
+    sd, direction = stats["rotation_sd_deg"], stats.get("two_view_direction_deg")
+    advice = ("its poses and depth are not truth to score or train on; more pixels (the recording at its full "
+              "resolution, not a downscaled copy), more travel (a longer stretch of the recording), a wider view or "
+              "more texture may give truth that holds")
     if sd is None:
         return "the uncertainty of its rotations could not be estimated; check its truth against another source"
-    if sd <= UNCERTAIN_ROTATION_DEG:
-        return None
-    return (f"its rotations between neighbouring frames are uncertain (1σ {sd:.3f}° median, above "
-            f"{UNCERTAIN_ROTATION_DEG}°; on held-out renders all but one of the reconstructions above it were more "
-            "than 0.1° off per frame): its poses and depth are not truth to score or train on; more pixels (the "
-            "recording at its full resolution, not a downscaled copy), more parallax, a wider view or more texture "
-            "may give truth that holds")
+    if sd > UNCERTAIN_ROTATION_DEG:
+        return (f"its rotations between neighbouring frames are uncertain (1σ {sd:.3f}° median, above "
+                f"{UNCERTAIN_ROTATION_DEG}°; on held-out renders all but one of the reconstructions above it were "
+                f"more than 0.1° off per frame): {advice}")
+    if direction is not None and direction > TWO_VIEW_DISAGREEMENT_DEG:
+        return (f"its direction of travel disagrees with its frames' own two-view geometry ({direction:.0f}° "
+                f"median between frames {TWO_VIEW_MIN_GAP} or more apart, above {TWO_VIEW_DISAGREEMENT_DEG:.0f}°): "
+                f"bundle adjustment settled in a wrong solution, however certain of it (1σ {sd:.3f}°); {advice}")
+    return None
 
 
 def recorded_stats(reader) -> dict:
@@ -577,11 +627,14 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             models = pycolmap.incremental_mapping(database, images, root / "sparse", options=options,
                                                   next_image_callback=next_image)
         report("mapping", len(names), len(names))
-    if not models:
-        raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
-                       "parallax between them")
-    best = max(models.values(), key=lambda model: model.num_reg_images())
-    return sfm_model(best, names, settings)
+        if not models:
+            raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
+                           "parallax between them")
+        best = max(models.values(), key=lambda model: model.num_reg_images())
+        direction = two_view_direction_deg(database, best, names)
+    model = sfm_model(best, names, settings)
+    model.stats["two_view_direction_deg"] = direction
+    return model
 
 
 # ---------------------------------------------------------------------------------------------- writing
