@@ -179,13 +179,14 @@ def test_rearrange_regroups_named_axes_as_reshape_and_permute_do():
 
 
 def test_metric_scale_plays_the_bag_through_depth_node_with_and_without_scale_topic(ros_domain):
-    run = benchmark("metric_scale", "--model", str(MODEL), "--rate", "1.0", "--from-frame", "60")
+    run = benchmark("metric_scale", "--model", str(MODEL), "--rate", "0.25", "--from-frame", "60")
     labels = ("scale_topic, triangulation", "scale_topic, posenet", "stored scale")
     rows = {label: line[len(label):].split() for line in run.stdout.splitlines() for label in labels
             if line.startswith(label + " ")}
     assert set(rows) == set(labels), run.stdout
     for frames, metric, median_scaled, ratio, _, oracle in rows.values():
-        # a toy run (rate 1 on a loaded machine drops frames, which the posenet method suffers from): sane numbers
+        # a toy run (a loaded machine drops frames even at the default rate 0.25, which the posenet method suffers
+        # from): sane numbers
         assert int(frames) > 0 and all(0 < float(v) < 100 for v in (metric, median_scaled, ratio, oracle))
     assert "scale at the end: estimated" in run.stdout and "scale at the end: stored" in run.stdout
 
