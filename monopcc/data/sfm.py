@@ -329,7 +329,7 @@ def two_view_direction_deg(database_path: str | Path, reconstruction, names: lis
             first, second = pycolmap.pair_id_to_image_pair(pair_id)
             a, b = by_id.get(first), by_id.get(second)
             matches = geometry.inlier_matches
-            if a not in posed or b not in posed or abs(order.get(a, 0) - order.get(b, 0)) < min_gap \
+            if not {a, b} <= posed.keys() & order.keys() or abs(order[a] - order[b]) < min_gap \
                     or len(matches) < 8 or geometry.E is None:
                 continue
             _, _, t, _ = cv2.recoverPose(np.asarray(geometry.E, np.float64), normalised(first, matches[:, 0]),
