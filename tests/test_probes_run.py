@@ -299,3 +299,20 @@ def test_light_response_finds_the_renders_falloff_and_the_model_s_answer_to_it()
     assert len(rows) == 4, run.stdout
     assert rows["grey^(−1)"] < rows["grey^(−0.35)"], rows
     assert rows[f"{MODEL.name}, input^1"] < rows[f"{MODEL.name}, input^3"] < 1, rows
+
+
+def test_sfm_minimum_adjusts_the_same_tracks_from_the_truth_and_from_other_starts():
+    """On 12 sample frames, whose reconstruction is right, bundle adjustment from the true poses ends where the
+    mapper's did (the same cost, the truth within 0.1°), and each start is a row."""
+    from benchmarks.common import SAMPLE_BAG
+    run = probe("sfm_minimum", str(SAMPLE_BAG), "--max-frames", "12", "--towards", "0.5", "--straight")
+    rows = {}
+    for line in run.stdout.splitlines():
+        label = next((s for s in ("mapper", "truth", "towards 0.5", "forward", "backward") if line.startswith(s + " ")),
+                     None)
+        if label:
+            rows[label] = line[len(label):].split()
+    assert set(rows) == {"mapper", "truth", "towards 0.5", "forward", "backward"}, run.stdout
+    mapper, truth = (list(map(float, rows[k])) for k in ("mapper", "truth"))
+    assert truth[2] == pytest.approx(mapper[2], rel=0.01) and truth[3] < 0.1 and mapper[3] < 0.1, rows
+    assert "12 of 12 frames registered" in run.stdout
