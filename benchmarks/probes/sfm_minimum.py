@@ -55,9 +55,24 @@ def reprojection_errors(reconstruction) -> np.ndarray:
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
+def retriangulated(reconstruction):
+    """Every point of `reconstruction` anew from its track and the cameras' poses, in place (linear least squares on
+    the normalised image plane); returns it."""
+    for point in reconstruction.points3D.values():
+        rows = []
+        for element in point.track.elements:
+            image = reconstruction.image(element.image_id)
+            x, y = image.camera.cam_from_img(image.points2D[element.point2D_idx].xy)
+            P = image.cam_from_world().matrix()
+            rows += [x * P[2] - P[0], y * P[2] - P[1]]
+        solution = np.linalg.svd(np.array(rows))[2][-1]
+        if abs(solution[3]) > 1e-12:
+            point.xyz = solution[:3] / solution[3]
+    return reconstruction
+
+
 def with_poses(reconstruction, world_T_cam: dict):
-    """A copy with the poses {image name: world_T_cam (4, 4)} and every point re-triangulated from its track
-    (linear least squares on the normalised image plane)."""
+    """A copy with the poses {image name: world_T_cam (4, 4)}, its points `retriangulated`."""
     import pycolmap
 
     start = pycolmap.Reconstruction(reconstruction)
@@ -66,17 +81,7 @@ def with_poses(reconstruction, world_T_cam: dict):
             cam_T_world = np.linalg.inv(world_T_cam[image.name])
             start.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(
                 pycolmap.Rotation3d(cam_T_world[:3, :3]), cam_T_world[:3, 3])
-    for point in start.points3D.values():
-        rows = []
-        for element in point.track.elements:
-            image = start.image(element.image_id)
-            x, y = image.camera.cam_from_img(image.points2D[element.point2D_idx].xy)
-            P = image.cam_from_world().matrix()
-            rows += [x * P[2] - P[0], y * P[2] - P[1]]
-        solution = np.linalg.svd(np.array(rows))[2][-1]
-        if abs(solution[3]) > 1e-12:
-            point.xyz = solution[:3] / solution[3]
-    return start
+    return retriangulated(start)
 
 
 def adjusted(reconstruction):
@@ -121,12 +126,8 @@ def main(argv=None) -> int:
         run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
                 workdir=work)
         mapper = max((read_colmap(p) for p in (Path(work) / "sparse").iterdir()), key=lambda r: r.num_reg_images())
-    posed = {image.name: image for image in mapper.images.values() if image.has_pose}
-    found = {}
-    for name, image in posed.items():
-        cam_T_world = np.eye(4)
-        cam_T_world[:3] = image.cam_from_world().matrix()
-        found[name] = np.linalg.inv(cam_T_world)
+    found = {image.name: np.linalg.inv(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]))
+             for image in mapper.images.values() if image.has_pose}  # world_T_cam
     first = next(name for name in names if name in found)  # the mapper's poses in the truth's frame and path length
     align = truth[first] @ np.linalg.inv(found[first])
     in_truth = {name: align @ pose for name, pose in found.items()}
@@ -150,7 +151,7 @@ def main(argv=None) -> int:
                 for index, name in enumerate(ordered):
                     line[name] = found[name].copy()
                     line[name][:3, 3] = found[first][:3, 3] + sign * axis * path(found) * index / (len(ordered) - 1)
-                return adjusted(with_poses(adjusted(with_poses(mapper, line)), {}))
+                return adjusted(retriangulated(adjusted(with_poses(mapper, line))))
             starts.append((label, straight))
     print(f"{args.bag}: {len(ordered)} of {len(names)} frames registered, {width}×{height}")
     print(f"{'start':<14} {'mean px':>8} {'median px':>10} {'Cauchy/obs':>11} {'rotation error °':>17} "
