@@ -78,7 +78,16 @@ def truth(bag: str, max_frames: int | None, settings: SfmSettings, found: bool =
             "fov": float(mask.mean()), "seconds": seconds, "size": f"{width}x{height}", "mapper": settings.mapper,
             "camera": model.stats["camera_model"] if found else "known",
             "rotation_sd_deg": model.stats["rotation_sd_deg"],
-            "two_view_direction_deg": model.stats["two_view_direction_deg"]}
+            "two_view_direction_deg": model.stats["two_view_direction_deg"],
+            "two_view_restart": model.stats["two_view_restart"]}
+
+
+def restart_cell(restart: dict | None) -> str:
+    """The table's cell for `run_sfm`'s restart from the two views: '–' where none was needed."""
+    if restart is None:
+        return "–"
+    after = "no start" if restart["after_deg"] is None else f"{restart['after_deg']:.1f}°"
+    return f"{restart['before_deg']:.1f}° → {after}, {'kept' if restart['kept'] else 'not kept'}"
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -275,8 +284,8 @@ def main(argv=None) -> int:
     if args.mode == "truth":
         print("| bag | mapper | camera (found ÷ true focal) | size | field of view | frames | registered | "
               "rotation error ° (true per frame) | its 1σ ° | direction error ° | against the two views ° | "
-              "depth Abs Rel (one scale) | points/frame | s |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+              "restarted from the two views | depth Abs Rel (one scale) | points/frame | s |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
         for bag, mapper, camera in ((b, m, c) for b in args.bags for m in args.mapper for c in args.camera):
             try:
                 row = truth(bag, args.max_frames, SfmSettings(
@@ -294,7 +303,7 @@ def main(argv=None) -> int:
                   f"{'–' if row['rotation_sd_deg'] is None else format(row['rotation_sd_deg'], '.4f')} | "
                   f"{row['direction_error_deg']:.2f} | "
                   f"{'–' if row['two_view_direction_deg'] is None else format(row['two_view_direction_deg'], '.1f')} | "
-                  f"{row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
+                  f"{restart_cell(row['two_view_restart'])} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)
     elif args.mode == "pairs":
         print("| bag | max gap | pairs | usable | median gap of the usable | rotation error ° | direction error ° | s |")

@@ -303,16 +303,18 @@ def test_light_response_finds_the_renders_falloff_and_the_model_s_answer_to_it()
 
 def test_sfm_minimum_adjusts_the_same_tracks_from_the_truth_and_from_other_starts():
     """On 12 sample frames, whose reconstruction is right, bundle adjustment from the true poses ends where the
-    mapper's did (the same cost, the truth within 0.1°), and each start is a row."""
+    mapper's did (the same cost, the truth within 0.1°), and so does the restart from the two views; each start is a
+    row."""
     from benchmarks.common import SAMPLE_BAG
     run = probe("sfm_minimum", str(SAMPLE_BAG), "--max-frames", "12", "--towards", "0.5", "--straight")
     rows = {}
     for line in run.stdout.splitlines():
-        label = next((s for s in ("mapper", "truth", "towards 0.5", "forward", "backward") if line.startswith(s + " ")),
-                     None)
+        label = next((s for s in ("mapper", "truth", "towards 0.5", "two views", "forward", "backward")
+                      if line.startswith(s + " ")), None)
         if label:
             rows[label] = line[len(label):].split()
-    assert set(rows) == {"mapper", "truth", "towards 0.5", "forward", "backward"}, run.stdout
-    mapper, truth = (list(map(float, rows[k])) for k in ("mapper", "truth"))
+    assert set(rows) == {"mapper", "truth", "towards 0.5", "two views", "forward", "backward"}, run.stdout
+    mapper, truth, two_views = (list(map(float, rows[k])) for k in ("mapper", "truth", "two views"))
     assert truth[2] == pytest.approx(mapper[2], rel=0.01) and truth[3] < 0.1 and mapper[3] < 0.1, rows
+    assert two_views[2] == pytest.approx(mapper[2], rel=0.05) and two_views[3] < 0.1, rows  # the same minimum
     assert "12 of 12 frames registered" in run.stdout

@@ -17,7 +17,8 @@ from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, TWO_VIEW_DISAGREEMENT_DEG, TWO_VIEW_MIN_GAP,
                               UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
                               recorded_stats, relative_rotation_sd_deg, run_sfm, sfm_model, two_view_direction_deg,
-                              uncertainty_warning, undistortion_maps, write_sfm_bag)
+                              two_view_motions, two_view_restart, uncertainty_warning, undistortion_maps,
+                              write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -202,19 +203,9 @@ def test_a_frame_held_by_fewer_than_three_points_is_uncertain_and_the_rest_still
     assert sfm_model(reconstruction, names).stats["rotation_sd_deg"] == pytest.approx(np.median(after), rel=1e-9)
 
 
-def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample, tmp_path):
-    """The sample's reconstruction travels the way each pair's own essential matrix says; the same rotations with
-    the camera centres turned to travel sideways (a solution bundle adjustment can settle in and be sure of, as a
-    slow circular render's did) are contradicted by those pairs, and warned of, whatever the 1σ."""
-    truth, _ = sample
-    frames = [f.image for f in truth[:12]]
-    model = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), workdir=tmp_path)
-    reconstruction = max((read_colmap(p) for p in (tmp_path / "sparse").iterdir()), key=lambda r: r.num_reg_images())
-    names = [f"{i:06d}.png" for i in range(12)]
-    database = tmp_path / "database.db"
-    agreed = two_view_direction_deg(database, reconstruction, names)
-    assert agreed == pytest.approx(model.stats["two_view_direction_deg"]) and agreed < TWO_VIEW_DISAGREEMENT_DEG / 2
-    assert two_view_direction_deg(database, reconstruction, names, min_gap=12) is None  # no pair that far apart
+def turned_sideways(reconstruction, names: list[str]) -> None:
+    """The same rotations, the camera centres turned to travel sideways, in place: a solution bundle adjustment can
+    settle in and be sure of, as a slow circular render's did."""
     images = [next(i for i in reconstruction.images.values() if i.name == name) for name in names]
     centres = np.array([image.projection_center() for image in images])
     travel = (centres[-1] - centres[0]) / np.linalg.norm(centres[-1] - centres[0])
@@ -225,7 +216,34 @@ def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample, tmp
         moved = centres[0] + np.linalg.norm(centre - centres[0]) * sideways
         reconstruction.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(rotation),
                                                                                 -rotation @ moved)
-    contradicted = two_view_direction_deg(database, reconstruction, names)
+
+
+@pytest.fixture(scope="module")
+def sample_colmap(sample, tmp_path_factory):
+    """run_sfm on the sample's first 12 frames with its work kept: (truth, model, COLMAP's reconstruction, the
+    database, names)."""
+    truth, _ = sample
+    work = tmp_path_factory.mktemp("sfm_work")
+    frames = [f.image for f in truth[:12]]
+    model = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), workdir=work)
+    reconstruction = max((read_colmap(p) for p in (work / "sparse").iterdir()), key=lambda r: r.num_reg_images())
+    return truth[:12], model, reconstruction, work / "database.db", [f"{i:06d}.png" for i in range(12)]
+
+
+def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample_colmap):
+    """The sample's reconstruction travels the way each pair's own essential matrix says; turned sideways it is
+    contradicted by those pairs, and warned of, whatever the 1σ."""
+    _, model, reconstruction, database, names = sample_colmap
+    reconstruction = pycolmap.Reconstruction(reconstruction)
+    motions = two_view_motions(database, reconstruction, names)
+    assert {(m.first, m.second) for m in motions} >= {(a, b) for a, b in zip(names, names[1:])}
+    assert all(m.gap == names.index(m.second) - names.index(m.first) > 0 for m in motions)
+    agreed = two_view_direction_deg(motions, reconstruction)
+    assert agreed == pytest.approx(model.stats["two_view_direction_deg"]) and agreed < TWO_VIEW_DISAGREEMENT_DEG / 2
+    assert two_view_direction_deg(motions, reconstruction, min_gap=12) is None  # no pair that far apart
+    assert model.stats["two_view_restart"] is None  # nothing to restart from
+    turned_sideways(reconstruction, names)
+    contradicted = two_view_direction_deg(motions, reconstruction)
     assert contradicted > 6 * TWO_VIEW_DISAGREEMENT_DEG, contradicted
     stats = dict(model.stats, two_view_direction_deg=contradicted)
     assert stats["rotation_sd_deg"] < UNCERTAIN_ROTATION_DEG
@@ -233,6 +251,48 @@ def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample, tmp
     assert warning.startswith("its direction of travel disagrees with its frames' own two-view geometry")
     assert f"between frames {TWO_VIEW_MIN_GAP} or more apart" in warning and "not truth" in warning
     assert uncertainty_warning(dict(stats, two_view_direction_deg=None)) is None  # a bag from `convert colmap`
+
+
+def test_a_restart_from_the_two_views_finds_the_truth_again(sample_colmap):
+    """From the sideways solution, the poses the two views give alone (rotation and translation averaging), then
+    bundle adjustment, come back to the bag's truth: rotations, direction of travel and sparse depth as close as
+    the mapper's own; with pairs that do not join the frames there is no restart."""
+    truth, model, reconstruction, database, names = sample_colmap
+    wrong = pycolmap.Reconstruction(reconstruction)
+    turned_sideways(wrong, names)
+    motions = two_view_motions(database, reconstruction, names)
+    true_poses, true_depths = [f.odom_T_cam for f in truth], [f.depth for f in truth]
+    mapper = sfm_agreement(model, true_poses, true_depths)
+    assert sfm_agreement(sfm_model(wrong, names), true_poses, true_depths)["direction_error_deg"] > 45
+    restart = two_view_restart(wrong, motions, names, refine_intrinsics=False)
+    assert two_view_direction_deg(motions, restart) < TWO_VIEW_DISAGREEMENT_DEG / 2
+    again = sfm_agreement(sfm_model(restart, names), true_poses, true_depths)
+    assert again["registered"] == 1.0
+    assert again["rotation_error_deg"] < max(2 * mapper["rotation_error_deg"], 0.05), (again, mapper)
+    assert again["direction_error_deg"] < max(2 * mapper["direction_error_deg"], 5.0), (again, mapper)
+    assert again["depth_abs_rel"] < max(1.5 * mapper["depth_abs_rel"], 0.03), (again, mapper)
+    apart = [m for m in motions if {m.first, m.second} <= set(names[:6]) or {m.first, m.second} <= set(names[6:])]
+    assert two_view_restart(wrong, apart, names, refine_intrinsics=False) is None
+
+
+def test_run_sfm_restarts_where_the_direction_is_warned_of_and_keeps_only_what_the_two_views_agree_with(
+        sample_colmap, monkeypatch):
+    """Where the direction of travel is warned of (here: a threshold of 0°, so that every model is), run_sfm
+    restarts from the two views, says so in the stats, and keeps the restart only where its own direction is not
+    warned of (with 0°, never: the mapper's model comes back as it was)."""
+    import monopcc.data.sfm as module
+
+    truth, model, _, _, _ = sample_colmap
+    frames = [f.image for f in truth]
+    monkeypatch.setattr(module, "TWO_VIEW_DISAGREEMENT_DEG", 0.0)
+    again = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]))
+    restart = again.stats["two_view_restart"]
+    assert restart == {"before_deg": model.stats["two_view_direction_deg"], "after_deg": restart["after_deg"],
+                       "kept": False}
+    assert 0 < restart["after_deg"] < TWO_VIEW_DISAGREEMENT_DEG / 2  # the restart agrees with the two views too
+    assert again.stats["two_view_direction_deg"] == restart["before_deg"]
+    assert all(np.array_equal(a.cam_T_world, b.cam_T_world) for a, b in zip(again.views, model.views))
+    assert sfm.restart_note(restart).startswith("; restarted from the two views (")
 
 
 @pytest.mark.parametrize("mapper", ["global", "incremental"])

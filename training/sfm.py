@@ -82,6 +82,16 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def restart_note(restart: dict | None) -> str:
+    """What the summary line says of `run_sfm`'s restart from the two views, "" where none was needed."""
+    if restart is None:
+        return ""
+    if restart["after_deg"] is None:
+        return "; no restart from the two views (their pairs do not join every frame)"
+    return (f"; restarted from the two views ({restart['before_deg']:.1f}° → {restart['after_deg']:.1f}°, "
+            f"{'kept' if restart['kept'] else 'not kept'})")
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -123,7 +133,8 @@ def main(argv=None) -> int:
           + (f"; field of view {mask.mean():.0%} of the frame" if mask is not None and not mask.all() else "")
           + ("" if s["rotation_sd_deg"] is None else f"; rotation 1σ {s['rotation_sd_deg']:.3f}° per frame")
           + ("" if s["two_view_direction_deg"] is None
-             else f"; direction of travel {s['two_view_direction_deg']:.1f}° from the two views'"))
+             else f"; direction of travel {s['two_view_direction_deg']:.1f}° from the two views'")
+          + restart_note(s.get("two_view_restart")))
     warning = uncertainty_warning(s)
     if warning:
         print(f"monopcc-sfm: warning: {warning}", file=sys.stderr)

@@ -7,6 +7,8 @@ of the same tracks from other starts, each with the mapper's loss (Cauchy's) and
 - `truth`: the true poses, every point re-triangulated from its track;
 - `towards F`: the poses a fraction F of the way from the mapper's (brought to the truth's frame and path length)
   to the true ones;
+- `two views`: `monopcc.data.sfm.two_view_restart`, what `run_sfm` tries where the direction is warned of: the poses
+  the frames' two-view motions give alone;
 - `forward`, `backward` (`--straight`): the mapper's rotations, the camera centres on a straight line along the
   mean viewing direction over the mapper's path length.
 Per start: the mean and median reprojection error and the mean Cauchy loss over every observation of the
@@ -31,7 +33,8 @@ if __package__ in (None, ""):
 
 from benchmarks.common import machine  # noqa: E402
 from monopcc.data.fov import detect_mask  # noqa: E402
-from monopcc.data.sfm import SfmError, read_colmap, run_sfm, sfm_model  # noqa: E402
+from monopcc.data.sfm import (SfmError, bundle_adjusted, read_colmap, retriangulated, run_sfm, sfm_model,  # noqa: E402
+                              two_view_motions, two_view_restart)
 from monopcc.evaluation.scoring import EvalSettings, read_sequence, sfm_agreement  # noqa: E402
 from monopcc.messages import K_pixels  # noqa: E402
 
@@ -55,22 +58,6 @@ def reprojection_errors(reconstruction) -> np.ndarray:
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
-def retriangulated(reconstruction):
-    """Every point of `reconstruction` anew from its track and the cameras' poses, in place (linear least squares on
-    the normalised image plane); returns it."""
-    for point in reconstruction.points3D.values():
-        rows = []
-        for element in point.track.elements:
-            image = reconstruction.image(element.image_id)
-            x, y = image.camera.cam_from_img(image.points2D[element.point2D_idx].xy)
-            P = image.cam_from_world().matrix()
-            rows += [x * P[2] - P[0], y * P[2] - P[1]]
-        solution = np.linalg.svd(np.array(rows))[2][-1]
-        if abs(solution[3]) > 1e-12:
-            point.xyz = solution[:3] / solution[3]
-    return reconstruction
-
-
 def with_poses(reconstruction, world_T_cam: dict):
     """A copy with the poses {image name: world_T_cam (4, 4)}, its points `retriangulated`."""
     import pycolmap
@@ -82,20 +69,6 @@ def with_poses(reconstruction, world_T_cam: dict):
             start.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(
                 pycolmap.Rotation3d(cam_T_world[:3, :3]), cam_T_world[:3, 3])
     return retriangulated(start)
-
-
-def adjusted(reconstruction):
-    """Bundle adjustment in place as the mapper's (Cauchy's loss, intrinsics fixed, one thread); returns it."""
-    import pycolmap
-
-    options = pycolmap.BundleAdjustmentOptions()
-    options.print_summary = False
-    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = False
-    options.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    options.ceres.solver_options.num_threads = 1
-    options.ceres.solver_options.max_num_iterations = 300
-    pycolmap.bundle_adjustment(reconstruction, options)
-    return reconstruction
 
 
 def interpolated(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
@@ -126,6 +99,7 @@ def main(argv=None) -> int:
         run_sfm(images, K_pixels(frames[0].K_normalised, height, width), None if mask.all() else mask,
                 workdir=work)
         mapper = max((read_colmap(p) for p in (Path(work) / "sparse").iterdir()), key=lambda r: r.num_reg_images())
+        motions = two_view_motions(Path(work) / "database.db", mapper, names)
     found = {image.name: np.linalg.inv(np.vstack([image.cam_from_world().matrix(), [0, 0, 0, 1]]))
              for image in mapper.images.values() if image.has_pose}  # world_T_cam
     first = next(name for name in names if name in found)  # the mapper's poses in the truth's frame and path length
@@ -139,9 +113,10 @@ def main(argv=None) -> int:
     scale = path({name: truth[name] for name in ordered}) / path(in_truth)
     for pose in in_truth.values():
         pose[:3, 3] = truth[first][:3, 3] + scale * (pose[:3, 3] - truth[first][:3, 3])
-    starts = [("mapper", lambda: mapper), ("truth", lambda: adjusted(with_poses(mapper, truth)))]
-    starts += [(f"towards {f:g}", lambda f=f: adjusted(with_poses(mapper, {
-        n: interpolated(in_truth[n], truth[n], f) for n in ordered}))) for f in args.towards]
+    starts = [("mapper", lambda: mapper), ("truth", lambda: bundle_adjusted(with_poses(mapper, truth), False))]
+    starts += [(f"towards {f:g}", lambda f=f: bundle_adjusted(with_poses(mapper, {
+        n: interpolated(in_truth[n], truth[n], f) for n in ordered}), False)) for f in args.towards]
+    starts.append(("two views", lambda: two_view_restart(mapper, motions, names, False)))
     if args.straight:
         axis = np.mean([found[n][:3, 2] for n in ordered], axis=0)
         axis /= np.linalg.norm(axis)
@@ -151,7 +126,7 @@ def main(argv=None) -> int:
                 for index, name in enumerate(ordered):
                     line[name] = found[name].copy()
                     line[name][:3, 3] = found[first][:3, 3] + sign * axis * path(found) * index / (len(ordered) - 1)
-                return adjusted(retriangulated(adjusted(with_poses(mapper, line))))
+                return bundle_adjusted(retriangulated(bundle_adjusted(with_poses(mapper, line), False)), False)
             starts.append((label, straight))
     print(f"{args.bag}: {len(ordered)} of {len(names)} frames registered, {width}×{height}")
     print(f"{'start':<14} {'mean px':>8} {'median px':>10} {'Cauchy/obs':>11} {'rotation error °':>17} "

@@ -41,6 +41,8 @@ DISTORTED_MODELS = ("SIMPLE_RADIAL", "RADIAL", "OPENCV", "OPENCV_FISHEYE", "FULL
 UNCERTAIN_ROTATION_DEG = 0.024  # `relative_rotation_sd_deg`'s median above which a model is not truth: under
 #                                 the lowest of the 8 renders (of 26, validation and held-out) whose rotation error
 #                                 was over 0.1°, above 16 of the other 18; checked on fresh renders (RESULTS.md)
+MAPPER_LOSS = "CAUCHY"  # the global mapper's bundle adjustment loss (COLMAP's default: Huber's); Cauchy's gave a
+#                        lower rotation error on all 8 validation renders
 TWO_VIEW_MIN_GAP = 8  # `two_view_direction_deg`: frames between the two of a pair at the least
 TWO_VIEW_DISAGREEMENT_DEG = 10.0  # `two_view_direction_deg` above which a model is not truth: above all 12 validation
 #                                   renders that met the truth target (the highest 9.4°), below 6 of the 7 whose
@@ -304,19 +306,27 @@ def relative_rotation_sd_deg(reconstruction, names: list[str]) -> np.ndarray:
     return sd
 
 
-def two_view_direction_deg(database_path: str | Path, reconstruction, names: list[str],
-                           min_gap: int = TWO_VIEW_MIN_GAP) -> float | None:
-    """The median angle in degrees between the model's direction of travel from a frame to another `min_gap` or
-    more frames later and the direction their own two-view geometry gives (the essential matrix COLMAP verified
-    their matches with, decomposed at those matches by cheirality), over the pairs in the database at
-    `database_path` whose frames are both registered; None where there is no such pair. The two views of a pair
-    read nothing of the other frames: where bundle adjustment settles in a wrong solution that a long baseline
-    contradicts, this is large while the covariance of that solution is small (benchmarks/RESULTS.md)."""
+@dataclass(frozen=True)
+class TwoViewMotion:
+    """The motion between two registered frames that their own verified matches give, read from no other frame."""
+
+    first: str             # image names, `first` earlier in the recording
+    second: str
+    gap: int               # frames between them in the recording
+    rotation: np.ndarray   # (3, 3) second_R_first
+    direction: np.ndarray  # (3,) unit: the direction of second_t_first (the first camera's centre in the second's)
+
+
+def two_view_motions(database_path: str | Path, reconstruction, names: list[str]) -> list[TwoViewMotion]:
+    """Per pair of frames COLMAP verified in the database at `database_path`, both registered in `reconstruction`
+    and both among `names` (recording order): the essential matrix it verified them with, decomposed at its
+    inlier matches by cheirality (normalised through the model's camera). Pairs with fewer than 8 inliers or no
+    essential matrix are left out."""
     import pycolmap
 
     order = {name: index for index, name in enumerate(names)}
     posed = {image.name: image for image in reconstruction.images.values() if image.has_pose}
-    angles, keypoints = [], {}
+    motions, keypoints = [], {}
     with pycolmap.Database.open(str(database_path)) as database:
         by_id = {image.image_id: image.name for image in database.read_all_images()}
 
@@ -328,17 +338,163 @@ def two_view_direction_deg(database_path: str | Path, reconstruction, names: lis
         for pair_id, geometry in zip(*database.read_two_view_geometries()):
             first, second = pycolmap.pair_id_to_image_pair(pair_id)
             a, b = by_id.get(first), by_id.get(second)
-            matches = geometry.inlier_matches
-            if not {a, b} <= posed.keys() & order.keys() or abs(order[a] - order[b]) < min_gap \
-                    or len(matches) < 8 or geometry.E is None:
+            if not {a, b} <= posed.keys() & order.keys() or len(geometry.inlier_matches) < 8 or geometry.E is None:
                 continue
-            _, _, t, _ = cv2.recoverPose(np.asarray(geometry.E, np.float64), normalised(first, matches[:, 0]),
-                                         normalised(second, matches[:, 1]))
-            travel = (posed[b].cam_from_world() * posed[a].cam_from_world().inverse()).translation
-            if np.linalg.norm(travel) > 0:
-                cosine = t[:, 0] @ travel / np.linalg.norm(t) / np.linalg.norm(travel)
-                angles.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
+            E, matches = np.asarray(geometry.E, np.float64), geometry.inlier_matches  # x_secondᵀ E x_first = 0
+            if order[a] > order[b]:
+                first, second, a, b, E, matches = second, first, b, a, E.T, matches[:, ::-1]
+            _, R, t, _ = cv2.recoverPose(E, normalised(first, matches[:, 0]), normalised(second, matches[:, 1]))
+            motions.append(TwoViewMotion(a, b, order[b] - order[a], R, t[:, 0] / np.linalg.norm(t)))
+    return motions
+
+
+def two_view_direction_deg(motions: list[TwoViewMotion], reconstruction, min_gap: int = TWO_VIEW_MIN_GAP
+                           ) -> float | None:
+    """The median angle in degrees between the model's direction of travel from a frame to another `min_gap` or
+    more frames later and the direction their own two-view geometry gives (`two_view_motions`); None where there
+    is no such pair. The two views of a pair read nothing of the other frames: where bundle adjustment settles in
+    a wrong solution that a long baseline contradicts, this is large while the covariance of that solution is
+    small (benchmarks/RESULTS.md)."""
+    posed = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    angles = []
+    for motion in motions:
+        if motion.gap < min_gap or not {motion.first, motion.second} <= posed.keys():
+            continue
+        travel = (posed[motion.second].cam_from_world() * posed[motion.first].cam_from_world().inverse()).translation
+        if np.linalg.norm(travel) > 0:
+            cosine = motion.direction @ travel / np.linalg.norm(travel)
+            angles.append(float(np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))))
     return float(np.median(angles)) if angles else None
+
+
+def _joined(motions: list[TwoViewMotion], index: dict) -> bool:
+    """Whether the motions join every frame of `index` {name: i} into one graph."""
+    import scipy.sparse
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.array([[index[m.first], index[m.second]] for m in motions]).reshape(-1, 2)
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])), shape=(len(index),) * 2)
+    return connected_components(graph, directed=False)[0] == 1
+
+
+def averaged_rotations(motions: list[TwoViewMotion], names: list[str], first_R_world: np.ndarray) -> list[np.ndarray]:
+    """Rotation averaging: the cam_R_world (3, 3) of each of `names` that best agrees with every motion,
+    second_R_world = second_R_first · first_R_world (chordal least squares, each pair weighted by its gap: the
+    longer the baseline, the surer its rotation), the first of `names` held at `first_R_world`, each then
+    projected onto the rotations. The motions must join every frame (`_joined`)."""
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    index = {name: i for i, name in enumerate(names)}
+    rows, cols, values = [], [], []
+    for p, motion in enumerate(motions):  # 3 rows a pair: w (R_second − second_R_first R_first) = 0
+        a, b = 3 * index[motion.first], 3 * index[motion.second]
+        for i in range(3):
+            rows += [3 * p + i] * 4
+            cols += [b + i, a, a + 1, a + 2]
+            values += [motion.gap, *(-motion.gap * motion.rotation[i])]
+    A = scipy.sparse.csr_matrix((values, (rows, cols)), shape=(3 * len(motions), 3 * len(names)))
+    free = A[:, 3:]
+    stacked = scipy.sparse.linalg.spsolve((free.T @ free).tocsc(), -(free.T @ (A[:, :3] @ first_R_world)))
+    rotations = [first_R_world]
+    for M in np.asarray(stacked).reshape(len(names) - 1, 3, 3):
+        U, _, Vt = np.linalg.svd(M)
+        rotations.append(U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt)
+    return rotations
+
+
+def positioned_centres(motions: list[TwoViewMotion], names: list[str], cam_R_world: list[np.ndarray],
+                       smoothness: float = 1e-3) -> np.ndarray:
+    """Translation averaging: the camera centres (N, 3) in the world of `cam_R_world` (per name, (3, 3)) along
+    which every motion's direction runs, the first of `names` at the origin and the sum of their travel along
+    the motions' directions positive. Least squares of each pair's cross product (direction × travel, weighted by
+    its gap), with a weak pull towards even motion between neighbouring frames (`smoothness` × the pairs' mean
+    weight): video moves smoothly, and directions alone leave positions along a straight path free."""
+    import scipy.sparse
+    import scipy.sparse.linalg
+
+    index = {name: i for i, name in enumerate(names)}
+    n = len(names)
+    rows, cols, values, g = [], [], [], np.zeros(3 * n)
+    for p, motion in enumerate(motions):  # the second's centre − the first's ∥ −second_R_worldᵀ direction
+        a, b = 3 * index[motion.first], 3 * index[motion.second]
+        d = -cam_R_world[index[motion.second]].T @ motion.direction
+        cross = motion.gap * np.array([[0.0, -d[2], d[1]], [d[2], 0.0, -d[0]], [-d[1], d[0], 0.0]])
+        for i in range(3):
+            rows += [3 * p + i] * 6
+            cols += [b, b + 1, b + 2, a, a + 1, a + 2]
+            values += [*cross[i], *(-cross[i])]
+        g[b:b + 3] += motion.gap * d
+        g[a:a + 3] -= motion.gap * d
+    A = scipy.sparse.csr_matrix((values, (rows, cols)), shape=(3 * len(motions), 3 * n))
+    second = scipy.sparse.diags([1.0, -2.0, 1.0], [0, 1, 2], shape=(max(n - 2, 0), n))
+    D = scipy.sparse.kron(second, scipy.sparse.identity(3))
+    weight = smoothness * np.mean([m.gap for m in motions]) ** 2
+    normal = (A.T @ A + weight * (D.T @ D)).tocsc()[3:, 3:]
+    _, vector = scipy.sparse.linalg.eigsh(normal, k=1, sigma=0.0)  # min ‖Ac‖² + w‖Dc‖² at ‖c‖ = 1
+    free = vector[:, 0] * np.sign(g[3:] @ vector[:, 0])
+    return np.vstack([np.zeros(3), free.reshape(n - 1, 3)])
+
+
+def two_view_restart(reconstruction, motions: list[TwoViewMotion], names: list[str], refine_intrinsics: bool):
+    """A copy of `reconstruction` started anew from the poses its frames' two-view motions give alone
+    (`averaged_rotations`, then `positioned_centres` at the model's path length), its points `retriangulated`,
+    bundle-adjusted as the mapper adjusts (`bundle_adjusted`), filtered as COLMAP filters and adjusted again; None where the motions do not join every
+    registered frame. Where bundle adjustment settled in a wrong solution that the two views contradict, this
+    start lies where the right one is (benchmarks/RESULTS.md)."""
+    import pycolmap
+
+    posed = {image.name: image for image in reconstruction.images.values() if image.has_pose}
+    ordered = [name for name in names if name in posed]
+    motions = [m for m in motions if {m.first, m.second} <= posed.keys()]
+    if len(ordered) < 3 or not motions or not _joined(motions, {name: i for i, name in enumerate(ordered)}):
+        return None
+    first = posed[ordered[0]].cam_from_world()
+    rotations = averaged_rotations(motions, ordered, first.rotation.matrix())
+    centres = positioned_centres(motions, ordered, rotations)
+    found = np.array([posed[name].projection_center() for name in ordered])
+    length = np.linalg.norm(np.diff(found, axis=0), axis=1).sum() / np.linalg.norm(np.diff(centres, axis=0),
+                                                                                    axis=1).sum()
+    centres = found[0] + length * centres
+    restart = pycolmap.Reconstruction(reconstruction)
+    for name, R, centre in zip(ordered, rotations, centres):
+        restart.frames[posed[name].frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
+    bundle_adjusted(retriangulated(restart), refine_intrinsics)
+    limits = pycolmap.IncrementalMapperOptions()  # COLMAP's filter after adjustment: 4 px, 1.5°
+    pycolmap.ObservationManager(restart).filter_all_points3D(limits.filter_max_reproj_error,
+                                                             limits.filter_min_tri_angle)
+    return bundle_adjusted(restart, refine_intrinsics)
+
+
+def retriangulated(reconstruction):
+    """Every point of `reconstruction` anew from its track and the cameras' poses, in place (linear least squares on
+    the normalised image plane); returns it."""
+    for point in reconstruction.points3D.values():
+        rows = []
+        for element in point.track.elements:
+            image = reconstruction.image(element.image_id)
+            x, y = image.camera.cam_from_img(image.points2D[element.point2D_idx].xy)
+            P = image.cam_from_world().matrix()
+            rows += [x * P[2] - P[0], y * P[2] - P[1]]
+        solution = np.linalg.svd(np.array(rows))[2][-1]
+        if abs(solution[3]) > 1e-12:
+            point.xyz = solution[:3] / solution[3]
+    return reconstruction
+
+
+def bundle_adjusted(reconstruction, refine_intrinsics: bool):
+    """Bundle adjustment of every pose and point in place, as the mapper's (`MAPPER_LOSS`, one thread), the
+    intrinsics fixed unless `refine_intrinsics`; returns it."""
+    import pycolmap
+
+    options = pycolmap.BundleAdjustmentOptions()
+    options.print_summary = False
+    options.refine_focal_length = options.refine_principal_point = options.refine_extra_params = refine_intrinsics
+    options.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, MAPPER_LOSS)
+    options.ceres.solver_options.num_threads = 1
+    options.ceres.solver_options.max_num_iterations = 300
+    pycolmap.bundle_adjustment(reconstruction, options)
+    return reconstruction
 
 
 def uncertainty_warning(stats: dict) -> str | None:
@@ -598,8 +754,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             options.num_threads = options.mapper.num_threads = 1
             options.min_num_matches = 10
             ba = options.mapper.bundle_adjustment
-            # Cauchy's loss instead of COLMAP's Huber: a lower rotation error on all 8 validation renders
-            ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+            ba.ceres.loss_function_type = getattr(pycolmap.LossFunctionType, MAPPER_LOSS)
             if K is not None and not settings.refine_intrinsics:
                 ba.refine_focal_length = ba.refine_extra_params = ba.refine_principal_point = False
             set_colmap_options("mapping", options, settings.colmap)
@@ -631,9 +786,21 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
             raise SfmError(f"COLMAP registered no pair of the {len(frames)} frames: too little texture, overlap or "
                            "parallax between them")
         best = max(models.values(), key=lambda model: model.num_reg_images())
-        direction = two_view_direction_deg(database, best, names)
+        motions = two_view_motions(database, best, names)
+    direction = two_view_direction_deg(motions, best)
+    restarted = None
+    if direction is not None and direction > TWO_VIEW_DISAGREEMENT_DEG:
+        report("restart", 0, 1)
+        restart = two_view_restart(best, motions, names, K is None or settings.refine_intrinsics)
+        again = None if restart is None else two_view_direction_deg(motions, restart)
+        restarted = {"before_deg": direction, "after_deg": again,  # kept where the two views no longer contradict it
+                     "kept": again is not None and again <= TWO_VIEW_DISAGREEMENT_DEG}
+        if restarted["kept"]:
+            best, direction = restart, again
+        report("restart", 1, 1)
     model = sfm_model(best, names, settings)
     model.stats["two_view_direction_deg"] = direction
+    model.stats["two_view_restart"] = restarted
     return model
 
 
