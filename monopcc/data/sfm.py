@@ -10,7 +10,8 @@ sparse points it observes, all at one scale of its own: SfM has no metres, so de
 median-scaled only. The model also says how far to trust it without any truth: the 1σ of the rotation between
 neighbouring frames from bundle adjustment's covariance (`relative_rotation_sd_deg`), and its direction of travel
 against the two-view geometry of frames far apart (`two_view_direction_deg`), which catches a wrong solution that
-the covariance is sure of (`uncertainty_warning`).
+the covariance is sure of (`uncertainty_warning`). Where that is so, `run_sfm` starts again from the poses the
+two views give alone (`two_view_restart`) and keeps the new model where they agree with it.
 
 Conventions here: pixel coordinates as ROS and OpenCV have them (the centre of the top-left pixel at (0, 0));
 COLMAP's put it at (0.5, 0.5), and `_COLMAP_PIXEL` converts. Poses `cam_T_world` map world points into the camera
