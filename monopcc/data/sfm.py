@@ -407,10 +407,11 @@ def averaged_rotations(motions: list[TwoViewMotion], names: list[str], first_R_w
 def positioned_centres(motions: list[TwoViewMotion], names: list[str], cam_R_world: list[np.ndarray],
                        smoothness: float = 1e-3) -> np.ndarray:
     """Translation averaging: the camera centres (N, 3) in the world of `cam_R_world` (per name, (3, 3)) along
-    which every motion's direction runs, the first of `names` at the origin and the sum of their travel along
-    the motions' directions positive. Least squares of each pair's cross product (direction × travel, weighted by
-    its gap), with a weak pull towards even motion between neighbouring frames (`smoothness` × the pairs' mean
-    weight): video moves smoothly, and directions alone leave positions along a straight path free."""
+    which every motion's direction runs, up to one scale: the first of `names` at the origin, the rest of unit
+    norm together, their travel along the motions' directions positive in sum. The least squares of each pair's
+    cross product (direction × travel, weighted by its gap) as the smallest eigenvector, with a weak pull towards
+    even motion between neighbouring frames (`smoothness` × the mean squared gap, on second differences): video
+    moves smoothly, and directions alone leave positions along a straight path free."""
     import scipy.sparse
     import scipy.sparse.linalg
 
@@ -432,6 +433,7 @@ def positioned_centres(motions: list[TwoViewMotion], names: list[str], cam_R_wor
     D = scipy.sparse.kron(second, scipy.sparse.identity(3))
     weight = smoothness * np.mean([m.gap for m in motions]) ** 2
     normal = (A.T @ A + weight * (D.T @ D)).tocsc()[3:, 3:]
+    normal += scipy.sparse.identity(normal.shape[0]) * 1e-12 * normal.diagonal().mean()  # never exactly singular
     _, vector = scipy.sparse.linalg.eigsh(normal, k=1, sigma=0.0)  # min ‖Ac‖² + w‖Dc‖² at ‖c‖ = 1
     free = vector[:, 0] * np.sign(g[3:] @ vector[:, 0])
     return np.vstack([np.zeros(3), free.reshape(n - 1, 3)])
