@@ -293,6 +293,8 @@ def test_run_sfm_restarts_where_the_direction_is_warned_of_and_keeps_only_what_t
     assert again.stats["two_view_direction_deg"] == restart["before_deg"]
     assert all(np.array_equal(a.cam_T_world, b.cam_T_world) for a, b in zip(again.views, model.views))
     assert sfm.restart_note(restart).startswith("; restarted from the two views (")
+    held = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), settings=SfmSettings(restart=False))
+    assert held.stats["two_view_restart"] is None  # monopcc-sfm --no-restart
 
 
 @pytest.mark.parametrize("mapper", ["global", "incremental"])

@@ -67,6 +67,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                              "incremental one")
     parser.add_argument("--max-point-error", type=float, default=SfmSettings.max_point_error,
                         help="px: points of a larger mean reprojection error are not kept as truth")
+    parser.add_argument("--no-restart", dest="restart", action="store_false",
+                        help="keep the mapper's model where its direction of travel disagrees with the two views "
+                             "(default: start again from the poses the two views give, keep that where they agree)")
     parser.add_argument("--colmap", nargs="+", default=[], metavar="STAGE.NAME=VALUE",
                         help="further COLMAP options, STAGE one of extraction, matching, verification, mapping "
                              "(e.g. mapping.mapper.bundle_adjustment.ceres.loss_function_type=CAUCHY)")
@@ -106,7 +109,7 @@ def main(argv=None) -> int:
             read_mask(args.mask, (width, height))
         settings = SfmSettings(overlap=args.overlap, max_features=args.max_features,
                                refine_intrinsics=args.refine_intrinsics, camera_model=args.camera_model,
-                               mapper=args.mapper,
+                               mapper=args.mapper, restart=args.restart,
                                max_point_error=args.max_point_error, colmap=colmap_option_pairs(args.colmap))
         bars = {}
 

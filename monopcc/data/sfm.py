@@ -78,6 +78,7 @@ class SfmSettings:
     max_point_error: float = 1.0     # px: points of a larger mean reprojection error are not kept as truth (on the
     #                                  sample bag that takes the sparse depth's Abs Rel from 0.035 to 0.022)
     min_point_angle: float = 4.0     # degrees: points seen under a smaller triangulation angle are not kept as truth
+    restart: bool = True             # where the direction of travel is warned of: try `two_view_restart`
     colmap: tuple = ()               # further COLMAP options, ("STAGE.NAME", "VALUE") pairs (`set_colmap_options`)
 
 
@@ -792,7 +793,7 @@ def run_sfm(frames: list[np.ndarray], K: np.ndarray | None = None, mask: np.ndar
         motions = two_view_motions(database, best, names)
     direction = two_view_direction_deg(motions, best)
     restarted = None
-    if direction is not None and direction > TWO_VIEW_DISAGREEMENT_DEG:
+    if settings.restart and direction is not None and direction > TWO_VIEW_DISAGREEMENT_DEG:
         report("restart", 0, 1)
         restart = two_view_restart(best, motions, names, K is None or settings.refine_intrinsics)
         again = None if restart is None else two_view_direction_deg(motions, restart)
