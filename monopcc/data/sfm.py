@@ -443,9 +443,9 @@ def positioned_centres(motions: list[TwoViewMotion], names: list[str], cam_R_wor
 def two_view_restart(reconstruction, motions: list[TwoViewMotion], names: list[str], refine_intrinsics: bool):
     """A copy of `reconstruction` started anew from the poses its frames' two-view motions give alone
     (`averaged_rotations`, then `positioned_centres` at the model's path length), its points `retriangulated`,
-    bundle-adjusted as the mapper adjusts (`bundle_adjusted`), filtered as COLMAP filters and adjusted again; None where the motions do not join every
-    registered frame. Where bundle adjustment settled in a wrong solution that the two views contradict, this
-    start lies where the right one is (benchmarks/RESULTS.md)."""
+    bundle-adjusted (`bundle_adjusted`), filtered as COLMAP filters and adjusted again; None where the motions do
+    not join every registered frame. Where bundle adjustment settled in a wrong solution that the two views
+    contradict, this start lies where the right one is (benchmarks/RESULTS.md)."""
     import pycolmap
 
     posed = {image.name: image for image in reconstruction.images.values() if image.has_pose}
@@ -487,8 +487,8 @@ def retriangulated(reconstruction):
 
 
 def bundle_adjusted(reconstruction, refine_intrinsics: bool):
-    """Bundle adjustment of every pose and point in place, as the mapper's (`MAPPER_LOSS`, one thread), the
-    intrinsics fixed unless `refine_intrinsics`; returns it."""
+    """Bundle adjustment of every pose and point in place with the global mapper's loss (`MAPPER_LOSS`), on one
+    thread, the intrinsics fixed unless `refine_intrinsics`; returns it."""
     import pycolmap
 
     options = pycolmap.BundleAdjustmentOptions()
