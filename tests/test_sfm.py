@@ -17,8 +17,8 @@ from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, TWO_VIEW_DISAGREEMENT_DEG, TWO_VIEW_MIN_GAP,
                               UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
                               recorded_stats, relative_rotation_sd_deg, run_sfm, sfm_model, two_view_direction_deg,
-                              two_view_motions, two_view_restart, uncertainty_warning, undistortion_maps,
-                              write_sfm_bag)
+                              TwoViewMotion, averaged_rotations, positioned_centres, two_view_motions,
+                              two_view_restart, uncertainty_warning, undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
 from monopcc.method.losses import sparse_depth_loss
 from monopcc.method.steps import LossConfig
@@ -251,6 +251,43 @@ def test_a_direction_of_travel_the_two_views_contradict_is_warned_of(sample_colm
     assert warning.startswith("its direction of travel disagrees with its frames' own two-view geometry")
     assert f"between frames {TWO_VIEW_MIN_GAP} or more apart" in warning and "not truth" in warning
     assert uncertainty_warning(dict(stats, two_view_direction_deg=None)) is None  # a bag from `convert colmap`
+
+
+def motions_of(cam_R_world: list, centres: np.ndarray, gaps=(1, 2, 4, 8)) -> list:
+    """The exact `TwoViewMotion`s between frames `gaps` apart of cameras (R (3, 3), centre (3,)) named "0", "1" …"""
+    motions = []
+    for gap in gaps:
+        for a in range(len(centres) - gap):
+            b = a + gap
+            t = -cam_R_world[b] @ (centres[b] - centres[a])  # second_t_first
+            motions.append(TwoViewMotion(str(a), str(b), gap, cam_R_world[b] @ cam_R_world[a].T, t / np.linalg.norm(t)))
+    return motions
+
+
+@pytest.mark.parametrize("path", ["circle", "straight"])
+def test_rotation_and_translation_averaging_recover_exact_motions(path):
+    """From exact pairwise motions, averaged_rotations gives back every rotation and positioned_centres every centre
+    up to one scale, on a circular path and on a straight one at uneven speed (where directions alone leave the
+    positions along the line free: the smoothness puts them within about half a step)."""
+    rng = np.random.default_rng(0)
+    n = 20
+    angles = np.radians(np.arange(n) * 1.5)
+    rotations = [cv2.Rodrigues(np.array([0.01 * i, a, 0.02 * np.sin(i)]))[0] for i, a in enumerate(angles)]
+    if path == "circle":
+        centres = np.column_stack([np.sin(angles), 0.1 * np.sin(3 * angles), 1 - np.cos(angles)])
+    else:
+        centres = np.outer(np.arange(n) + 0.2 * rng.standard_normal(n), [0.3, 0.1, 1.0])
+    centres = centres - centres[0]
+    names = [str(i) for i in range(n)]
+    motions = motions_of(rotations, centres)
+    found = averaged_rotations(motions, names, rotations[0])
+    assert max(np.abs(f - r).max() for f, r in zip(found, rotations)) < 1e-9
+    positions = positioned_centres(motions, names, found)
+    assert np.allclose(positions[0], 0) and np.isclose(np.linalg.norm(positions[1:]), 1.0)
+    scale = (positions.ravel() @ centres.ravel()) / (positions.ravel() @ positions.ravel())
+    assert scale > 0  # travel along the motions' directions, not against them
+    error = np.linalg.norm(scale * positions - centres, axis=1).max() / np.linalg.norm(np.diff(centres, axis=0), axis=1).mean()
+    assert error < (2e-3 if path == "circle" else 0.6), error  # of a mean step between neighbours
 
 
 def test_a_restart_from_the_two_views_finds_the_truth_again(sample_colmap):
