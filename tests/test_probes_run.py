@@ -240,7 +240,8 @@ def test_threads_compares_the_network_time_in_the_node_with_the_engine_alone(ros
     assert row, run.stdout
     out_hz, dropped, received, _, p95, in_node, _, alone, gap = row.groups()
     assert 0 < float(out_hz) <= 12 and 0 <= int(dropped) < int(received)
-    assert float(gap) == pytest.approx(float(in_node) / float(alone), abs=0.01)  # the gap is the two times' ratio
+    ratio, printed = float(in_node) / float(alone), 0.05  # the times are printed to 0.1 ms, the gap to 0.01
+    assert float(gap) == pytest.approx(ratio, abs=ratio * (printed / float(in_node) + printed / float(alone)) + 0.005)
     assert "channels_last    passive: gap" in run.stdout
 
 
