@@ -49,7 +49,8 @@ import numpy as np
 
 from benchmarks.common import machine
 from monopcc.data.fov import detect_mask, recording_mask, resized_mask
-from monopcc.data.sfm import FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm
+from monopcc.data.sfm import (FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs,
+                              restart_summary, run_sfm)
 from monopcc.data.two_view import TwoViewSettings, sequence_motions
 from monopcc.evaluation.metrics import collapse_diagnostics, evaluate_depth_image
 from monopcc.evaluation.visualize import sparse_truth_panel
@@ -80,14 +81,6 @@ def truth(bag: str, max_frames: int | None, settings: SfmSettings, found: bool =
             "rotation_sd_deg": model.stats["rotation_sd_deg"],
             "two_view_direction_deg": model.stats["two_view_direction_deg"],
             "two_view_restart": model.stats["two_view_restart"]}
-
-
-def restart_cell(restart: dict | None) -> str:
-    """The table's cell for `run_sfm`'s restart from the two views: '–' where none was needed."""
-    if restart is None:
-        return "–"
-    after = "no start" if restart["after_deg"] is None else f"{restart['after_deg']:.1f}°"
-    return f"{restart['before_deg']:.1f}° → {after}, {'kept' if restart['kept'] else 'not kept'}"
 
 
 def pair_rows(bag: str, max_gap: int) -> dict:
@@ -303,7 +296,7 @@ def main(argv=None) -> int:
                   f"{'–' if row['rotation_sd_deg'] is None else format(row['rotation_sd_deg'], '.4f')} | "
                   f"{row['direction_error_deg']:.2f} | "
                   f"{'–' if row['two_view_direction_deg'] is None else format(row['two_view_direction_deg'], '.1f')} | "
-                  f"{restart_cell(row['two_view_restart'])} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
+                  f"{restart_summary(row['two_view_restart']) or '–'} | {row['depth_abs_rel']:.4f} | {row['points_per_frame']:.0f} | "
                   f"{row['seconds']:.0f} |", flush=True)
     elif args.mode == "pairs":
         print("| bag | max gap | pairs | usable | median gap of the usable | rotation error ° | direction error ° | s |")

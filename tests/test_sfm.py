@@ -16,7 +16,7 @@ from monopcc.data.bag import BagReader, RecordingWriter
 from monopcc.data.dataset import BagTripletDataset
 from monopcc.data.sfm import (SCALE_NOTE, SFM_STATS_KEY, TWO_VIEW_DISAGREEMENT_DEG, TWO_VIEW_MIN_GAP,
                               UNCERTAIN_ROTATION_DEG, SfmError, SfmSettings, colmap_option_pairs, read_colmap,
-                              recorded_stats, relative_rotation_sd_deg, run_sfm, sfm_model, two_view_direction_deg,
+                              recorded_stats, relative_rotation_sd_deg, restart_summary, run_sfm, sfm_model, two_view_direction_deg,
                               TwoViewMotion, averaged_rotations, positioned_centres, two_view_motions,
                               two_view_restart, uncertainty_warning, undistortion_maps, write_sfm_bag)
 from monopcc.geometry import triangulation_scale
@@ -329,7 +329,7 @@ def test_run_sfm_restarts_where_the_direction_is_warned_of_and_keeps_only_what_t
     assert 0 < restart["after_deg"] < TWO_VIEW_DISAGREEMENT_DEG / 2  # the restart agrees with the two views too
     assert again.stats["two_view_direction_deg"] == restart["before_deg"]
     assert all(np.array_equal(a.cam_T_world, b.cam_T_world) for a, b in zip(again.views, model.views))
-    assert sfm.restart_note(restart).startswith("; restarted from the two views (")
+    assert restart_summary(restart).startswith("restarted from the two views (")
     held = run_sfm(frames, K_pixels(truth[0].K_normalised, *frames[0].shape[:2]), settings=SfmSettings(restart=False))
     assert held.stats["two_view_restart"] is None  # monopcc-sfm --no-restart
 

@@ -22,8 +22,8 @@ from tqdm import tqdm
 from monopcc.data.bag import BagError
 from monopcc.data.fov import FieldOfViewError, detect_mask, read_mask, write_mask
 from monopcc.data.images import image_files, read_rgb
-from monopcc.data.sfm import (FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs, run_sfm,
-                              uncertainty_warning, write_sfm_bag)
+from monopcc.data.sfm import (FOUND_CAMERA_MODELS, MAPPERS, SfmError, SfmSettings, colmap_option_pairs,
+                              restart_summary, run_sfm, uncertainty_warning, write_sfm_bag)
 from monopcc.evaluation.scoring import EvalSettings, read_sequence
 
 
@@ -85,16 +85,6 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
-def restart_note(restart: dict | None) -> str:
-    """What the summary line says of `run_sfm`'s restart from the two views, "" where none was needed."""
-    if restart is None:
-        return ""
-    if restart["after_deg"] is None:
-        return "; no restart from the two views (their pairs do not join every frame)"
-    return (f"; restarted from the two views ({restart['before_deg']:.1f}° → {restart['after_deg']:.1f}°, "
-            f"{'kept' if restart['kept'] else 'not kept'})")
-
-
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -137,7 +127,8 @@ def main(argv=None) -> int:
           + ("" if s["rotation_sd_deg"] is None else f"; rotation 1σ {s['rotation_sd_deg']:.3f}° per frame")
           + ("" if s["two_view_direction_deg"] is None
              else f"; direction of travel {s['two_view_direction_deg']:.1f}° from the two views'")
-          + restart_note(s.get("two_view_restart")))
+          + ("" if restart_summary(s.get("two_view_restart")) is None
+             else f"; {restart_summary(s['two_view_restart'])}"))
     warning = uncertainty_warning(s)
     if warning:
         print(f"monopcc-sfm: warning: {warning}", file=sys.stderr)

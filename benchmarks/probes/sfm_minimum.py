@@ -34,7 +34,7 @@ if __package__ in (None, ""):
 from benchmarks.common import machine  # noqa: E402
 from monopcc.data.fov import detect_mask  # noqa: E402
 from monopcc.data.sfm import (SfmError, bundle_adjusted, read_colmap, retriangulated, run_sfm, sfm_model,  # noqa: E402
-                              two_view_motions, two_view_restart)
+                              two_view_motions, two_view_restart, with_poses)
 from monopcc.evaluation.scoring import EvalSettings, read_sequence, sfm_agreement  # noqa: E402
 from monopcc.messages import K_pixels  # noqa: E402
 
@@ -58,17 +58,9 @@ def reprojection_errors(reconstruction) -> np.ndarray:
     return np.concatenate(errors) if errors else np.zeros(0)
 
 
-def with_poses(reconstruction, world_T_cam: dict):
-    """A copy with the poses {image name: world_T_cam (4, 4)}, its points `retriangulated`."""
-    import pycolmap
-
-    start = pycolmap.Reconstruction(reconstruction)
-    for image in start.images.values():
-        if image.name in world_T_cam:
-            cam_T_world = np.linalg.inv(world_T_cam[image.name])
-            start.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(
-                pycolmap.Rotation3d(cam_T_world[:3, :3]), cam_T_world[:3, 3])
-    return retriangulated(start)
+def inverted(world_T_cam: dict) -> dict:
+    """{name: world_T_cam (4, 4)} → {name: cam_T_world}."""
+    return {name: np.linalg.inv(pose) for name, pose in world_T_cam.items()}
 
 
 def interpolated(a: np.ndarray, b: np.ndarray, fraction: float) -> np.ndarray:
@@ -113,9 +105,9 @@ def main(argv=None) -> int:
     scale = path({name: truth[name] for name in ordered}) / path(in_truth)
     for pose in in_truth.values():
         pose[:3, 3] = truth[first][:3, 3] + scale * (pose[:3, 3] - truth[first][:3, 3])
-    starts = [("mapper", lambda: mapper), ("truth", lambda: bundle_adjusted(with_poses(mapper, truth), False))]
-    starts += [(f"towards {f:g}", lambda f=f: bundle_adjusted(with_poses(mapper, {
-        n: interpolated(in_truth[n], truth[n], f) for n in ordered}), False)) for f in args.towards]
+    starts = [("mapper", lambda: mapper), ("truth", lambda: bundle_adjusted(with_poses(mapper, inverted(truth)), False))]
+    starts += [(f"towards {f:g}", lambda f=f: bundle_adjusted(with_poses(mapper, inverted({
+        n: interpolated(in_truth[n], truth[n], f) for n in ordered})), False)) for f in args.towards]
     starts.append(("two views", lambda: two_view_restart(mapper, motions, names, False)))
     if args.straight:
         axis = np.mean([found[n][:3, 2] for n in ordered], axis=0)
@@ -126,7 +118,7 @@ def main(argv=None) -> int:
                 for index, name in enumerate(ordered):
                     line[name] = found[name].copy()
                     line[name][:3, 3] = found[first][:3, 3] + sign * axis * path(found) * index / (len(ordered) - 1)
-                return bundle_adjusted(retriangulated(bundle_adjusted(with_poses(mapper, line), False)), False)
+                return bundle_adjusted(retriangulated(bundle_adjusted(with_poses(mapper, inverted(line)), False)), False)
             starts.append((label, straight))
     print(f"{args.bag}: {len(ordered)} of {len(names)} frames registered, {width}×{height}")
     print(f"{'start':<14} {'mean px':>8} {'median px':>10} {'Cauchy/obs':>11} {'rotation error °':>17} "

@@ -442,8 +442,8 @@ def positioned_centres(motions: list[TwoViewMotion], names: list[str], cam_R_wor
 
 def two_view_restart(reconstruction, motions: list[TwoViewMotion], names: list[str], refine_intrinsics: bool):
     """A copy of `reconstruction` started anew from the poses its frames' two-view motions give alone
-    (`averaged_rotations`, then `positioned_centres` at the model's path length), its points `retriangulated`,
-    bundle-adjusted (`bundle_adjusted`), filtered as COLMAP filters and adjusted again; None where the motions do
+    (`averaged_rotations`, then `positioned_centres` at the model's path length), its points `retriangulated`
+    (`with_poses`), bundle-adjusted (`bundle_adjusted`), filtered as COLMAP filters and adjusted again; None where the motions do
     not join every registered frame. Where bundle adjustment settled in a wrong solution that the two views
     contradict, this start lies where the right one is (benchmarks/RESULTS.md)."""
     import pycolmap
@@ -460,14 +460,37 @@ def two_view_restart(reconstruction, motions: list[TwoViewMotion], names: list[s
     length = np.linalg.norm(np.diff(found, axis=0), axis=1).sum() / np.linalg.norm(np.diff(centres, axis=0),
                                                                                     axis=1).sum()
     centres = found[0] + length * centres
-    restart = pycolmap.Reconstruction(reconstruction)
-    for name, R, centre in zip(ordered, rotations, centres):
-        restart.frames[posed[name].frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(R), -R @ centre)
-    bundle_adjusted(retriangulated(restart), refine_intrinsics)
+    restart = with_poses(reconstruction, {name: np.vstack([np.column_stack([R, -R @ centre]), [0.0, 0.0, 0.0, 1.0]])
+                                          for name, R, centre in zip(ordered, rotations, centres)})
+    bundle_adjusted(restart, refine_intrinsics)
     limits = pycolmap.IncrementalMapperOptions()  # COLMAP's filter after adjustment: 4 px, 1.5°
     pycolmap.ObservationManager(restart).filter_all_points3D(limits.filter_max_reproj_error,
                                                              limits.filter_min_tri_angle)
     return bundle_adjusted(restart, refine_intrinsics)
+
+
+def with_poses(reconstruction, cam_T_world: dict):
+    """A copy of `reconstruction` with the poses {image name: cam_T_world (4, 4)} (the others as they were), its
+    points `retriangulated`."""
+    import pycolmap
+
+    moved = pycolmap.Reconstruction(reconstruction)
+    for image in moved.images.values():
+        if image.name in cam_T_world:
+            pose = cam_T_world[image.name]
+            moved.frames[image.frame_id].rig_from_world = pycolmap.Rigid3d(pycolmap.Rotation3d(pose[:3, :3]),
+                                                                           pose[:3, 3])
+    return retriangulated(moved)
+
+
+def restart_summary(restart: dict | None) -> str | None:
+    """How `run_sfm`'s stats["two_view_restart"] reads in a line of text; None where no restart was tried."""
+    if restart is None:
+        return None
+    if restart["after_deg"] is None:
+        return "no restart from the two views (their pairs do not join every frame)"
+    return (f"restarted from the two views ({restart['before_deg']:.1f}° → {restart['after_deg']:.1f}°, "
+            f"{'kept' if restart['kept'] else 'not kept'})")
 
 
 def retriangulated(reconstruction):
